@@ -1,0 +1,36 @@
+# Two commands do everything on a fresh machine:
+#   make demo   create .venv, install slicejax, run the main job in miniature
+#   make test   same set-up, then the test suite
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+DEMO   ?= demo
+
+.PHONY: demo test test-all lint bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/slicejax simulate --material kurt-brushed-aluminium --n 8911 --out $(DEMO)/run.h5
+	$(BIN)/slicejax reconstruct $(DEMO)/run.h5 --out $(DEMO)/brdf.h5
+	@echo "demo: measurement table $(DEMO)/run.h5, dense BRDF $(DEMO)/brdf.h5"
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -q -m ''
+
+lint: $(STAMP)
+	$(BIN)/ruff check slicejax tests
+
+bench: $(STAMP)
+	$(BIN)/python -m slicejax.study bench
+
+clean:
+	rm -rf $(VENV) $(DEMO) .pytest_cache

@@ -1,0 +1,3 @@
+from slicejax.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,379 @@
+"""Command-line interface: ``slicejax COMMAND ...`` (also ``python -m slicejax``).
+
+Every command takes ``--help``; ``--json`` prints one JSON object on stdout while progress
+and logs go to stderr; exit status 0 on success, 2 on bad input with a one-line error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import slicejax
+
+__all__ = ["main"]
+
+
+class UserError(Exception):
+    """Bad input: reported as one line, exit status 2."""
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from slicejax.io.bsdf import BSDFFormatError
+    from slicejax.io.materials import MaterialError
+    from slicejax.io.runs import RunFormatError
+    from slicejax.io.sources import SourceError
+    from slicejax.io.tables import TableError
+    from slicejax.sampling import BudgetError
+    from slicejax.slices import PlacementError
+
+    return (UserError, BSDFFormatError, MaterialError, RunFormatError, SourceError, TableError,
+            BudgetError, PlacementError)
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _emit(args, obj: dict, text: str | None = None) -> None:
+    if getattr(args, "json", False):
+        print(json.dumps(obj))
+    elif text is not None:
+        print(text)
+    else:
+        for k, v in obj.items():
+            print(f"{k}: {v}")
+
+
+def _setup_jax() -> None:
+    """Persistent compilation cache so a second process recompiles nothing."""
+    import jax
+
+    from slicejax.io.reference import cache_dir
+
+    d = os.environ.get("SLICEJAX_JAX_CACHE", str(cache_dir() / "jax"))
+    try:
+        jax.config.update("jax_compilation_cache_dir", d)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    except (AttributeError, ValueError):  # older jax without these options
+        pass
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def cmd_materials(args) -> int:
+    from slicejax.io.materials import library
+
+    lib = library()
+    rows = [{"name": s.name, "model": s.model, "source": s.source, "gamma_deg": s.gamma_deg,
+             "description": s.description} for s in lib.values()]
+    text = "\n".join(f"{r['name']:40s} {r['model']:10s} {r['description'][:60]}" for r in rows)
+    _emit(args, {"materials": rows}, text)
+    return 0
+
+
+def _placement(args, n: int | None = None):
+    from slicejax.io.tables import placement_for
+    from slicejax.slices import Placement
+
+    table = None
+    if args.e_s is None and args.a_s is None:
+        if n is None:
+            raise UserError("give --e-s and --a-s")
+        e_s, a_s, table = placement_for(n, getattr(args, "table", None))
+    elif args.e_s is None or args.a_s is None:
+        raise UserError("give both --e-s and --a-s, or neither (then the placement table decides)")
+    else:
+        e_s, a_s = args.e_s, args.a_s
+    hv = not getattr(args, "ref2", False)
+    return Placement(e_s=e_s, a_s=a_s, theta_max=args.theta_max, min_step=args.min_step, hv=hv), table
+
+
+def cmd_slices(args) -> int:
+    from slicejax.pipeline import structure_for
+
+    placement, _ = _placement(args)
+    summ = structure_for(placement).summary()
+    text = (
+        f"placement e_s={placement.e_s:g} a_s={placement.a_s:g} theta_max={placement.theta_max:g}\n"
+        f"elevations: {', '.join(f'{e:g}' for e in summ['elevations'])}\n"
+        f"subspaces: {summ['subspaces']}\n"
+        f"slices: axial {summ['slices']['axial']}, diagonal {summ['slices']['diagonal']}, "
+        f"horizontal {summ['slices']['horizontal']} (vertical: their reciprocal images)\n"
+        f"n0 (initial samples at intersections): {summ['n0']}\n"
+        f"reachable samples (min step {placement.min_step:g} deg): {summ['capacity']}"
+    )
+    _emit(args, summ, text)
+    return 0
+
+
+def _read_dirs_csv(path: str) -> np.ndarray:
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{path}: no such file")
+    rows = []
+    with open(p, newline="") as f:
+        for i, row in enumerate(csv.reader(f)):
+            if not row or row[0].strip().startswith("#"):
+                continue
+            try:
+                vals = [float(x) for x in row]
+            except ValueError:
+                if i == 0:
+                    continue  # a header line
+                raise UserError(f"{path}: line {i + 1}: {row!r} is not four numbers") from None
+            if len(vals) != 4:
+                raise UserError(
+                    f"{path}: line {i + 1} has {len(vals)} values, expected 4 "
+                    "(theta_i, phi_i, theta_v, phi_v in degrees)"
+                )
+            rows.append(vals)
+    d = np.asarray(rows, np.float64).reshape(-1, 4)
+    if not np.all(np.isfinite(d)):
+        raise UserError(f"{path}: non-finite direction")
+    bad = np.flatnonzero((d[:, [0, 2]] < 0).any(1) | (d[:, [0, 2]] > 90).any(1))
+    if len(bad):
+        raise UserError(f"{path}: row {bad[0] + 1}: theta {d[bad[0], [0, 2]].tolist()} outside [0, 90] degrees")
+    return d
+
+
+def _brdf_lookup(path: str, dirs: np.ndarray) -> np.ndarray:
+    """Values of a dense BRDF.h5 at direction pairs: multilinear on the grid, phi periodic."""
+    from slicejax.io.runs import read_brdf
+
+    data, grid, _ = read_brdf(path)
+    th, ph = grid.theta_step, grid.phi_step
+    G, N = len(grid.theta), len(grid.phi)
+    ti = np.clip(dirs[:, 0] / th, 0, G - 1)
+    tv = np.clip(dirs[:, 2] / th, 0, G - 1)
+    pi = np.mod(dirs[:, 1], 360.0) / ph
+    pv = np.mod(dirs[:, 3], 360.0) / ph
+    out = np.zeros((len(dirs), 3))
+    i0 = [np.minimum(np.floor(x).astype(int), G - 2) for x in (ti, tv)]
+    j0 = [np.floor(x).astype(int) for x in (pi, pv)]
+    fr = [ti - i0[0], tv - i0[1], pi - j0[0], pv - j0[1]]
+    for c in range(16):
+        bits = [(c >> k) & 1 for k in range(4)]
+        w = np.ones(len(dirs))
+        for k in range(4):
+            w *= fr[k] if bits[k] else 1 - fr[k]
+        out += w[:, None] * data[i0[0] + bits[0], i0[1] + bits[1], (j0[0] + bits[2]) % N,
+                                 (j0[1] + bits[3]) % N]
+    return out
+
+
+def cmd_eval(args) -> int:
+    from slicejax.brdf import evaluate
+    from slicejax.io.sources import resolve
+
+    dirs = _read_dirs_csv(args.dirs)
+    given = [x is not None for x in (args.material, args.bsdf, args.brdf)]
+    if sum(given) != 1:
+        raise UserError("give exactly one of --material NAME, --bsdf FILE, --brdf BRDF.h5")
+    if args.brdf:
+        vals = _brdf_lookup(args.brdf, dirs)
+    else:
+        vals = evaluate(resolve(args.material, args.bsdf).brdf, dirs).astype(np.float64)
+    if args.json:
+        print(json.dumps({"values": vals.tolist()}))
+    else:
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(["r", "g", "b"])
+        w.writerows([[f"{x:.9g}" for x in row] for row in vals])
+        sys.stdout.write(buf.getvalue())
+    return 0
+
+
+def _check_n(n: int) -> int:
+    if n <= 0:
+        raise UserError(f"--n {n}: the budget must be a positive number of samples")
+    return n
+
+
+def cmd_simulate(args) -> int:
+    from slicejax import pipeline
+    from slicejax.io.reference import reference_grid
+    from slicejax.io.runs import write_run
+    from slicejax.io.sources import resolve
+
+    t0 = time.perf_counter()
+    n = _check_n(args.n)
+    src = resolve(args.material, args.bsdf)
+    placement, table = _placement(args, n)
+    algo = pipeline.AlgorithmParams(args.k, args.p1, args.p2)
+    st = pipeline.structure_for(placement)
+    if n < st.n0:
+        raise UserError(
+            f"--n {n} is smaller than n0 = {st.n0} (the slice intersections of e_s="
+            f"{placement.e_s:g}, a_s={placement.a_s:g}); choose n >= {st.n0} or a sparser placement"
+        )
+    _log(f"simulate {src.name}: n={n}, e_s={placement.e_s:g}, a_s={placement.a_s:g}, "
+         f"n0={st.n0}" + (f" (placement from {table})" if table else ""))
+    state = pipeline.simulate(src.brdf, n, placement, algo)
+    dirs, vals, step = pipeline.samples(st, state)
+    t_acq = time.perf_counter() - t0
+    _log(f"  acquired {len(dirs)} samples in {int(state.it)} batches ({t_acq:.1f} s)")
+    out = {
+        "material": src.name, "n": int(len(dirs)), "n0": st.n0, "e_s": placement.e_s,
+        "a_s": placement.a_s, "theta_max": placement.theta_max, "interp": args.interp,
+        "method": "ref2" if args.ref2 else "slices", "exhausted": bool(state.exhausted),
+    }
+    if bool(state.exhausted):
+        _log(f"  note: no candidate left after {len(dirs)} samples; the placement cannot hold n={n}")
+    if args.out:
+        attrs = {"placement": placement.__dict__, "algorithm": {"n": n, **algo.to_dict()},
+                 "source": src.name, "source_path": src.path, "interp": args.interp,
+                 "command": "slicejax " + " ".join(sys.argv[1:]) if sys.argv else ""}
+        write_run(args.out, dirs, vals, step, attrs)
+        out["run"] = str(args.out)
+        _log(f"  wrote {args.out}")
+    if not args.no_mre:
+        ref = reference_grid(src)
+        mre, left_out = pipeline.grid_mre(placement, state.measured, state.values, ref,
+                                          interp=args.interp)
+        out["mre_percent"] = mre
+        out["left_out"] = left_out
+    out["seconds"] = time.perf_counter() - t0
+    text = (f"{src.name}: n={out['n']} (n0={st.n0}, e_s={placement.e_s:g}, a_s={placement.a_s:g})"
+            + (f", MRE {out['mre_percent']:.3f} %" if "mre_percent" in out else "")
+            + f", {out['seconds']:.1f} s")
+    _emit(args, out, text)
+    return 0
+
+
+def cmd_reconstruct(args) -> int:
+    from slicejax import pipeline
+    from slicejax.grid import FULL_GRID
+    from slicejax.io.runs import read_run, write_brdf
+    from slicejax.slices import Placement
+
+    t0 = time.perf_counter()
+    run = read_run(args.run)
+    pl = run.attrs["placement"]
+    try:
+        placement = Placement(**pl)
+    except TypeError as e:
+        raise UserError(f"{args.run}: placement attribute {pl!r} is invalid ({e})") from None
+    st = pipeline.structure_for(placement)
+    try:
+        measured, values = pipeline.state_from_samples(st, run.directions, run.values)
+    except ValueError as e:
+        raise UserError(f"{args.run}: {e}") from None
+    interp = args.interp or run.attrs.get("interp", "linear")
+    _log(f"reconstruct {args.run}: {len(run.directions)} samples, interp {interp}")
+    brdf = pipeline.reconstruct_grid(placement, measured, values, FULL_GRID, interp)
+    write_brdf(args.out, brdf, FULL_GRID, {"run": str(args.run), "interp": interp,
+                                          "placement": placement.__dict__,
+                                          "source": run.attrs.get("source", "")})
+    out = {"path": str(args.out), "shape": list(brdf.shape), "interp": interp,
+           "seconds": time.perf_counter() - t0}
+    _emit(args, out, f"wrote {args.out} {brdf.shape} ({out['seconds']:.1f} s)")
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+
+
+def _add_placement(p, table: bool) -> None:
+    p.add_argument("--e-s", type=float, dest="e_s", help="elevation step, degrees")
+    p.add_argument("--a-s", type=float, dest="a_s", help="azimuthal step, degrees (divides 360)")
+    p.add_argument("--theta-max", type=float, default=80.0, help="maximal elevation (default 80)")
+    p.add_argument("--min-step", type=float, default=0.5,
+                   help="intervals shorter than this are not split (degrees, default 0.5)")
+    if table:
+        p.add_argument("--table", help="placement table (CSV or TOML) used when --e-s/--a-s are "
+                       "not given; default studies/placement/table1.csv, else the paper's Table 1")
+
+
+def _add_source(p) -> None:
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--material", help="library material name (see `slicejax materials`) or a .toml")
+    g.add_argument("--bsdf", help="measured RGL .bsdf file")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="slicejax",
+        description="Adaptive slices for acquisition of anisotropic BRDF (Vavra & Filip 2017).",
+    )
+    ap.add_argument("--version", action="version", version=f"slicejax {slicejax.__version__}")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("materials", help="list the material library")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_materials)
+
+    p = sub.add_parser("slices", help="slice structure of a placement")
+    _add_placement(p, table=False)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_slices)
+
+    p = sub.add_parser("eval", help="BRDF values at the direction pairs of a CSV file")
+    p.add_argument("dirs", metavar="DIRS.csv",
+                   help="one pair a row: theta_i, phi_i, theta_v, phi_v (degrees)")
+    p.add_argument("--material")
+    p.add_argument("--bsdf")
+    p.add_argument("--brdf", help="dense BRDF.h5 (multilinear lookup)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("simulate", help="adaptive acquisition on a simulated device, "
+                       "reconstruction and MRE on the full grid")
+    _add_source(p)
+    p.add_argument("--n", type=int, required=True, help="sample budget")
+    _add_placement(p, table=True)
+    p.add_argument("--interp", choices=("linear", "pchip"), default="linear",
+                   help="interpolation along slices (default linear)")
+    p.add_argument("--ref2", action="store_true",
+                   help="the paper's Ref. [2] variant: axial and diagonal slices only")
+    p.add_argument("--k", type=float, default=0.9, help="Algorithm 1's k (default 0.9)")
+    p.add_argument("--p1", type=int, default=5, help="Algorithm 1's p1 (default 5)")
+    p.add_argument("--p2", type=int, default=5, help="Algorithm 1's p2 (default 5)")
+    p.add_argument("--out", help="write the measurement table (RUN.h5)")
+    p.add_argument("--no-mre", action="store_true", help="skip the full-grid MRE")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("reconstruct", help="dense BRDF (BRDF.h5) from a measurement table")
+    p.add_argument("run", metavar="RUN.h5")
+    p.add_argument("--out", required=True, metavar="BRDF.h5")
+    p.add_argument("--interp", choices=("linear", "pchip"),
+                   help="interpolation along slices (default: the run's, else linear)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_reconstruct)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if not getattr(args, "command", None):
+        ap.print_help(sys.stderr)
+        return 2
+    _setup_jax()
+    errors = _user_errors()
+    try:
+        return int(args.func(args) or 0)
+    except errors as e:
+        msg = " ".join(str(e).split())
+        print(f"slicejax {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"slicejax {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

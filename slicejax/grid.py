@@ -1,0 +1,64 @@
+"""The evaluation grid (paper Sec. 6.3 and 7.1; design.md decision 5).
+
+theta_i, theta_v in {0, 2, ..., 80} deg and phi_i, phi_v in {0, 2, ..., 358} deg: 41 x 41 x
+180 x 180 direction pairs, 3 channels, 163,393,200 values. Arrays on the grid are laid out
+[theta_i, theta_v, phi_i, phi_v, channel] (the BRDF.h5 layout). Reduced grids (coarser
+steps) serve tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Grid", "FULL_GRID"]
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A regular grid. Angles in degrees; 360 / phi_step and theta_max / theta_step must be
+    integers."""
+
+    theta_step: float = 2.0
+    phi_step: float = 2.0
+    theta_max: float = 80.0
+
+    def __post_init__(self):
+        nt = self.theta_max / self.theta_step
+        nphi = 360.0 / self.phi_step
+        if self.theta_step <= 0 or abs(nt - round(nt)) > 1e-9:
+            raise ValueError(f"theta_step = {self.theta_step:g} must divide theta_max = {self.theta_max:g}")
+        if self.phi_step <= 0 or abs(nphi - round(nphi)) > 1e-9:
+            raise ValueError(f"phi_step = {self.phi_step:g} must divide 360")
+
+    @property
+    def theta(self) -> np.ndarray:
+        return np.arange(round(self.theta_max / self.theta_step) + 1) * self.theta_step
+
+    @property
+    def phi(self) -> np.ndarray:
+        return np.arange(round(360.0 / self.phi_step)) * self.phi_step
+
+    @property
+    def shape(self) -> tuple[int, int, int, int, int]:
+        nt, nphi = len(self.theta), len(self.phi)
+        return (nt, nt, nphi, nphi, 3)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape))
+
+    def dirs_block(self, ti_index: int) -> np.ndarray:
+        """Direction pairs (theta_i, phi_i, theta_v, phi_v) in degrees of one theta_i slab,
+        in grid order [theta_v, phi_i, phi_v]: shape (n_theta * n_phi**2, 4)."""
+        th, ph = self.theta, self.phi
+        tv, pi, pv = np.meshgrid(th, ph, ph, indexing="ij")
+        ti = np.full_like(tv, th[ti_index])
+        return np.stack([ti, pi, tv, pv], axis=-1).reshape(-1, 4)
+
+    def to_dict(self) -> dict:
+        return {"theta_step": self.theta_step, "phi_step": self.phi_step, "theta_max": self.theta_max}
+
+
+FULL_GRID = Grid()

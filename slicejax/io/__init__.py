@@ -1,0 +1,1 @@
+"""File formats and configuration at the edge of the pure core (TOML, HDF5, measured data)."""

@@ -1,0 +1,72 @@
+"""Resolving what the user names (a library material, a measured .bsdf file, a dense
+BRDF.h5, a fitted model file) into a BRDF module plus a fingerprint for caches."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+from slicejax.brdf import BRDF
+
+__all__ = ["Source", "SourceError", "resolve"]
+
+
+class SourceError(ValueError):
+    """The named material or file cannot be used."""
+
+
+@dataclass(frozen=True)
+class Source:
+    """A BRDF the tool can evaluate.
+
+    Attributes:
+        name: what to call it in reports.
+        kind: "material" (library), "bsdf" (measured RGL file).
+        brdf: the JAX module.
+        fingerprint: sha256 of the defining file's bytes (cache key).
+        path: the defining file.
+    """
+
+    name: str
+    kind: str
+    brdf: BRDF
+    fingerprint: str
+    path: str
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def resolve(material: str | None = None, bsdf: str | None = None) -> Source:
+    """Build the Source for ``--material NAME`` or ``--bsdf FILE`` (exactly one)."""
+    if (material is None) == (bsdf is None):
+        raise SourceError("give exactly one of --material NAME or --bsdf FILE")
+    if bsdf is not None:
+        from slicejax.io.bsdf import load_bsdf
+
+        p = Path(bsdf)
+        if not p.is_file():
+            raise SourceError(f"--bsdf {bsdf}: no such file")
+        return Source(p.stem, "bsdf", load_bsdf(p), _sha256(p), str(p))
+    from slicejax.io.materials import library
+
+    lib = library()
+    if material not in lib:
+        p = Path(material)
+        if p.suffix == ".toml" and p.is_file():
+            from slicejax.io.materials import load_material_file
+
+            spec = load_material_file(p)
+            return Source(spec.name, "material", spec.build(), _sha256(p), str(p))
+        raise SourceError(
+            f"--material {material!r} is not in the library; `slicejax materials` lists "
+            f"{len(lib)} names"
+        )
+    spec = lib[material]
+    return Source(spec.name, "material", spec.build(), _sha256(Path(spec.path)), str(spec.path))

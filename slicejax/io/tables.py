@@ -1,0 +1,76 @@
+"""Placement tables: which (e_s, a_s) to use for a budget n (the paper's Table 1 or the
+placement study's own). Formats: TOML with ``rows = [{n_max, e_s, a_s}, ...]`` (see
+configs/paper_table1.toml) or CSV with header ``n_max,e_s,a_s`` (the study writes
+studies/placement/table1.csv); ``n_max = inf`` marks the open last row."""
+
+from __future__ import annotations
+
+import csv
+import math
+import tomllib
+from pathlib import Path
+
+import slicejax
+
+__all__ = ["TableError", "default_table_path", "load_table", "placement_for"]
+
+ROOT = Path(slicejax.__file__).resolve().parents[1]
+PAPER_TABLE = ROOT / "configs" / "paper_table1.toml"
+STUDY_TABLE = ROOT / "studies" / "placement" / "table1.csv"
+
+
+class TableError(ValueError):
+    """A placement table is unreadable or invalid."""
+
+
+def default_table_path() -> Path:
+    """The study's checked-in table when there is one, else the paper's Table 1."""
+    return STUDY_TABLE if STUDY_TABLE.is_file() else PAPER_TABLE
+
+
+def _num(path, i, key, v) -> float:
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        raise TableError(f"{path}: row {i + 1}: {key} = {v!r} is not a number") from None
+    if not x > 0:
+        raise TableError(f"{path}: row {i + 1}: {key} = {v!r} must be > 0")
+    return x
+
+
+def load_table(path=None) -> list[tuple[float, float, float]]:
+    """Rows (n_max, e_s, a_s), n_max ascending."""
+    path = Path(path) if path else default_table_path()
+    if not path.is_file():
+        raise TableError(f"--table {path}: no such file")
+    try:
+        if path.suffix == ".toml":
+            rows = tomllib.loads(path.read_text())["rows"]
+        else:
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f)]
+    except (tomllib.TOMLDecodeError, KeyError, csv.Error, UnicodeDecodeError) as e:
+        raise TableError(f"{path}: not a placement table ({e.__class__.__name__}: {e})") from None
+    out = []
+    for i, r in enumerate(rows):
+        missing = [k for k in ("n_max", "e_s", "a_s") if k not in r]
+        if missing:
+            raise TableError(f"{path}: row {i + 1}: missing {', '.join(missing)}")
+        out.append((_num(path, i, "n_max", r["n_max"]), _num(path, i, "e_s", r["e_s"]),
+                    _num(path, i, "a_s", r["a_s"])))
+    if not out:
+        raise TableError(f"{path}: no rows")
+    if any(b[0] <= a[0] for a, b in zip(out, out[1:])):
+        raise TableError(f"{path}: n_max must increase from row to row")
+    if not math.isinf(out[-1][0]):
+        out[-1] = (math.inf, out[-1][1], out[-1][2])
+    return out
+
+
+def placement_for(n: int, path=None) -> tuple[float, float, str]:
+    """(e_s, a_s, table path) for budget n."""
+    p = Path(path) if path else default_table_path()
+    for n_max, e_s, a_s in load_table(p):
+        if n <= n_max:
+            return e_s, a_s, str(p)
+    raise AssertionError("unreachable: the last row is open")

@@ -1,0 +1,273 @@
+"""Analytic BRDF models (pure JAX) and the registry that builds them from parameters.
+
+Models: `Kurt` (Kurt et al. 2010, L lobes), `Ward` (variants "ward", "ward-duer",
+"ward-gmd", one implementation), `Lambert`. Each is an `equinox.Module` evaluated at ONE
+direction pair in radians, returning RGB in 1/sr; batch with `jax.vmap`.
+
+`make_model(name, params, gamma_deg)` builds one from host-side per-channel parameters
+(a number means grey, i.e. the same value on all three channels); `param_bounds(name)`
+gives the allowed range of each parameter, shared by the material loader and fitting.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax.numpy as jnp
+
+from slicejax.brdf import BRDF
+
+from .kurt import COS_EPS as COS_EPS
+from .kurt import Kurt as Kurt
+from .kurt import beckmann_d as beckmann_d
+from .kurt import half_vector_geometry as half_vector_geometry
+from .lambert import Lambert as Lambert
+from .ward import WARD_VARIANTS as WARD_VARIANTS
+from .ward import Ward as Ward
+
+MODELS: dict[str, Callable[..., BRDF]] = {
+    "kurt": Kurt,
+    "ward": Ward,
+    "ward-duer": functools.partial(Ward, variant="ward-duer"),
+    "ward-gmd": functools.partial(Ward, variant="ward-gmd"),
+    "lambert": Lambert,
+}
+"""Model name (as used in files and on the CLI) -> constructor taking array fields."""
+
+
+class Interval(tuple):
+    """A closed or half-open range `(lo, hi)`; unpacks as a 2-tuple for optimisers.
+
+    Attributes:
+        lo_open: whether `lo` itself is excluded (roughnesses must be > 0).
+        hi_open: whether `hi` itself is excluded.
+    """
+
+    def __new__(cls, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False):
+        self = super().__new__(cls, (float(lo), float(hi)))
+        self.lo_open = lo_open
+        self.hi_open = hi_open
+        return self
+
+    def __getnewargs__(self):  # pickle/copy: rebuild with the open-end flags
+        return (self[0], self[1], self.lo_open, self.hi_open)
+
+    @property
+    def lo(self) -> float:
+        return self[0]
+
+    @property
+    def hi(self) -> float:
+        return self[1]
+
+    def contains(self, x: float) -> bool:
+        """Whether x lies in the range (False for NaN)."""
+        above = x > self.lo if self.lo_open else x >= self.lo
+        below = x < self.hi if self.hi_open else x <= self.hi
+        return bool(above and below)
+
+    def __str__(self) -> str:
+        return (
+            f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
+        )
+
+    def __repr__(self) -> str:
+        return f"Interval{str(self)}"
+
+
+_UNIT = Interval(0.0, 1.0)
+_WIDTH = Interval(0.0, 1.0, lo_open=True)  # 0 would make D a delta: 0/0 in the formulas
+_GAMMA_DEG = Interval(-180.0, 180.0)
+
+_KURT_LOBE = {
+    "ks": Interval(0.0, 10.0),  # ks multiplies F0 ≤ 1: dielectric lobes need ks ≫ 1
+    "F0": _UNIT,
+    "mx": _WIDTH,
+    "my": _WIDTH,
+    # BRDF Explorer's slider stops at 0.5 (Ward's sqrt); 1 is Dür's cosθi·cosθv form, so
+    # [0, 1] spans both published normalisations and leaves a fit room to choose.
+    "alpha": Interval(0.0, 1.0),
+}
+_WARD = {"rho_d": _UNIT, "rho_s": _UNIT, "ax": _WIDTH, "ay": _WIDTH}
+
+# Per-channel parameters of each model (top level); Kurt's lobe parameters sit in
+# `params["lobes"]`, a list of tables with the keys of _KURT_LOBE.
+_TOP: dict[str, dict[str, Interval]] = {
+    "kurt": {"kd": _UNIT},
+    "ward": _WARD,
+    "ward-duer": _WARD,
+    "ward-gmd": _WARD,
+    "lambert": {"kd": _UNIT},
+}
+
+
+def _check_model(name: str) -> None:
+    if name not in MODELS:
+        raise ValueError(f"model = {name!r} is unknown (allowed: {', '.join(sorted(MODELS))})")
+
+
+def param_bounds(model_name: str) -> dict[str, Interval]:
+    """Allowed range of every parameter of a model.
+
+    Args:
+        model_name: a key of `MODELS`.
+
+    Returns:
+        `{param: Interval(lo, hi)}` (an `Interval` unpacks as `(lo, hi)`; `str()` shows
+        whether an end is open). Per-channel parameters are dimensionless;
+        `gamma_deg` is in degrees. For "kurt" the lobe parameters ks, F0, mx, my, alpha
+        apply to every lobe.
+
+    Raises:
+        ValueError: unknown model.
+    """
+    _check_model(model_name)
+    bounds = dict(_TOP[model_name])
+    if model_name == "kurt":
+        bounds.update(_KURT_LOBE)
+    bounds["gamma_deg"] = _GAMMA_DEG
+    return bounds
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_fmt(v) for v in value) + "]"
+    return repr(value)
+
+
+def _number(value: Any) -> float | None:
+    """The float of a real number, or None for anything else (bools and strings too)."""
+    if isinstance(value, bool | str | bytes):
+        return None
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return None
+
+
+def check_range(key: str, value: Any, interval: Interval) -> float:
+    """One scalar parameter checked against its range.
+
+    Raises:
+        ValueError: one line naming `key`, the value and the allowed range.
+    """
+    x = _number(value)
+    if x is None or getattr(value, "ndim", 0) != 0:
+        raise ValueError(f"{key} = {_fmt(value)} must be a number in {interval}")
+    if not interval.contains(x):
+        raise ValueError(f"{key} = {_fmt(value)} is out of range {interval}")
+    return x
+
+
+def _channels(key: str, value: Any, interval: Interval) -> tuple[float, float, float]:
+    """A per-channel parameter: a number (grey) or 3 numbers (R, G, B), each in range."""
+    what = f"must be a number or a list of 3 numbers (R, G, B) in {interval}"
+    if _number(value) is not None and getattr(value, "ndim", 0) == 0:
+        values = [value] * 3
+    else:
+        try:
+            values = list(value)
+        except TypeError:
+            raise ValueError(f"{key} = {_fmt(value)} {what}") from None
+        if len(values) != 3 or any(_number(v) is None for v in values):
+            raise ValueError(f"{key} = {_fmt(value)} {what}")
+    floats = [float(v) for v in values]
+    if not all(interval.contains(v) for v in floats):
+        raise ValueError(f"{key} = {_fmt(value)} is out of range {interval}")
+    return floats[0], floats[1], floats[2]
+
+
+def _table(prefix: str, table: Any, allowed: Mapping[str, Interval], extra=()) -> dict:
+    """Check the keys of one table and convert its per-channel entries."""
+    if not isinstance(table, Mapping):
+        raise ValueError(f"{prefix.rstrip('.') or 'params'} must be a table, got {_fmt(table)}")
+    names = [*allowed, *extra]
+    for key in table:
+        if key not in names:
+            raise ValueError(f"unknown key {prefix}{key} (allowed keys: {', '.join(names)})")
+    out = {}
+    for key, interval in allowed.items():
+        if key not in table:
+            raise ValueError(f"missing key {prefix}{key} (allowed range {interval})")
+        out[key] = _channels(prefix + key, table[key], interval)
+    return out
+
+
+def normalize_params(model_name: str, params: Mapping[str, Any], prefix: str = "") -> dict:
+    """Validate host-side parameters and resolve each to per-channel form.
+
+    Args:
+        model_name: a key of `MODELS`.
+        params: per-channel parameters (a number = grey, or 3 numbers R, G, B); for
+            "kurt", `{"kd": ..., "lobes": [{"ks", "F0", "mx", "my", "alpha"}, ...]}`.
+        prefix: prepended to key names in error messages (the loader passes "params.").
+
+    Returns:
+        A new dict with every per-channel value a 3-tuple of floats (lobes: a list of
+        such dicts), in canonical key order.
+
+    Raises:
+        ValueError: one line naming the unknown model, or the key at fault and its range.
+    """
+    _check_model(model_name)
+    if model_name != "kurt":
+        return _table(prefix, params, _TOP[model_name])
+    out = _table(prefix, params, _TOP["kurt"], extra=("lobes",))
+    lobe_keys = ", ".join(_KURT_LOBE)
+    if "lobes" not in params:
+        raise ValueError(f"missing key {prefix}lobes (a list of lobe tables with keys {lobe_keys})")
+    lobes = params["lobes"]
+    if isinstance(lobes, Mapping | str) or not hasattr(lobes, "__len__") or len(lobes) == 0:
+        raise ValueError(
+            f"{prefix}lobes = {_fmt(lobes)} must be a non-empty list of lobe tables "
+            f"with keys {lobe_keys}"
+        )
+    out["lobes"] = [
+        _table(f"{prefix}lobes[{i}].", lobe, _KURT_LOBE) for i, lobe in enumerate(lobes)
+    ]
+    return out
+
+
+def make_model(name: str, params: Mapping[str, Any], gamma_deg: float = 0.0) -> BRDF:
+    """Build a model from host-side per-channel parameters (not for use inside jit).
+
+    Args:
+        name: a key of `MODELS` ("kurt", "ward", "ward-duer", "ward-gmd", "lambert").
+        params: see `normalize_params`; e.g. `{"rho_d": 0.1, "rho_s": 0.33, "ax": 0.05,
+            "ay": 0.16}` or `{"kd": [0.1, 0.1, 0.2], "lobes": [{"ks": 1, "F0": 0.9,
+            "mx": 0.1, "my": 0.3, "alpha": 0.5}]}`.
+        gamma_deg: orientation of the anisotropy axis from x, DEGREES, in [-180, 180].
+
+    Returns:
+        The model (a `BRDF`), its fields jnp arrays: per-channel (3,), Kurt lobes (L, 3),
+        gamma () in radians.
+
+    Raises:
+        ValueError: unknown model, unknown/missing parameter or value out of range.
+    """
+    p = normalize_params(name, params)
+    gamma = math.radians(check_range("gamma_deg", gamma_deg, _GAMMA_DEG))
+    if name == "kurt":
+        lobes = {k: jnp.asarray([lobe[k] for lobe in p["lobes"]]) for k in _KURT_LOBE}
+        return Kurt(kd=jnp.asarray(p["kd"]), gamma=gamma, **lobes)
+    return MODELS[name](**{k: jnp.asarray(v) for k, v in p.items()}, gamma=gamma)
+
+
+__all__ = [
+    "COS_EPS",
+    "MODELS",
+    "WARD_VARIANTS",
+    "Interval",
+    "Kurt",
+    "Lambert",
+    "Ward",
+    "beckmann_d",
+    "check_range",
+    "half_vector_geometry",
+    "make_model",
+    "normalize_params",
+    "param_bounds",
+]

@@ -1,0 +1,110 @@
+"""High-level host API: simulate an acquisition, reconstruct, score. No file I/O here;
+the CLI and the studies put files around these functions."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import jax.numpy as jnp
+import numpy as np
+
+from slicejax import reconstruct as rec
+from slicejax import sampling
+from slicejax.brdf import BRDF, evaluate
+from slicejax.grid import FULL_GRID, Grid
+from slicejax.slices import Placement, SliceStructure, build_structure
+
+__all__ = [
+    "AlgorithmParams",
+    "structure_for",
+    "simulate",
+    "samples",
+    "state_from_samples",
+    "reconstruct_grid",
+    "grid_mre",
+]
+
+
+@dataclass(frozen=True)
+class AlgorithmParams:
+    """Algorithm 1's parameters (paper defaults)."""
+
+    k: float = 0.9
+    p1: int = 5
+    p2: int = 5
+
+    def to_dict(self) -> dict:
+        return {"k": self.k, "p1": self.p1, "p2": self.p2}
+
+
+@lru_cache(maxsize=8)
+def structure_for(placement: Placement) -> SliceStructure:
+    return build_structure(placement)
+
+
+@lru_cache(maxsize=8)
+def _geometry(placement: Placement) -> sampling.SamplerGeometry:
+    return sampling.geometry(structure_for(placement))
+
+
+@lru_cache(maxsize=4)
+def recon_geometry(placement: Placement, grid: Grid) -> rec.ReconGeometry:
+    return rec.recon_geometry(structure_for(placement), grid)
+
+
+def simulate(brdf: BRDF, n: int, placement: Placement, algo: AlgorithmParams = AlgorithmParams()):
+    """Adaptive acquisition on a simulated device (measurement = evaluating ``brdf``).
+
+    Returns the final :class:`slicejax.sampling.SamplerState`.
+    Raises BudgetError when n < n0.
+    """
+    st = structure_for(placement)
+    targets = sampling.schedule(n, st.n0, algo.k, algo.p1, algo.p2)
+    table = jnp.asarray(evaluate(brdf, st.dirs))
+    return sampling.simulate_jit(_geometry(placement), jnp.asarray(targets), jnp.asarray(n), table)
+
+
+def samples(structure: SliceStructure, state) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The measured samples of a state in measurement order (batch, then sample id):
+    directions (N, 4) degrees, values (N, 3), step (N,)."""
+    m = np.asarray(state.measured)
+    ids = np.flatnonzero(m)
+    step = np.asarray(state.step_of)[ids]
+    order = np.lexsort((ids, step))
+    ids = ids[order]
+    return structure.dirs[ids], np.asarray(state.values)[ids], step[order]
+
+
+def state_from_samples(structure: SliceStructure, directions, values):
+    """(measured mask, values table) of a structure from a measurement table. Raises
+    ValueError naming the first direction that is not a position of the structure."""
+    ids = structure.sample_ids(directions)
+    bad = np.flatnonzero(ids < 0)
+    if len(bad):
+        d = np.asarray(directions)[bad[0]]
+        raise ValueError(
+            f"sample {bad[0]} at {tuple(float(x) for x in d)} deg is not on the slices of "
+            f"placement e_s={structure.placement.e_s:g}, a_s={structure.placement.a_s:g}"
+        )
+    U = structure.n_samples
+    measured = np.zeros(U, bool)
+    measured[ids] = True
+    vals = np.zeros((U, 3), np.float32)
+    vals[ids] = np.asarray(values, np.float32)
+    return jnp.asarray(measured), jnp.asarray(vals)
+
+
+def reconstruct_grid(placement: Placement, measured, values, grid: Grid = FULL_GRID,
+                     interp: str = "linear") -> np.ndarray:
+    """Dense reconstruction on the grid, float32 [theta_i, theta_v, phi_i, phi_v, 3]."""
+    rg = recon_geometry(placement, grid)
+    return np.asarray(rec.reconstruct_grid_jit(rg, measured, values, interp), np.float32)
+
+
+def grid_mre(placement: Placement, measured, values, ref, grid: Grid = FULL_GRID,
+             interp: str = "linear") -> tuple[float, int]:
+    """(MRE in percent, points left out) of the reconstruction against ``ref``."""
+    rg = recon_geometry(placement, grid)
+    terms = rec.grid_mre_jit(rg, measured, values, jnp.asarray(ref), interp)
+    return rec.mre_from_terms(terms)

@@ -1,0 +1,323 @@
+"""Adaptive sampling along the slices (paper Sec. 4, Algorithms 1 and 2; design.md decision 3).
+
+Shaped like an Optax transformation: :func:`init` builds a state whose ``pending`` mask holds
+the first requests (all slice intersections); :func:`step` absorbs the values measured for
+the pending samples and returns a state whose ``pending`` mask holds the next batch (one ASI
+iteration). Everything is pure and works on fixed-capacity arrays over the ``U`` canonical
+samples a placement can reach, so a simulated acquisition (:func:`simulate`) runs wholly
+inside ``jit`` and ``vmap``s across materials, while the hardware runner calls the same
+:func:`step` from a host loop.
+
+Decisions (documented in docs/reconstruction.md and design.md):
+
+* leave-one-out (LOO) error of a sample on a slice: linear interpolation from its two
+  neighbouring samples on that slice (periodic slices wrap); distance = max over channels
+  of the absolute difference;
+* an end sample of a non-periodic (horizontal) slice has a single neighbour: its error is
+  the max-channel absolute difference to that neighbour (zeroth-order prediction);
+* candidates are midpoints of neighbouring pairs, weighted by the larger LOO error of the
+  pair; a candidate reached from several slices keeps its largest weight;
+* intervals shorter than ``min_step`` are not split;
+* the first ``n_i`` distinct candidates by descending weight are measured; ties are broken
+  by the canonical sample id (deterministic);
+* batch sizes follow Algorithm 1 (``p1`` batches sharing ``k (n - n0)``, then ``p2`` sharing
+  ``(1 - k)(n - n0)``) as cumulative targets, so rounding never changes the total; a batch
+  that cannot be filled is topped up by later ones, and the run stops with exactly ``n``
+  samples or with ``exhausted`` set when no candidate is left.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jaxtyping import Array, Bool, Float, Int
+
+from slicejax.slices import SliceStructure
+
+__all__ = [
+    "SamplerGeometry",
+    "SamplerState",
+    "BudgetError",
+    "geometry",
+    "schedule",
+    "init",
+    "step",
+    "is_done",
+    "simulate",
+]
+
+MAX_EXTRA_ITERATIONS = 64  # top-up batches allowed after the schedule before giving up
+
+
+class BudgetError(ValueError):
+    """The budget n cannot be met by this placement."""
+
+
+class SamplerGeometry(eqx.Module):
+    """Device arrays of the distinct slices the sampler works on.
+
+    Attributes:
+        u_az: (R_az, M_az) sample id at each grid position of each distinct axial/diagonal
+            slice (periodic, parameter phi_v in degrees).
+        t_az: (M_az,) phi_v of the positions, degrees.
+        u_h: (R_h, M_h) sample ids along each distinct horizontal slice (non-periodic).
+        t_h: (M_h,) theta_v of the positions, degrees.
+        initial: (U,) intersections (the first requests).
+        min_step: intervals shorter than this (degrees) are not split.
+    """
+
+    u_az: Int[Array, "Raz Maz"]
+    t_az: Float[Array, " Maz"]
+    u_h: Int[Array, "Rh Mh"]
+    t_h: Float[Array, " Mh"]
+    initial: Bool[Array, " U"]
+    min_step: float = eqx.field(static=True)
+
+
+def geometry(structure: SliceStructure) -> SamplerGeometry:
+    """Device arrays for the sampler from a host-side :class:`SliceStructure`."""
+    M_az = structure.az_u.shape[-1]
+    M_h = structure.h_u.shape[-1]
+    u_az = structure.az_u.reshape(-1, M_az)[structure.rows_az]
+    u_h = structure.h_u.reshape(-1, M_h)[structure.rows_h] if M_h else np.zeros((0, 1), np.int32)
+    t_h = structure.h_t if M_h else np.zeros(1)
+    return SamplerGeometry(
+        u_az=jnp.asarray(u_az, jnp.int32),
+        t_az=jnp.asarray(structure.az_t),
+        u_h=jnp.asarray(u_h, jnp.int32),
+        t_h=jnp.asarray(t_h),
+        initial=jnp.asarray(structure.initial),
+        min_step=float(structure.placement.min_step),
+    )
+
+
+def schedule(n: int, n0: int, k: float = 0.9, p1: int = 5, p2: int = 5) -> np.ndarray:
+    """Cumulative sample-count targets after each ASI batch (Algorithm 1).
+
+    Returns an int array of length ``p1 + p2`` ending in ``n``.
+    """
+    if n < n0:
+        raise BudgetError(f"n = {n} is smaller than n0 = {n0}, the number of slice intersections")
+    if not 0.0 <= k <= 1.0:
+        raise BudgetError(f"k = {k} must be in [0, 1]")
+    if p1 < 0 or p2 < 0 or p1 + p2 == 0:
+        raise BudgetError(f"p1 = {p1}, p2 = {p2} must be >= 0 with p1 + p2 > 0")
+    extra = n - n0
+    fr = [k * (i + 1) / p1 for i in range(p1)] if p1 else []
+    fr += [k + (1.0 - k) * (i + 1) / p2 for i in range(p2)] if p2 else []
+    if not p2:
+        fr[-1] = 1.0
+    t = n0 + np.floor(np.asarray(fr) * extra + 0.5).astype(np.int64)
+    t[-1] = n
+    return np.maximum.accumulate(t)
+
+
+class SamplerState(NamedTuple):
+    """State of an acquisition.
+
+    Attributes:
+        measured: (U,) samples already measured.
+        values: (U, 3) their values (1/sr); meaningless where not measured.
+        step_of: (U,) batch index that chose each sample (0 = intersections), -1 if never.
+        pending: (U,) the requested batch, to be measured next.
+        it: index of the pending batch.
+        exhausted: no candidate was left before the budget was reached.
+    """
+
+    measured: Bool[Array, " U"]
+    values: Float[Array, "U 3"]
+    step_of: Int[Array, " U"]
+    pending: Bool[Array, " U"]
+    it: Int[Array, ""]
+    exhausted: Bool[Array, ""]
+
+
+def init(geom: SamplerGeometry, dtype=None) -> SamplerState:
+    """A fresh state whose pending batch is the set of slice intersections."""
+    U = geom.initial.shape[0]
+    dtype = dtype or jnp.zeros(()).dtype
+    return SamplerState(
+        measured=jnp.zeros(U, bool),
+        values=jnp.zeros((U, 3), dtype),
+        step_of=jnp.full(U, -1, jnp.int32),
+        pending=geom.initial,
+        it=jnp.zeros((), jnp.int32),
+        exhausted=jnp.zeros((), bool),
+    )
+
+
+def _neighbours(m, axis_len):
+    """Previous/next measured index strictly before/after each position of each row
+    (-1 / axis_len when none), and the first/last measured index of each row."""
+    idx = jnp.arange(axis_len)
+    last_incl = lax.cummax(jnp.where(m, idx, -1), axis=1)
+    first_incl = lax.cummin(jnp.where(m, idx, axis_len), axis=1, reverse=True)
+    R = m.shape[0]
+    prev = jnp.concatenate([jnp.full((R, 1), -1), last_incl[:, :-1]], axis=1)
+    nxt = jnp.concatenate([first_incl[:, 1:], jnp.full((R, 1), axis_len)], axis=1)
+    return prev, nxt, first_incl[:, :1], last_incl[:, -1:]
+
+
+def _take(x, i):
+    """x[r, i[r, j]] for (R, M) indices; x is (R, M) or (R, M, C)."""
+    if x.ndim == 3:
+        return jnp.take_along_axis(x, i[..., None], axis=1)
+    return jnp.take_along_axis(x, i, axis=1)
+
+
+def _group_weights(u_rows, t, periodic: bool, min_step: float, measured, values):
+    """Candidate ids and weights of one group of slices (Algorithm 2, steps 1-2).
+
+    Returns (cand_u, weight) of shape (R, M): the candidate at the midpoint of the interval
+    that starts at each measured position, with weight -1 where there is none.
+    """
+    R, M = u_rows.shape
+    period = 360.0
+    m = measured[u_rows]
+    v = values[u_rows]
+    idx = jnp.broadcast_to(jnp.arange(M), (R, M))
+    prev, nxt, first, last = _neighbours(m, M)
+    tj = jnp.broadcast_to(t, (R, M))
+    if periodic:
+        has_prev = jnp.ones((R, M), bool)
+        has_next = has_prev
+        prev_i = jnp.where(prev >= 0, prev, last)
+        next_i = jnp.where(nxt < M, nxt, first)
+        t_prev = jnp.where(prev >= 0, t[jnp.clip(prev, 0)], t[prev_i] - period)
+        t_next = jnp.where(nxt < M, t[jnp.clip(nxt, 0, M - 1)], t[next_i] + period)
+        # a row holding a single sample: it is its own neighbour, one period away
+    else:
+        has_prev = prev >= 0
+        has_next = nxt < M
+        prev_i = jnp.clip(prev, 0, M - 1)
+        next_i = jnp.clip(nxt, 0, M - 1)
+        t_prev = t[prev_i]
+        t_next = t[next_i]
+    v_prev = _take(v, prev_i)
+    v_next = _take(v, next_i)
+    span = t_next - t_prev
+    s = jnp.where(span > 0, (tj - t_prev) / jnp.where(span > 0, span, 1.0), 0.5)
+    lerp = v_prev + (v_next - v_prev) * s[..., None]
+    err_both = jnp.max(jnp.abs(v - lerp), axis=-1)
+    err_prev = jnp.max(jnp.abs(v - v_prev), axis=-1)
+    err_next = jnp.max(jnp.abs(v - v_next), axis=-1)
+    err = jnp.where(
+        has_prev & has_next,
+        err_both,
+        jnp.where(has_prev, err_prev, jnp.where(has_next, err_next, 0.0)),
+    )
+    err = jnp.where(m, err, 0.0)
+
+    # interval [j, next_i) starting at each measured j
+    gap = jnp.where(next_i > idx, next_i - idx, next_i - idx + M) if periodic else next_i - idx
+    length = t_next - tj
+    weight = jnp.maximum(err, _take(err, next_i))
+    ok = m & has_next & (gap >= 2) & (length >= min_step - 1e-9)
+    mid = (idx + gap // 2) % M
+    cand_u = _take(u_rows, mid)
+    return jnp.where(ok, cand_u, -1), jnp.where(ok, weight, -1.0)
+
+
+def candidate_weights(geom: SamplerGeometry, measured, values) -> Float[Array, " U"]:
+    """Weight of every canonical sample as a candidate (-1 where it is none)."""
+    U = measured.shape[0]
+    w = jnp.full(U, -1.0, values.dtype)
+    groups = [(geom.u_az, geom.t_az, True)]
+    if geom.u_h.shape[0] > 0:
+        groups.append((geom.u_h, geom.t_h, False))
+    for u_rows, t, periodic in groups:
+        cu, cw = _group_weights(u_rows, t, periodic, geom.min_step, measured, values)
+        cu = jnp.where(cu >= 0, cu, U)  # out of range: dropped by the scatter
+        w = w.at[cu.ravel()].max(cw.ravel().astype(w.dtype), mode="drop")
+    return jnp.where(measured, -1.0, w)
+
+
+def select_top(w: Float[Array, " U"], k: Int[Array, ""]) -> Bool[Array, " U"]:
+    """Mask of the k largest non-negative entries of w (ties: lowest index first).
+
+    Exact, without a sort: bisection on the IEEE bit patterns of the non-negative weights
+    (monotone in the value) finds the k-th largest, then ties are filled in index order.
+    """
+    valid = w >= 0
+    k = jnp.minimum(k, valid.sum())
+    itype = jnp.int64 if w.dtype == jnp.float64 else jnp.int32
+    nbits = 64 if itype == jnp.int64 else 32
+    bits = lax.bitcast_convert_type(jnp.where(valid, w, 0.0), itype)
+    hi0 = jnp.max(jnp.where(valid, bits, 0)) + 1
+
+    def body(_, lohi):
+        lo, hi = lohi
+        mid = lo + (hi - lo) // 2
+        c = jnp.sum(valid & (bits >= mid))
+        return jnp.where(c >= k, mid, lo), jnp.where(c >= k, hi, mid)
+
+    lo, _ = lax.fori_loop(0, nbits, body, (jnp.zeros((), itype), hi0.astype(itype)))
+    gt = valid & (bits > lo)
+    eq = valid & (bits == lo)
+    take_eq = eq & (jnp.cumsum(eq) <= k - gt.sum())
+    return (gt | take_eq) & (k > 0)
+
+
+def step(
+    geom: SamplerGeometry,
+    targets: Int[Array, " P"],
+    n: Int[Array, ""],
+    state: SamplerState,
+    values_in: Float[Array, "U 3"],
+) -> SamplerState:
+    """Absorb the values measured for the pending batch and request the next one.
+
+    Args:
+        geom: the placement's sampler geometry.
+        targets: cumulative count targets (:func:`schedule`).
+        n: the budget.
+        state: current state; its ``pending`` samples have been measured.
+        values_in: (U, 3) array holding the measured values at the pending samples (other
+            entries are ignored; a simulation passes the whole truth table).
+
+    Returns:
+        The new state; ``pending`` is the next batch (empty when done).
+    """
+    pend = state.pending
+    values = jnp.where(pend[:, None], values_in.astype(state.values.dtype), state.values)
+    measured = state.measured | pend
+    step_of = jnp.where(pend, state.it, state.step_of)
+    count = measured.sum()
+    P = targets.shape[0]
+    it = state.it + 1  # index of the batch being chosen now (1..P are scheduled)
+    target = jnp.where(it <= P, targets[jnp.clip(it - 1, 0, P - 1)], n)
+    k = jnp.clip(jnp.minimum(target, n) - count, 0)
+    w = candidate_weights(geom, measured, values)
+    sel = select_top(w, k)
+    exhausted = (count < n) & ~jnp.any(w >= 0)
+    exhausted = exhausted | (it > P + MAX_EXTRA_ITERATIONS)
+    sel = sel & ~exhausted
+    return SamplerState(measured, values, step_of, sel, it, exhausted)
+
+
+def is_done(state: SamplerState, n) -> Bool[Array, ""]:
+    """True when nothing is pending and the budget is reached or no candidate is left."""
+    return ~jnp.any(state.pending) & ((state.measured.sum() >= n) | state.exhausted)
+
+
+def simulate(
+    geom: SamplerGeometry,
+    targets: Int[Array, " P"],
+    n: Int[Array, ""],
+    table: Float[Array, "U 3"],
+) -> SamplerState:
+    """A whole simulated acquisition: measurement = lookup in ``table`` (the material's
+    values at every canonical sample). Pure; jit and vmap over tables (materials)."""
+    state = init(geom, table.dtype)
+    state = step(geom, targets, n, state, table)  # absorb the intersections
+    return lax.while_loop(
+        lambda s: ~is_done(s, n), lambda s: step(geom, targets, n, s, table), state
+    )
+
+
+simulate_jit = jax.jit(simulate)
