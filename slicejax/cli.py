@@ -240,9 +240,11 @@ def cmd_simulate(args) -> int:
         out["run"] = str(args.out)
         _log(f"  wrote {args.out}")
     if not args.no_mre:
-        ref = reference_grid(src)
-        mre, left_out = pipeline.grid_mre(placement, state.measured, state.values, ref,
+        grid = _grid(args, placement.theta_max)
+        ref = reference_grid(src, grid)
+        mre, left_out = pipeline.grid_mre(placement, state.measured, state.values, ref, grid,
                                           interp=args.interp)
+        out["grid"] = grid.to_dict()
         out["mre_percent"] = mre
         out["left_out"] = left_out
     out["seconds"] = time.perf_counter() - t0
@@ -255,7 +257,6 @@ def cmd_simulate(args) -> int:
 
 def cmd_reconstruct(args) -> int:
     from slicejax import pipeline
-    from slicejax.grid import FULL_GRID
     from slicejax.io.runs import read_run, write_brdf
     from slicejax.slices import Placement
 
@@ -273,8 +274,9 @@ def cmd_reconstruct(args) -> int:
         raise UserError(f"{args.run}: {e}") from None
     interp = args.interp or run.attrs.get("interp", "linear")
     _log(f"reconstruct {args.run}: {len(run.directions)} samples, interp {interp}")
-    brdf = pipeline.reconstruct_grid(placement, measured, values, FULL_GRID, interp)
-    write_brdf(args.out, brdf, FULL_GRID, {"run": str(args.run), "interp": interp,
+    grid = _grid(args, placement.theta_max)
+    brdf = pipeline.reconstruct_grid(placement, measured, values, grid, interp)
+    write_brdf(args.out, brdf, grid, {"run": str(args.run), "interp": interp,
                                           "placement": placement.__dict__,
                                           "source": run.attrs.get("source", "")})
     out = {"path": str(args.out), "shape": list(brdf.shape), "interp": interp,
@@ -295,6 +297,22 @@ def _add_placement(p, table: bool) -> None:
     if table:
         p.add_argument("--table", help="placement table (CSV or TOML) used when --e-s/--a-s are "
                        "not given; default studies/placement/table1.csv, else the paper's Table 1")
+
+
+def _add_grid(p) -> None:
+    p.add_argument("--theta-step", type=float, default=2.0,
+                   help="evaluation grid step in theta, degrees (default 2: the paper's grid)")
+    p.add_argument("--phi-step", type=float, default=2.0,
+                   help="evaluation grid step in phi, degrees (default 2)")
+
+
+def _grid(args, theta_max: float):
+    from slicejax.grid import Grid
+
+    try:
+        return Grid(args.theta_step, args.phi_step, theta_max)
+    except ValueError as e:
+        raise UserError(str(e)) from None
 
 
 def _add_source(p) -> None:
@@ -343,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--p2", type=int, default=5, help="Algorithm 1's p2 (default 5)")
     p.add_argument("--out", help="write the measurement table (RUN.h5)")
     p.add_argument("--no-mre", action="store_true", help="skip the full-grid MRE")
+    _add_grid(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_simulate)
 
@@ -351,6 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="BRDF.h5")
     p.add_argument("--interp", choices=("linear", "pchip"),
                    help="interpolation along slices (default: the run's, else linear)")
+    _add_grid(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reconstruct)
     return ap

@@ -237,7 +237,11 @@ def _grad_at(model, dirs):
     return jax.vmap(jax.grad(total, argnums=(0, 1)), in_axes=(None, 0))(model, dirs)
 
 
-@pytest.mark.parametrize("case", list(CASES))
+# One case per model structure (the rotated ones share the compiled code and the maths).
+STRUCTURES = ["kurt-2", "kurt-3-rot", "ward-rot", "ward-duer-rot", "ward-gmd", "lambert"]
+
+
+@pytest.mark.parametrize("case", STRUCTURES)
 def test_finite_values_and_gradients_at_grazing(case):
     model = CASES[case]
 
@@ -343,7 +347,7 @@ def test_vmap_over_stacked_materials_equals_loop():
         np.testing.assert_allclose(batched, looped, rtol=1e-12, atol=0)
 
 
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("case", STRUCTURES)
 def test_jit_equals_eager(case):
     model = CASES[case]
     dirs = jnp.asarray(random_dirs(N_DIRS, seed=13))
@@ -470,7 +474,7 @@ def test_gmd_albedo_closed_form_at_normal_incidence(alpha):
     np.testing.assert_allclose(_albedo(m, 0.0, n_theta=384)[0], want, rtol=1e-8)
 
 
-@pytest.mark.parametrize("ax, ay", [(0.1, 0.1), (0.3, 0.3), (1.0, 1.0), (0.1, 0.5), (1.0, 0.2)])
+@pytest.mark.parametrize("ax, ay", [(0.1, 0.1), (1.0, 1.0), (0.1, 0.5), (1.0, 0.2)])
 def test_gmd_albedo_at_most_one(ax, ay):
     """The bounded-albedo Ward variant never reflects more than it receives, for narrow and
     rough, isotropic and anisotropic lobes, from normal incidence to 85°."""

@@ -22,8 +22,9 @@ COS_EPS = 1e-6
 Every model here divides by a power of n·ωi, n·ωv or h·n, all of which reach 0 at
 grazing angles. Clamping at 1e-6 keeps values and gradients finite up to θ = 90°
 while changing nothing for θ below 90° − 6e-5°, i.e. for every direction a gonioreflectometer
-can reach. It is also large enough for float32: the deepest power taken, H_z⁴ ≥
-(2e-6)⁴ ≈ 1.6e-23, stays far above float32's smallest normal number (1.2e-38).
+can reach. It suits float32 too: the models evaluate each lobe as exp(sum of logs), so a
+derivative is the value times derivatives of logs (1/cos ≤ 1e6, 1/H_z ≤ 5e5, and the
+exponent's), never a reciprocal of a power of H_z small enough to underflow.
 """
 
 
@@ -134,15 +135,20 @@ class Kurt(BRDF):
         wi, wv = local_vectors(dirs, self.gamma)
         g = half_vector_geometry(wi, wv)
         h_len = jnp.sqrt(g.hh)
-        # Written with the unnormalised H: h_z⁴ = H_z⁴/|H|⁴, and ωi·h = |H|/2 exactly for
-        # unit ωi, ωv, so 4(ωi·h) = 2|H|; this avoids dividing by |H| twice.
-        d = (
-            jnp.exp(-beckmann_exponent(g.H, g.hz, self.mx, self.my))
-            * g.hh**2
-            / (jnp.pi * self.mx * self.my * g.hz**4)
+        # With the unnormalised H: 1/h_z⁴ = (|H|²/H_z²)², and ωi·h = |H|/2 exactly for unit
+        # ωi, ωv, so 4(ωi·h) = 2|H|. The lobe is exp(sum of logs of D and the denominator):
+        # its derivative is then value × (derivative of the logs), finite wherever the value
+        # is, whereas a quotient by H_z⁴ ~ 1e-23 puts H_z⁸ into the derivative, which
+        # underflows float32 at grazing angles and gives inf/NaN gradients.
+        log_lobe = (
+            -beckmann_exponent(g.H, g.hz, self.mx, self.my)
+            + 2.0 * jnp.log(g.hh / (g.hz * g.hz))
+            - jnp.log(jnp.pi * self.mx * self.my)
+            - jnp.log(2.0 * h_len)
+            - self.alpha * (jnp.log(g.cos_i) + jnp.log(g.cos_v))
         )
         u = 0.5 * h_len
         fresnel = self.F0 + (1.0 - self.F0) * (1.0 - u) ** 5
-        spec = self.ks * fresnel * d / (2.0 * h_len * (g.cos_i * g.cos_v) ** self.alpha)
+        spec = self.ks * fresnel * jnp.exp(log_lobe)
         f = self.kd / jnp.pi + jnp.sum(spec, axis=-2)
         return jnp.where(g.above, f, 0.0)

@@ -51,12 +51,21 @@ class Ward(BRDF):
         """RGB value in 1/sr (no cosine factor) at `dirs = [θi, φi, θv, φv]` (radians)."""
         wi, wv = local_vectors(dirs, self.gamma)
         g = half_vector_geometry(wi, wv)
-        lobe = jnp.exp(-beckmann_exponent(g.H, g.hz, self.ax, self.ay))
+        # Each lobe as exp(sum of logs), as in kurt.py: float32 gradients stay finite at
+        # grazing angles wherever the value is finite.
+        log_lobe = -beckmann_exponent(g.H, g.hz, self.ax, self.ay)
+        log_cos = jnp.log(g.cos_i) + jnp.log(g.cos_v)
         if self.variant == "ward":
-            spec = lobe / (4.0 * jnp.pi * self.ax * self.ay * jnp.sqrt(g.cos_i * g.cos_v))
+            log_lobe = log_lobe - 0.5 * log_cos - jnp.log(4.0 * jnp.pi * self.ax * self.ay)
         elif self.variant == "ward-duer":
-            spec = lobe / (4.0 * jnp.pi * self.ax * self.ay * g.cos_i * g.cos_v)
+            log_lobe = log_lobe - log_cos - jnp.log(4.0 * jnp.pi * self.ax * self.ay)
         else:
-            spec = lobe * g.hh / (jnp.pi * self.ax * self.ay * g.hz**4)
+            log_lobe = (
+                log_lobe
+                + jnp.log(g.hh / (g.hz * g.hz))
+                - 2.0 * jnp.log(g.hz)
+                - jnp.log(jnp.pi * self.ax * self.ay)
+            )
+        spec = jnp.exp(log_lobe)
         f = self.rho_d / jnp.pi + self.rho_s * spec
         return jnp.where(g.above, f, 0.0)

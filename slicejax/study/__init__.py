@@ -1,0 +1,1 @@
+"""Studies: ``python -m slicejax.study placement|stability|compare|bench``."""

@@ -1,0 +1,3 @@
+from slicejax.study.cli import main
+
+raise SystemExit(main())

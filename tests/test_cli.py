@@ -1,0 +1,117 @@
+"""The command line as a user runs it: main([...]) in-process, plus one real process."""
+
+import json
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from slicejax.cli import main
+
+
+def run_cli(capsys, *argv):
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_slices_sparsest_reports_55(capsys):
+    rc, out, _ = run_cli(capsys, "slices", "--e-s", "28", "--a-s", "180", "--json")
+    assert rc == 0
+    d = json.loads(out)
+    assert d["n0"] == 55
+    assert d["elevations"] == [0, 28, 56, 80]
+    assert d["subspaces"] == 16
+    assert set(d["slices"]) == {"axial", "diagonal", "horizontal"}
+
+
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["slices", "--e-s", "10", "--a-s", "7"], "a_s = 7 must divide 360"),
+        (["slices", "--e-s", "0", "--a-s", "36"], "e_s = 0 must be > 0"),
+        (["slices", "--e-s", "10", "--a-s", "36", "--theta-max", "95"], "theta_max = 95"),
+        (["simulate", "--material", "no-such", "--n", "100", "--no-mre"], "'no-such' is not in the library"),
+        (["simulate", "--material", "lambert-grey", "--n", "40", "--e-s", "28", "--a-s", "180",
+          "--no-mre"], "smaller than n0 = 55"),
+        (["simulate", "--material", "lambert-grey", "--n", "-3", "--no-mre"], "--n -3"),
+        (["simulate", "--bsdf", "/nonexistent.bsdf", "--n", "100", "--no-mre"], "no such file"),
+        (["reconstruct", "/nonexistent.h5", "--out", "x.h5"], "no such file"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(capsys, argv, msg):
+    rc, out, err = run_cli(capsys, *argv)
+    assert rc == 2
+    assert msg in err
+    assert len(err.strip().splitlines()) == 1
+    assert "Traceback" not in err
+
+
+def test_materials_json_lists_library(capsys):
+    rc, out, _ = run_cli(capsys, "materials", "--json")
+    mats = json.loads(out)["materials"]
+    names = {m["name"] for m in mats}
+    assert "lambert-grey" in names and "kurt-brushed-aluminium" in names
+    assert all({"name", "model", "source"} <= set(m) for m in mats)
+
+
+def test_eval_csv_and_json(capsys, tmp_path):
+    f = tmp_path / "dirs.csv"
+    f.write_text("theta_i,phi_i,theta_v,phi_v\n30,0,30,180\n10,20,50,80\n")
+    rc, out, _ = run_cli(capsys, "eval", "--material", "lambert-grey", str(f), "--json")
+    assert rc == 0
+    vals = np.array(json.loads(out)["values"])
+    np.testing.assert_allclose(vals, 0.5 / np.pi, rtol=1e-6)  # kd = 0.5 grey
+    rc, out, _ = run_cli(capsys, "eval", "--material", "lambert-grey", str(f))
+    assert out.splitlines()[0] == "r,g,b" and len(out.splitlines()) == 3
+    f.write_text("30,0,30\n")
+    rc, _, err = run_cli(capsys, "eval", "--material", "lambert-grey", str(f))
+    assert rc == 2 and "expected 4" in err
+
+
+def test_simulate_then_reconstruct_roundtrip(capsys, tmp_path):
+    run = tmp_path / "run.h5"
+    rc, out, err = run_cli(capsys, "simulate", "--material", "kurt-red-velvet", "--n", "700",
+                           "--out", str(run), "--theta-step", "10", "--phi-step", "30", "--json")
+    assert rc == 0, err
+    d = json.loads(out)
+    assert d["n"] == 700 and (d["e_s"], d["a_s"]) == (20, 180)  # paper Table 1: n <= 932
+    assert 0 < d["mre_percent"] < 100
+    with h5py.File(run) as f:
+        assert f["samples/directions"].shape == (700, 4)
+        assert f["samples/values"].shape == (700, 3)
+        assert f["samples/step"][0] == 0 and f["samples/step"][-1] == 10
+    out_h5 = tmp_path / "brdf.h5"
+    rc, out, err = run_cli(capsys, "reconstruct", str(run), "--out", str(out_h5),
+                           "--theta-step", "10", "--phi-step", "30", "--json")
+    assert rc == 0, err
+    with h5py.File(out_h5) as f:
+        assert f["brdf"].shape == (9, 9, 12, 12, 3)
+        assert f.attrs["format"] == "slicejax-brdf"
+    # the dense BRDF is usable by eval
+    dirs = tmp_path / "d.csv"
+    dirs.write_text("20,0,40,180\n")
+    rc, out, err = run_cli(capsys, "eval", "--brdf", str(out_h5), str(dirs), "--json")
+    assert rc == 0, err
+    assert np.all(np.array(json.loads(out)["values"]) > 0)
+
+
+def test_reconstruct_rejects_a_foreign_file(capsys, tmp_path):
+    bad = tmp_path / "x.h5"
+    with h5py.File(bad, "w") as f:
+        f["a"] = 1
+    rc, _, err = run_cli(capsys, "reconstruct", str(bad), "--out", str(tmp_path / "o.h5"))
+    assert rc == 2 and "expected 'slicejax-run'" in err
+    assert not (tmp_path / "o.h5").exists()
+
+
+def test_console_entry_point_runs_as_a_process():
+    p = subprocess.run([sys.executable, "-m", "slicejax", "slices", "--e-s", "28", "--a-s", "180",
+                        "--json"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["n0"] == 55
+    p = subprocess.run([sys.executable, "-m", "slicejax", "slices", "--e-s", "28", "--a-s", "7"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "must divide 360" in p.stderr

@@ -1,0 +1,160 @@
+"""Adaptive sampling (Algorithms 1 and 2) against hand-computed and brute-force facts."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from slicejax import sampling as S
+from slicejax.slices import Placement, build_structure
+
+
+def smooth_table(dirs_deg, scale=1.0, width=0.25):
+    """A smooth, reciprocal, coloured test BRDF: Lambertian + a Gaussian highlight in the
+    half vector (independent of slicejax's models)."""
+    d = np.deg2rad(dirs_deg)
+    ti, pi, tv, pv = d.T
+    wi = np.stack([np.sin(ti) * np.cos(pi), np.sin(ti) * np.sin(pi), np.cos(ti)], 1)
+    wv = np.stack([np.sin(tv) * np.cos(pv), np.sin(tv) * np.sin(pv), np.cos(tv)], 1)
+    h = wi + wv
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    spec = scale * np.exp(-((h[:, 0] / width) ** 2 + (h[:, 1] / (2 * width)) ** 2) / h[:, 2] ** 2)
+    return np.stack([0.1 + spec, 0.05 + 0.7 * spec, 0.2 + 0.4 * spec], 1)
+
+
+def run(placement, n, table=None, **kw):
+    st = build_structure(placement)
+    g = S.geometry(st)
+    tab = jnp.asarray(smooth_table(st.dirs) if table is None else table(st.dirs))
+    targets = jnp.asarray(S.schedule(n, st.n0, **kw))
+    return st, g, S.simulate_jit(g, targets, n, tab), tab
+
+
+@pytest.mark.parametrize("placement, n", [(Placement(28, 180), 55), (Placement(28, 180), 700),
+                                          (Placement(20, 60), 2272), (Placement(14, 36), 8911)])
+def test_budget_exact_and_distinct(placement, n):
+    st, g, s, _ = run(placement, n)
+    m = np.asarray(s.measured)
+    assert m.sum() == n  # exactly n distinct canonical samples (ids are distinct by construction)
+    assert not bool(s.exhausted)
+    assert m[st.initial].all()  # every intersection is measured, in batch 0
+    assert (np.asarray(s.step_of)[st.initial] == 0).all()
+    # no direction measured twice: canonical directions of measured samples are distinct,
+    # and no two of them are reciprocal images of each other
+    d = st.dirs[m]
+    keys = {tuple(np.round(x, 9)) for x in d}
+    assert len(keys) == n
+    rec_ids = st.sample_ids(d[:, [2, 3, 0, 1]])
+    assert len(np.unique(rec_ids)) == n
+    # every sample lies on at least one slice the sampler works on
+    on = np.zeros(st.n_samples, bool)
+    on[np.asarray(g.u_az).ravel()] = True
+    on[np.asarray(g.u_h).ravel()] = True
+    assert on[m].all()
+
+
+def test_schedule_follows_algorithm_1():
+    t = S.schedule(1055, 55, k=0.9, p1=5, p2=5)
+    assert t[-1] == 1055 and len(t) == 10
+    # p1 batches share 0.9 * 1000 = 900, then p2 share 100
+    assert np.diff(np.concatenate([[55], t])).tolist() == [180] * 5 + [20] * 5
+    with pytest.raises(S.BudgetError, match="n = 40 is smaller than n0 = 55"):
+        S.schedule(40, 55)
+
+
+def _row_geometry(periodic_values=None):
+    M = 16
+    return S.SamplerGeometry(
+        u_az=jnp.arange(M, dtype=jnp.int32)[None],
+        t_az=jnp.arange(M) * 22.5,
+        u_h=jnp.zeros((0, 1), jnp.int32),
+        t_h=jnp.zeros(1),
+        initial=jnp.zeros(M, bool).at[jnp.array([0, 4, 8, 12])].set(True),
+        min_step=0.5,
+    )
+
+
+def test_asi_on_a_periodic_1d_signal_picks_hand_computed_midpoints():
+    """Samples at positions 0, 4, 8, 12 (of 16, period 360 deg) with values 0, 0, 1, 0.
+    LOO errors: 0 -> 0, 4 -> 0.5, 8 -> 1, 12 -> 0.5. Candidate weights: 2 -> 0.5, 6 -> 1,
+    10 -> 1, 14 -> 0.5. Two picks: {6, 10}; three: {2, 6, 10} (tie 2/14 -> lower id)."""
+    g = _row_geometry()
+    vals = jnp.zeros((16, 3)).at[8].set(1.0)
+    w = S.candidate_weights(g, g.initial, vals)
+    expect = -np.ones(16)
+    expect[[2, 14]] = 0.5
+    expect[[6, 10]] = 1.0
+    np.testing.assert_allclose(np.asarray(w), expect)
+    assert np.flatnonzero(S.select_top(w, jnp.asarray(2))).tolist() == [6, 10]
+    assert np.flatnonzero(S.select_top(w, jnp.asarray(3))).tolist() == [2, 6, 10]
+    # through step(): batch 1 of a schedule 4 -> 6 -> 7
+    st = S.init(g)
+    st = S.step(g, jnp.array([6, 7]), jnp.asarray(7), st, vals)
+    assert np.flatnonzero(st.pending).tolist() == [6, 10]
+
+
+def test_asi_non_periodic_end_samples_use_their_single_neighbour():
+    """Horizontal-slice rule: an end sample's error is the max-channel difference to its
+    only neighbour. Samples at 0, 4, 8 of 9 positions (0..80 deg), values 0, 0, 3."""
+    g = S.SamplerGeometry(
+        u_az=jnp.zeros((0, 2), jnp.int32), t_az=jnp.array([0.0, 180.0]),
+        u_h=jnp.arange(9, dtype=jnp.int32)[None], t_h=jnp.arange(9) * 10.0,
+        initial=jnp.zeros(9, bool).at[jnp.array([0, 4, 8])].set(True), min_step=0.5,
+    )
+    vals = jnp.zeros((9, 3)).at[8].set(3.0)
+    w = S.candidate_weights(g, g.initial, vals)
+    # errors: 0 -> |0-0| = 0, 4 -> |0 - 1.5| = 1.5, 8 -> |3 - 0| = 3
+    np.testing.assert_allclose(np.asarray(w)[[2, 6]], [1.5, 3.0])
+    assert (np.asarray(w)[[0, 1, 3, 4, 5, 7, 8]] == -1).all()
+
+
+def test_min_step_stops_splitting():
+    # a_s = 180: intervals 90, 45, ... 0.703 (split), 0.35 (not): every reachable position
+    # of a row is at most 2**8 per initial interval
+    st = build_structure(Placement(28, 180, min_step=0.5))
+    assert st.az_level == 256
+    assert build_structure(Placement(28, 180, min_step=1.0)).az_level == 128
+
+
+def test_exhausted_when_no_candidate_left():
+    st, g, s, _ = run(Placement(28, 180, min_step=40.0), 10_000)
+    assert bool(s.exhausted)
+    assert int(s.measured.sum()) < 10_000
+    assert int(s.measured.sum()) == st.n_samples  # everything reachable was measured
+
+
+def test_jit_and_nojit_agree_and_vmap_matches_loop():
+    placement, n = Placement(28, 180), 300
+    st = build_structure(placement)
+    g = S.geometry(st)
+    targets = jnp.asarray(S.schedule(n, st.n0))
+    tabs = jnp.stack([jnp.asarray(smooth_table(st.dirs, scale=s, width=w))
+                      for s, w in ((1.0, 0.2), (3.0, 0.1))])
+    batched = jax.jit(jax.vmap(S.simulate, in_axes=(None, None, None, 0)))(g, targets, n, tabs)
+    for i in range(2):
+        single = S.simulate_jit(g, targets, n, tabs[i])
+        assert (np.asarray(batched.measured[i]) == np.asarray(single.measured)).all()
+        assert (np.asarray(batched.step_of[i]) == np.asarray(single.step_of)).all()
+    with jax.disable_jit():
+        eager = S.simulate(g, targets, jnp.asarray(n), tabs[1])
+    assert (np.asarray(eager.measured) == np.asarray(batched.measured[1])).all()
+    assert (np.asarray(eager.step_of) == np.asarray(batched.step_of[1])).all()
+
+
+def test_host_loop_replays_simulation():
+    """The hardware runner's shape: step() from a host loop, values only at pending ids."""
+    placement, n = Placement(20, 60), 1500
+    st, g, s_sim, tab = run(placement, n)
+    targets = jnp.asarray(S.schedule(n, st.n0))
+    step = jax.jit(S.step)
+    state = S.init(g)
+    full = np.asarray(tab)
+    while True:
+        ids = np.flatnonzero(np.asarray(state.pending))
+        meas = np.zeros_like(full)
+        meas[ids] = full[ids]  # the "device" only answers the requests
+        state = step(g, targets, jnp.asarray(n), state, jnp.asarray(meas))
+        if bool(S.is_done(state, n)):
+            break
+    assert (np.asarray(state.measured) == np.asarray(s_sim.measured)).all()
+    np.testing.assert_array_equal(np.asarray(state.step_of), np.asarray(s_sim.step_of))
