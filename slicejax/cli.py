@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib
 import io
 import json
-import math
 import os
 import sys
 import time
@@ -373,7 +373,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_grid(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reconstruct)
+
+    for mod in _COMMAND_MODULES:
+        importlib.import_module(mod).register(sub)
     return ap
+
+
+# Edge packages that add commands: each module defines ``register(subparsers)`` adding its
+# parsers with ``set_defaults(func=...)``; a func returns the exit status and raises one of
+# the user-error classes (or ``slicejax.cli.UserError``) for bad input.
+_COMMAND_MODULES: list[str] = []
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -44,8 +44,8 @@ def structure_for(placement: Placement) -> SliceStructure:
 
 
 @lru_cache(maxsize=8)
-def _geometry(placement: Placement) -> sampling.SamplerGeometry:
-    return sampling.geometry(structure_for(placement))
+def _geometry(placement: Placement, batch_cap: int = 0) -> sampling.SamplerGeometry:
+    return sampling.geometry(structure_for(placement), batch_cap)
 
 
 @lru_cache(maxsize=4)
@@ -62,7 +62,8 @@ def simulate(brdf: BRDF, n: int, placement: Placement, algo: AlgorithmParams = A
     st = structure_for(placement)
     targets = sampling.schedule(n, st.n0, algo.k, algo.p1, algo.p2)
     table = jnp.asarray(evaluate(brdf, st.dirs))
-    return sampling.simulate_jit(_geometry(placement), jnp.asarray(targets), jnp.asarray(n), table)
+    geom = _geometry(placement, sampling.batch_cap_for(targets))
+    return sampling.simulate_jit(geom, jnp.asarray(targets), jnp.asarray(n), table)
 
 
 def samples(structure: SliceStructure, state) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

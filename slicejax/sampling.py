@@ -49,6 +49,7 @@ __all__ = [
     "step",
     "is_done",
     "simulate",
+    "batch_cap_for",
 ]
 
 MAX_EXTRA_ITERATIONS = 64  # top-up batches allowed after the schedule before giving up
@@ -69,6 +70,11 @@ class SamplerGeometry(eqx.Module):
         t_h: (M_h,) theta_v of the positions, degrees.
         initial: (U,) intersections (the first requests).
         min_step: intervals shorter than this (degrees) are not split.
+        level_az, level_h: grid positions per initial interval of a row (a power of 2);
+            the initial positions (multiples of it) are always measured, which bounds every
+            neighbour search to one initial interval.
+        batch_cap: static bound on a batch for the fast top-k selection (0: always use the
+            exact bisection; larger batches fall back to it, so results never depend on it).
     """
 
     u_az: Int[Array, "Raz Maz"]
@@ -77,9 +83,12 @@ class SamplerGeometry(eqx.Module):
     t_h: Float[Array, " Mh"]
     initial: Bool[Array, " U"]
     min_step: float = eqx.field(static=True)
+    level_az: int = eqx.field(static=True, default=1)
+    level_h: int = eqx.field(static=True, default=1)
+    batch_cap: int = eqx.field(static=True, default=0)
 
 
-def geometry(structure: SliceStructure) -> SamplerGeometry:
+def geometry(structure: SliceStructure, batch_cap: int = 0) -> SamplerGeometry:
     """Device arrays for the sampler from a host-side :class:`SliceStructure`."""
     M_az = structure.az_u.shape[-1]
     M_h = structure.h_u.shape[-1]
@@ -93,7 +102,17 @@ def geometry(structure: SliceStructure) -> SamplerGeometry:
         t_h=jnp.asarray(t_h),
         initial=jnp.asarray(structure.initial),
         min_step=float(structure.placement.min_step),
+        level_az=int(structure.az_level),
+        level_h=int(structure.h_level) if M_h else 1,
+        batch_cap=int(batch_cap),
     )
+
+
+def batch_cap_for(targets) -> int:
+    """A static top-k bound covering every scheduled batch (rounded up to a power of two so
+    nearby budgets share one compilation)."""
+    d = int(np.max(np.diff(np.concatenate([[0], np.asarray(targets)]))[1:], initial=1))
+    return 1 << max(d - 1, 1).bit_length()
 
 
 def schedule(n: int, n0: int, k: float = 0.9, p1: int = 5, p2: int = 5) -> np.ndarray:
@@ -151,16 +170,36 @@ def init(geom: SamplerGeometry, dtype=None) -> SamplerState:
     )
 
 
-def _neighbours(m, axis_len):
-    """Previous/next measured index strictly before/after each position of each row
-    (-1 / axis_len when none), and the first/last measured index of each row."""
-    idx = jnp.arange(axis_len)
-    last_incl = lax.cummax(jnp.where(m, idx, -1), axis=1)
-    first_incl = lax.cummin(jnp.where(m, idx, axis_len), axis=1, reverse=True)
-    R = m.shape[0]
-    prev = jnp.concatenate([jnp.full((R, 1), -1), last_incl[:, :-1]], axis=1)
-    nxt = jnp.concatenate([first_incl[:, 1:], jnp.full((R, 1), axis_len)], axis=1)
-    return prev, nxt, first_incl[:, :1], last_incl[:, -1:]
+def _neighbours(m, block: int, periodic: bool):
+    """Previous/next measured index strictly before/after every position of every row.
+
+    Rows are made of initial intervals of ``block`` positions whose first position is always
+    measured (non-periodic rows have one more, final, always-measured position), so the
+    searches run within one interval: scans of length ``block`` instead of the whole row.
+    Returns (prev, nxt) with -1 / M where there is none (non-periodic rows) and, on periodic
+    rows, indices wrapped around the row (the caller adds the period to their parameter).
+    """
+    R, M = m.shape
+    nb = M // block if periodic else (M - 1) // block
+    body = m[:, : nb * block].reshape(R, nb, block)
+    j = jnp.arange(block)
+    base = (jnp.arange(nb) * block)[None, :, None]
+    last_in = lax.cummax(jnp.where(body, j, -1), axis=2) + base  # >= base: block start measured
+    first_in = lax.cummin(jnp.where(body, j, block), axis=2, reverse=True) + base
+    block_last = last_in[:, :, -1]  # (R, nb)
+    if periodic:
+        before = jnp.roll(block_last, 1, axis=1)  # wraps the first block to the row's last
+    else:
+        before = jnp.concatenate([jnp.full((R, 1), -1), block_last[:, :-1]], axis=1)
+    prev = jnp.concatenate([before[:, :, None], last_in[:, :, :-1]], axis=2).reshape(R, nb * block)
+    after = jnp.broadcast_to((jnp.arange(nb) * block + block)[None, :, None], (R, nb, 1))
+    nxt = jnp.concatenate([first_in[:, :, 1:], after], axis=2).reshape(R, nb * block)
+    if periodic:
+        nxt = jnp.where(nxt >= M, nxt - M, nxt)
+    else:  # the final position: always measured, no successor
+        prev = jnp.concatenate([prev, block_last[:, -1:]], axis=1)
+        nxt = jnp.concatenate([nxt, jnp.full((R, 1), M)], axis=1)
+    return prev, nxt
 
 
 def _take(x, i):
@@ -170,7 +209,7 @@ def _take(x, i):
     return jnp.take_along_axis(x, i, axis=1)
 
 
-def _group_weights(u_rows, t, periodic: bool, min_step: float, measured, values):
+def _group_weights(u_rows, t, periodic: bool, block: int, min_step: float, measured, values):
     """Candidate ids and weights of one group of slices (Algorithm 2, steps 1-2).
 
     Returns (cand_u, weight) of shape (R, M): the candidate at the midpoint of the interval
@@ -181,16 +220,15 @@ def _group_weights(u_rows, t, periodic: bool, min_step: float, measured, values)
     m = measured[u_rows]
     v = values[u_rows]
     idx = jnp.broadcast_to(jnp.arange(M), (R, M))
-    prev, nxt, first, last = _neighbours(m, M)
+    prev, nxt = _neighbours(m, block, periodic)
     tj = jnp.broadcast_to(t, (R, M))
     if periodic:
+        # neighbours always exist on a periodic row (possibly the sample itself, one period away)
         has_prev = jnp.ones((R, M), bool)
         has_next = has_prev
-        prev_i = jnp.where(prev >= 0, prev, last)
-        next_i = jnp.where(nxt < M, nxt, first)
-        t_prev = jnp.where(prev >= 0, t[jnp.clip(prev, 0)], t[prev_i] - period)
-        t_next = jnp.where(nxt < M, t[jnp.clip(nxt, 0, M - 1)], t[next_i] + period)
-        # a row holding a single sample: it is its own neighbour, one period away
+        prev_i, next_i = prev, nxt
+        t_prev = t[prev_i] - jnp.where(prev_i >= idx, period, 0.0)
+        t_next = t[next_i] + jnp.where(next_i <= idx, period, 0.0)
     else:
         has_prev = prev >= 0
         has_next = nxt < M
@@ -227,22 +265,17 @@ def candidate_weights(geom: SamplerGeometry, measured, values) -> Float[Array, "
     """Weight of every canonical sample as a candidate (-1 where it is none)."""
     U = measured.shape[0]
     w = jnp.full(U, -1.0, values.dtype)
-    groups = [(geom.u_az, geom.t_az, True)]
+    groups = [(geom.u_az, geom.t_az, True, geom.level_az)]
     if geom.u_h.shape[0] > 0:
-        groups.append((geom.u_h, geom.t_h, False))
-    for u_rows, t, periodic in groups:
-        cu, cw = _group_weights(u_rows, t, periodic, geom.min_step, measured, values)
+        groups.append((geom.u_h, geom.t_h, False, geom.level_h))
+    for u_rows, t, periodic, block in groups:
+        cu, cw = _group_weights(u_rows, t, periodic, block, geom.min_step, measured, values)
         cu = jnp.where(cu >= 0, cu, U)  # out of range: dropped by the scatter
         w = w.at[cu.ravel()].max(cw.ravel().astype(w.dtype), mode="drop")
     return jnp.where(measured, -1.0, w)
 
 
-def select_top(w: Float[Array, " U"], k: Int[Array, ""]) -> Bool[Array, " U"]:
-    """Mask of the k largest non-negative entries of w (ties: lowest index first).
-
-    Exact, without a sort: bisection on the IEEE bit patterns of the non-negative weights
-    (monotone in the value) finds the k-th largest, then ties are filled in index order.
-    """
+def _select_bisect(w, k):
     valid = w >= 0
     k = jnp.minimum(k, valid.sum())
     itype = jnp.int64 if w.dtype == jnp.float64 else jnp.int32
@@ -261,6 +294,25 @@ def select_top(w: Float[Array, " U"], k: Int[Array, ""]) -> Bool[Array, " U"]:
     eq = valid & (bits == lo)
     take_eq = eq & (jnp.cumsum(eq) <= k - gt.sum())
     return (gt | take_eq) & (k > 0)
+
+
+def _select_topk(w, k, cap: int):
+    vals, idx = lax.top_k(w, cap)  # descending; equal values in index order
+    keep = (jnp.arange(cap) < k) & (vals >= 0)
+    return jnp.zeros(w.shape[0], bool).at[idx].set(keep)
+
+
+def select_top(w: Float[Array, " U"], k: Int[Array, ""], cap: int = 0) -> Bool[Array, " U"]:
+    """Mask of the k largest non-negative entries of w (ties: lowest index first).
+
+    With a static ``cap`` >= k this is one ``lax.top_k`` (a few ms for a million entries on a
+    CPU); otherwise an exact bisection on the IEEE bit patterns of the non-negative weights
+    (monotone in the value) finds the k-th largest and ties are filled in index order. Both
+    give the same mask.
+    """
+    if cap <= 0 or cap >= w.shape[0]:
+        return _select_bisect(w, k)
+    return lax.cond(k <= cap, lambda: _select_topk(w, k, cap), lambda: _select_bisect(w, k))
 
 
 def step(
@@ -293,7 +345,7 @@ def step(
     target = jnp.where(it <= P, targets[jnp.clip(it - 1, 0, P - 1)], n)
     k = jnp.clip(jnp.minimum(target, n) - count, 0)
     w = candidate_weights(geom, measured, values)
-    sel = select_top(w, k)
+    sel = select_top(w, k, geom.batch_cap)
     exhausted = (count < n) & ~jnp.any(w >= 0)
     exhausted = exhausted | (it > P + MAX_EXTRA_ITERATIONS)
     sel = sel & ~exhausted

@@ -89,6 +89,33 @@ def test_every_file_loads_builds_and_is_physical(lib):
         np.testing.assert_allclose(f, g, rtol=1e-13, atol=0, err_msg=name)
 
 
+def test_float32_values_and_gradients_finite_at_grazing(lib):
+    """The library's default precision, up to θ = 90° (α ≤ 0.5 throughout the library)."""
+    dirs = jnp.asarray(
+        np.radians(
+            [
+                [90.0, 0.0, 90.0, 180.0],
+                [89.99999, 10.0, 89.99999, 190.0],
+                [89.9999, 0.0, 89.99, 180.0],
+                [89.9, 0.0, 89.9, 0.0],
+                [0.0, 0.0, 0.0, 0.0],
+                [60.0, 30.0, 89.99999, 210.0],
+            ]
+        ),
+        dtype=jnp.float32,
+    )
+
+    @eqx.filter_jit
+    def grads(m, d):
+        return jax.vmap(jax.grad(lambda m, x: jnp.sum(m(x)), argnums=(0, 1)), (None, 0))(m, d)
+
+    for name, spec in lib.items():
+        m32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), spec.build())
+        assert np.all(np.isfinite(np.asarray(_eval(m32, dirs)))), name
+        for leaf in jax.tree_util.tree_leaves(grads(m32, dirs)):
+            assert np.all(np.isfinite(np.asarray(leaf))), name
+
+
 def test_provenance_is_stated(lib):
     for name, spec in lib.items():
         if name.startswith("ward-"):

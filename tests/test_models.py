@@ -36,9 +36,7 @@ N_DIRS = 256  # one batch size throughout, so each model structure compiles once
 
 def np_vec(theta, phi):
     """Unit vectors (N, 3) from angles in radians."""
-    return np.stack(
-        [np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=-1
-    )
+    return np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=-1)
 
 
 def np_kurt(dirs, kd, ks, F0, mx, my, alpha, gamma):
@@ -196,9 +194,7 @@ def test_known_values_at_normal_incidence():
     # All three Ward normalisations agree at normal incidence: ρd/π + ρs/(4π αx αy).
     for name in ("ward", "ward-duer", "ward-gmd"):
         w = make_model(name, {"rho_d": 0.2, "rho_s": 0.3, "ax": 0.1, "ay": 0.2}, 45.0)
-        np.testing.assert_allclose(
-            _eval(w, d)[0], 0.2 / np.pi + 0.3 / (4 * np.pi * 0.02), rtol=1e-14
-        )
+        np.testing.assert_allclose(_eval(w, d)[0], 0.2 / np.pi + 0.3 / (4 * np.pi * 0.02), rtol=1e-14)
     np.testing.assert_allclose(_eval(make_model("lambert", {"kd": 0.5}, 0.0), d)[0], 0.5 / np.pi)
 
 
@@ -249,6 +245,20 @@ def test_finite_values_and_gradients_at_grazing(case):
     assert np.all(np.isfinite(values))
     grads = _grad_at(model, jnp.asarray(GRAZING))
     for leaf in jax.tree_util.tree_leaves(grads):
+        assert np.all(np.isfinite(np.asarray(leaf))), case
+
+
+@pytest.mark.parametrize("case", [c for c in STRUCTURES if c != "kurt-3-rot"])
+def test_finite_in_float32_at_grazing(case):
+    """The library's default precision. kurt-3-rot is left out on purpose: its α = 1 lobe
+    reaches ~1e18 at forward grazing and its derivatives overflow float32 (documented at
+    slicejax.models.kurt.COS_EPS); every α ≤ 0.5 stays finite."""
+    m32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), CASES[case])
+    near = np.radians([[89.99999, 0.0, 89.99999, 180.0], [89.9999, 20.0, 89.99999, 200.0]])
+    dirs = jnp.asarray(np.concatenate([GRAZING, near]), dtype=jnp.float32)
+    values = _eval(m32, dirs)
+    assert values.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(values)))
+    for leaf in jax.tree_util.tree_leaves(_grad_at(m32, dirs)):
         assert np.all(np.isfinite(np.asarray(leaf))), case
 
 
@@ -369,9 +379,7 @@ def test_rotation_is_azimuth_shift(case):
     shifted = dirs.copy()
     shifted[:, [1, 3]] -= gamma
     # cos/sin of (φ − γ) vs ((φ − γ) − 0): identical up to one rounding of the argument.
-    np.testing.assert_allclose(
-        _eval(rotated, jnp.asarray(dirs)), _eval(flat, jnp.asarray(shifted)), rtol=1e-10
-    )
+    np.testing.assert_allclose(_eval(rotated, jnp.asarray(dirs)), _eval(flat, jnp.asarray(shifted)), rtol=1e-10)
 
 
 def test_rotation_by_90_degrees_swaps_roughnesses_and_180_is_identity():
@@ -401,9 +409,7 @@ def _gauss_theta(n, theta_max):
     return (x + 1) * theta_max / 2, w * theta_max / 2
 
 
-@pytest.mark.parametrize(
-    "mx, my", [(0.05, 0.05), (0.03, 0.3), (0.5, 0.33), (0.2, 0.1), (1.0, 1.0), (0.1, 1.0)]
-)
+@pytest.mark.parametrize("mx, my", [(0.05, 0.05), (0.03, 0.3), (0.5, 0.33), (0.2, 0.1), (1.0, 1.0), (0.1, 1.0)])
 def test_beckmann_normalisation(mx, my):
     """∫ D(h) (h·n) dω_h = 1 over the hemisphere (models.md: the inferred normalisation)."""
     # D ∝ exp(−tan²θ (cos²φ/mx² + sin²φ/my²)): beyond tanθ = 12·max(m) it is < e^-144,
@@ -442,9 +448,7 @@ def _albedo(model, theta_i, phi_i=0.0, n_theta=192):
         th, wt = np.concatenate(th), np.concatenate(wt)
         T, P = np.meshgrid(th, ph, indexing="ij")
         weights = (wt[:, None] * np.sin(T) * np.cos(T) * (2 * np.pi / nphi)).ravel()
-        dirs = np.stack(
-            [np.full(T.size, ti), np.full(T.size, phi_i), T.ravel(), P.ravel()], axis=-1
-        )
+        dirs = np.stack([np.full(T.size, ti), np.full(T.size, phi_i), T.ravel(), P.ravel()], axis=-1)
         out.append(np.asarray(jnp.asarray(weights) @ _eval(model, jnp.asarray(dirs))))
     return np.stack(out)
 

@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_sampling import run, smooth_table
+from test_sampling import run
 
 from slicejax import pipeline
 from slicejax import reconstruct as R

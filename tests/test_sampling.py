@@ -24,9 +24,9 @@ def smooth_table(dirs_deg, scale=1.0, width=0.25):
 
 def run(placement, n, table=None, **kw):
     st = build_structure(placement)
-    g = S.geometry(st)
     tab = jnp.asarray(smooth_table(st.dirs) if table is None else table(st.dirs))
     targets = jnp.asarray(S.schedule(n, st.n0, **kw))
+    g = S.geometry(st, batch_cap=S.batch_cap_for(targets))
     return st, g, S.simulate_jit(g, targets, n, tab), tab
 
 
@@ -71,6 +71,7 @@ def _row_geometry(periodic_values=None):
         t_h=jnp.zeros(1),
         initial=jnp.zeros(M, bool).at[jnp.array([0, 4, 8, 12])].set(True),
         min_step=0.5,
+        level_az=4,
     )
 
 
@@ -93,6 +94,18 @@ def test_asi_on_a_periodic_1d_signal_picks_hand_computed_midpoints():
     assert np.flatnonzero(st.pending).tolist() == [6, 10]
 
 
+def test_topk_selection_equals_exact_bisection():
+    rng = np.random.default_rng(0)
+    w = rng.random(5000)
+    w[rng.random(5000) < 0.5] = -1.0  # not candidates
+    w[::7] = 0.25  # many ties
+    for k in (0, 1, 100, 700, 2400, 4000):
+        exact = S.select_top(jnp.asarray(w), jnp.asarray(k))
+        fast = S.select_top(jnp.asarray(w), jnp.asarray(k), cap=1024)  # k > cap falls back
+        assert (np.asarray(exact) == np.asarray(fast)).all()
+        assert int(exact.sum()) == min(k, int((w >= 0).sum()))
+
+
 def test_asi_non_periodic_end_samples_use_their_single_neighbour():
     """Horizontal-slice rule: an end sample's error is the max-channel difference to its
     only neighbour. Samples at 0, 4, 8 of 9 positions (0..80 deg), values 0, 0, 3."""
@@ -100,6 +113,7 @@ def test_asi_non_periodic_end_samples_use_their_single_neighbour():
         u_az=jnp.zeros((0, 2), jnp.int32), t_az=jnp.array([0.0, 180.0]),
         u_h=jnp.arange(9, dtype=jnp.int32)[None], t_h=jnp.arange(9) * 10.0,
         initial=jnp.zeros(9, bool).at[jnp.array([0, 4, 8])].set(True), min_step=0.5,
+        level_h=4,
     )
     vals = jnp.zeros((9, 3)).at[8].set(3.0)
     w = S.candidate_weights(g, g.initial, vals)

@@ -83,11 +83,7 @@ class MaterialSpec:
     def to_dict(self) -> dict[str, Any]:
         """Plain (JSON/TOML-friendly) resolved configuration, e.g. for result files."""
         params = {
-            k: (
-                [{kk: list(vv) for kk, vv in lobe.items()} for lobe in v]
-                if k == "lobes"
-                else list(v)
-            )
+            k: ([{kk: list(vv) for kk, vv in lobe.items()} for lobe in v] if k == "lobes" else list(v))
             for k, v in self.params.items()
         }
         return {

@@ -70,9 +70,7 @@ class Interval(tuple):
         return bool(above and below)
 
     def __str__(self) -> str:
-        return (
-            f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
-        )
+        return f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
 
     def __repr__(self) -> str:
         return f"Interval{str(self)}"
@@ -221,13 +219,8 @@ def normalize_params(model_name: str, params: Mapping[str, Any], prefix: str = "
         raise ValueError(f"missing key {prefix}lobes (a list of lobe tables with keys {lobe_keys})")
     lobes = params["lobes"]
     if isinstance(lobes, Mapping | str) or not hasattr(lobes, "__len__") or len(lobes) == 0:
-        raise ValueError(
-            f"{prefix}lobes = {_fmt(lobes)} must be a non-empty list of lobe tables "
-            f"with keys {lobe_keys}"
-        )
-    out["lobes"] = [
-        _table(f"{prefix}lobes[{i}].", lobe, _KURT_LOBE) for i, lobe in enumerate(lobes)
-    ]
+        raise ValueError(f"{prefix}lobes = {_fmt(lobes)} must be a non-empty list of lobe tables with keys {lobe_keys}")
+    out["lobes"] = [_table(f"{prefix}lobes[{i}].", lobe, _KURT_LOBE) for i, lobe in enumerate(lobes)]
     return out
 
 

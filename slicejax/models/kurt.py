@@ -24,7 +24,10 @@ grazing angles. Clamping at 1e-6 keeps values and gradients finite up to θ = 90
 while changing nothing for θ below 90° − 6e-5°, i.e. for every direction a gonioreflectometer
 can reach. It suits float32 too: the models evaluate each lobe as exp(sum of logs), so a
 derivative is the value times derivatives of logs (1/cos ≤ 1e6, 1/H_z ≤ 5e5, and the
-exponent's), never a reciprocal of a power of H_z small enough to underflow.
+exponent's), never a reciprocal of a power of H_z small enough to underflow. Measured
+limit in float32: finite for every α ≤ 0.5 (BRDF Explorer's range, the whole library);
+with α up to 1, the value near forward grazing (both θ within 1e-4° of 90°, opposite
+azimuths) reaches ~1e18 and its derivatives overflow float32; use float64 there.
 """
 
 
@@ -48,8 +51,9 @@ class HalfVectorGeometry(NamedTuple):
         cos_v: n·ωv clamped below at `COS_EPS`.
         H: the unnormalised half vector ωi + ωv (local frame).
         hz: H·n computed from the clamped cosines (≥ 2·COS_EPS).
-        hh: |H|², floored at hz² (an identity above the horizon, where |H|² ≥ H_z²; the
-            floor only bites below it, e.g. for ωv = −ωi, keeping sqrt(hh) differentiable).
+        hh: |H|², floored at hz². This is an identity wherever the cosines are not
+            clamped (|H|² ≥ H_z²); it bites only below the horizon or within 6e-5° of it,
+            e.g. for ωv ≈ −ωi, where it keeps sqrt(hh) and log(hh) finite.
     """
 
     above: Bool[Array, ""]

@@ -43,9 +43,7 @@ class Ward(BRDF):
 
     def __check_init__(self):
         if self.variant not in WARD_VARIANTS:
-            raise ValueError(
-                f"Ward variant {self.variant!r} is unknown (allowed: {', '.join(WARD_VARIANTS)})"
-            )
+            raise ValueError(f"Ward variant {self.variant!r} is unknown (allowed: {', '.join(WARD_VARIANTS)})")
 
     def __call__(self, dirs: Float[Array, "4"]) -> Float[Array, "3"]:
         """RGB value in 1/sr (no cosine factor) at `dirs = [θi, φi, θv, φv]` (radians)."""
@@ -61,10 +59,7 @@ class Ward(BRDF):
             log_lobe = log_lobe - log_cos - jnp.log(4.0 * jnp.pi * self.ax * self.ay)
         else:
             log_lobe = (
-                log_lobe
-                + jnp.log(g.hh / (g.hz * g.hz))
-                - 2.0 * jnp.log(g.hz)
-                - jnp.log(jnp.pi * self.ax * self.ay)
+                log_lobe + jnp.log(g.hh / (g.hz * g.hz)) - 2.0 * jnp.log(g.hz) - jnp.log(jnp.pi * self.ax * self.ay)
             )
         spec = jnp.exp(log_lobe)
         f = self.rho_d / jnp.pi + self.rho_s * spec
