@@ -83,7 +83,7 @@ FIT_MODELS = ("kurt", "ward", "ward-duer", "ward-gmd")
 EPS_FRACTION = 1e-3
 """ε_c as a fraction of the channel's mean value (see the module docstring)."""
 
-_CHANNELS = "rgb"
+_CHANNELS = ("r", "g", "b")
 _KURT_LOBE_FIELDS = ("ks", "F0", "mx", "my", "alpha")
 _KURT_SHAPE = ("mx", "my", "alpha")  # shared across channels with shared_shape
 _WARD_FIELDS = ("rho_d", "rho_s", "ax", "ay")
@@ -652,7 +652,7 @@ def fit_prepared(layout: Layout, data: FitData, *, starts: int = 8, seed: int = 
     z, losses, steps, ok = solve(layout, data, z0, max_steps, rtol, atol)
     losses = np.where(np.isfinite(losses), losses, np.inf)
     best = int(np.argmin(losses))
-    x = np.asarray(to_physical(layout, jnp.asarray(z[best])), np.float64)
+    x = np.array(to_physical(layout, jnp.asarray(z[best])), np.float64)
     x = _sort_lobes(layout, x)
     if layout.free_gamma:
         x[-1] = _wrap_deg(x[-1])

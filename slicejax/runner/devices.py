@@ -1,0 +1,538 @@
+"""Devices: what the runner measures with.
+
+The protocol (any object with these methods; see docs/device-protocol.md):
+
+* ``open() -> dict``: connect and return a description of the device;
+* ``measure(directions) -> Reading``: measure a batch of direction pairs (B, 4)
+  theta_i, phi_i, theta_v, phi_v in degrees; returns RGB values (B, 3) in 1/sr and a status
+  per pair (0 = good; anything else = the device says the reading is bad);
+* ``close()``;
+* optionally ``clock() -> float | None`` (seconds on a virtual clock) and ``stats() -> dict``
+  (counters such as injected faults).
+
+Failures raise :class:`DeviceTimeout` or :class:`DeviceDisconnected` (both
+:class:`DeviceError`; the runner retries them with backoff, reopening the device), or
+:class:`DeviceProtocolError` (not retryable: the peer speaks something else).
+
+Implementations: :class:`SimulatedDevice` (a library material or measured file, noise,
+latency, injectable faults, optional clock kept by a device profile) and :class:`TcpDevice`
+(the line protocol; ``slicejax device-emulator`` serves it). :func:`from_uri` builds either
+from ``sim:MATERIAL[?noise=σ&seed=s&...]`` or ``tcp://HOST:PORT[?timeout=S]``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import time
+from dataclasses import dataclass
+from urllib.parse import parse_qsl, urlsplit
+
+import numpy as np
+
+from slicejax.runner.profile import DeviceProfile
+
+__all__ = [
+    "PROTOCOL_VERSION",
+    "FAULT_KINDS",
+    "DeviceError",
+    "DeviceTimeout",
+    "DeviceDisconnected",
+    "DeviceProtocolError",
+    "DeviceURIError",
+    "Reading",
+    "canonical_pairs",
+    "SimulatedDevice",
+    "TcpDevice",
+    "parse_faults",
+    "from_uri",
+]
+
+PROTOCOL_VERSION = 1
+GREETING = "SLICEJAX-DEVICE"
+FAULT_KINDS = {
+    "timeout": "the request times out (nothing measured)",
+    "drop": "the connection drops (nothing measured; the device must be reopened)",
+    "nan": "a reading is NaN",
+    "negative": "a reading is negative",
+}
+MAX_LINE = 1 << 16  # bytes; a protocol line is far shorter
+MAX_BATCH = 100_000  # pairs per MEASURE request
+
+
+class DeviceError(Exception):
+    """A device failure the runner may retry (after reopening the device)."""
+
+
+class DeviceTimeout(DeviceError):
+    """The device did not answer in time."""
+
+
+class DeviceDisconnected(DeviceError):
+    """The connection to the device is gone."""
+
+
+class DeviceProtocolError(Exception):
+    """The peer does not speak this protocol (version); retrying will not help."""
+
+
+class DeviceURIError(ValueError):
+    """A device URI that names no known device or has bad parameters (one line)."""
+
+
+@dataclass(frozen=True)
+class Reading:
+    """What a device returns for a batch.
+
+    Attributes:
+        values: (B, 3) RGB in 1/sr, float64.
+        status: (B,) int, 0 where the device considers the reading good.
+    """
+
+    values: np.ndarray
+    status: np.ndarray
+
+
+# --------------------------------------------------------------------------- simulation
+
+
+def canonical_pairs(directions) -> np.ndarray:
+    """The physical sample of each direction pair (B, 4), degrees: phi = 0 where theta = 0,
+    phi in [0, 360), then the lexicographically smaller of the pair and its reciprocal image
+    (design.md decision 1; the same choice as the slice structure's canonical ids)."""
+    d = np.asarray(directions, np.float64).reshape(-1, 4).copy()
+    d[:, 1] = np.where(d[:, 0] == 0, 0.0, np.mod(d[:, 1], 360.0))
+    d[:, 3] = np.where(d[:, 2] == 0, 0.0, np.mod(d[:, 3], 360.0))
+    r = d[:, [2, 3, 0, 1]]
+    swap = np.zeros(len(d), bool)
+    undecided = np.ones(len(d), bool)
+    for k in range(4):
+        lt, gt = r[:, k] < d[:, k], r[:, k] > d[:, k]
+        swap |= undecided & lt
+        undecided &= ~(lt | gt)
+    return np.where(swap[:, None], r, d)
+
+
+_M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+def _splitmix(x: np.ndarray) -> np.ndarray:
+    """splitmix64 finaliser (uint64 -> uint64), a counter-based hash: noise depends only on
+    its inputs, never on how many draws came before."""
+    with np.errstate(over="ignore"):
+        x = (x + np.uint64(0x9E3779B97F4A7C15)) & _M64
+        x = ((x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)) & _M64
+        x = ((x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)) & _M64
+        return x ^ (x >> np.uint64(31))
+
+
+def _uniform(h: np.ndarray) -> np.ndarray:
+    """(0, 1) doubles from the top 53 bits of uint64 hashes."""
+    return ((h >> np.uint64(11)).astype(np.float64) + 0.5) / float(1 << 53)
+
+
+def noise_normals(seed: int, canon: np.ndarray) -> np.ndarray:
+    """Standard normals (B, 3), a deterministic function of (seed, sample): the sample is
+    its canonical pair quantised to 1e-6 degrees (Box-Muller on splitmix64 hashes)."""
+    q = np.rint(np.asarray(canon, np.float64) * 1e6).astype(np.int64).view(np.uint64)
+    with np.errstate(over="ignore"):
+        h = _splitmix(np.full(len(q), np.uint64(seed & 0xFFFFFFFFFFFFFFFF)))
+        for k in range(4):
+            h = _splitmix(h ^ q[:, k])
+        out = np.empty((len(q), 3))
+        for c in range(3):
+            u1 = _uniform(_splitmix(h + np.uint64(2 * c + 1)))
+            u2 = _uniform(_splitmix(h + np.uint64(2 * c + 2)))
+            out[:, c] = np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+    return out
+
+
+def parse_faults(spec: str) -> dict[str, float]:
+    """``"timeout:0.05,drop:0.02,nan:0.01,negative:0.01"`` -> {kind: probability}."""
+    out: dict[str, float] = {}
+    for part in filter(None, (s.strip() for s in spec.split(","))):
+        kind, _, p = part.partition(":")
+        if kind not in FAULT_KINDS:
+            raise DeviceURIError(f"fault kind {kind!r} is unknown; allowed: {', '.join(FAULT_KINDS)}")
+        try:
+            prob = float(p)
+        except ValueError:
+            raise DeviceURIError(f"fault {part!r}: probability {p!r} is not a number") from None
+        if not 0.0 <= prob <= 1.0:
+            raise DeviceURIError(f"fault {part!r}: probability must be in [0, 1]")
+        out[kind] = prob
+    return out
+
+
+class SimulatedDevice:
+    """A device whose measurement is the evaluation of a BRDF.
+
+    Args:
+        material: a library material name, a material .toml or a measured .bsdf file.
+        noise: relative noise σ: each channel is multiplied by (1 + σ z), z standard
+            normal, a deterministic function of (seed, physical sample), then clipped at 0
+            (a radiometer reports no negative radiance; negative readings are a fault).
+        seed: noise seed.
+        latency: seconds each request takes (really slept).
+        faults: {kind: probability per request (timeout, drop) or per reading (nan,
+            negative)}; kinds in :data:`FAULT_KINDS`.
+        fault_seed: seed of the fault draws (they follow the request sequence).
+        dead_after: after this many answered requests every request times out (an outage
+            that outlasts the runner's retries).
+        profile: if given, the device keeps a virtual clock by this profile (seconds of
+            moves, settling and exposure), read with :meth:`clock`.
+    """
+
+    def __init__(self, material: str, noise: float = 0.0, seed: int = 0, latency: float = 0.0,
+                 faults: dict[str, float] | None = None, fault_seed: int | None = None,
+                 dead_after: int | None = None, profile: DeviceProfile | None = None):
+        from slicejax.io.sources import resolve
+
+        src = resolve(bsdf=material) if str(material).endswith(".bsdf") else resolve(material=material)
+        self.material = src.name
+        self._brdf = src.brdf
+        self.noise = float(noise)
+        self.seed = int(seed)
+        self.latency = float(latency)
+        self.faults = dict(faults or {})
+        self.dead_after = dead_after
+        self.profile = profile
+        self._rng = np.random.default_rng([int(seed if fault_seed is None else fault_seed), 0xFA])
+        self._open = False
+        self._answered = 0
+        self._injected = dict.fromkeys(FAULT_KINDS, 0)
+        self._injected["outage"] = 0
+        self._clock = 0.0
+        self._pos = list(profile.home) if profile else [0.0] * 4
+
+    def open(self) -> dict:
+        self._open = True
+        return {"device": "simulated", "material": self.material, "noise": self.noise,
+                "seed": self.seed, "protocol": PROTOCOL_VERSION}
+
+    def close(self) -> None:
+        self._open = False
+
+    def clock(self) -> float | None:
+        """Seconds on the virtual clock (None without a profile)."""
+        return self._clock if self.profile else None
+
+    def stats(self) -> dict:
+        """Faults injected so far, by kind, and requests answered."""
+        return {"faults_injected": dict(self._injected), "requests_answered": self._answered}
+
+    def clean_values(self, directions) -> np.ndarray:
+        """Noise-free values (B, 3) at the physical samples of ``directions``, 1/sr."""
+        from slicejax.brdf import evaluate
+
+        c = canonical_pairs(directions)
+        b = len(c)
+        size = 1 << max(0, math.ceil(math.log2(max(b, 1))))  # power-of-two pads: few compiles
+        pad = np.concatenate([c, np.zeros((size - b, 4))]) if size > b else c
+        return np.asarray(evaluate(self._brdf, pad, chunk=size)[:b], np.float64)
+
+    def _advance_clock(self, directions) -> None:
+        # Independent scalar implementation of the profile's physics (the planner's is
+        # vectorised in profile.py); tests compare the two.
+        p = self.profile
+        for d in directions:
+            target = [float(x) for x in d]
+            if target[0] == 0.0:
+                target[1] = self._pos[1]  # azimuth meaningless at theta = 0: stay put
+            if target[2] == 0.0:
+                target[3] = self._pos[3]
+            slowest = 0.0
+            moved = False
+            for k, ax in enumerate(p.axes):
+                dist = abs(target[k] - self._pos[k])
+                if ax.continuous:
+                    dist = math.fmod(dist, 360.0)
+                    dist = min(dist, 360.0 - dist)
+                if dist > 0.0:
+                    moved = True
+                    ramp = ax.speed_deg_s / ax.accel_deg_s2  # seconds to reach top speed
+                    ramp_deg = ax.accel_deg_s2 * ramp * ramp  # degrees to ramp up and down
+                    if dist >= ramp_deg:
+                        t = 2.0 * ramp + (dist - ramp_deg) / ax.speed_deg_s
+                    else:
+                        t = 2.0 * math.sqrt(dist / ax.accel_deg_s2)
+                    slowest = max(slowest, t)
+            self._clock += slowest + (p.settle_s if moved else 0.0) + p.sample_s
+            self._pos = target
+
+    def measure(self, directions) -> Reading:
+        if not self._open:
+            raise DeviceDisconnected("simulated device is not open")
+        d = np.asarray(directions, np.float64).reshape(-1, 4)
+        if self.latency > 0:
+            time.sleep(self.latency)
+        if self.dead_after is not None and self._answered >= self.dead_after:
+            self._injected["outage"] += 1
+            raise DeviceTimeout(f"simulated outage after {self.dead_after} requests")
+        f = self.faults
+        if f.get("timeout", 0) and self._rng.random() < f["timeout"]:
+            self._injected["timeout"] += 1
+            raise DeviceTimeout("simulated timeout")
+        if f.get("drop", 0) and self._rng.random() < f["drop"]:
+            self._injected["drop"] += 1
+            self._open = False
+            raise DeviceDisconnected("simulated dropped connection")
+        v = self.clean_values(d)
+        if self.noise > 0:
+            v = np.maximum(v * (1.0 + self.noise * noise_normals(self.seed, canonical_pairs(d))), 0.0)
+        status = np.zeros(len(d), np.int64)
+        for kind, bad in (("nan", np.nan), ("negative", None)):
+            if f.get(kind, 0):
+                hit = self._rng.random(len(d)) < f[kind]
+                self._injected[kind] += int(hit.sum())
+                v[hit] = bad if bad is not None else -(np.abs(v[hit]) + 1e-3)
+        if self.profile is not None:
+            self._advance_clock(d)
+        self._answered += 1
+        return Reading(v, status)
+
+
+# --------------------------------------------------------------------------- TCP client
+
+
+def fmt_float(x: float) -> str:
+    """Shortest text that reads back as the same double ('nan', 'inf' included)."""
+    return repr(float(x))
+
+
+class TcpDevice:
+    """Client of the slicejax line protocol (docs/device-protocol.md).
+
+    Args:
+        host, port: where the device server listens.
+        timeout: seconds to wait for an answer to one request before giving up on the
+            connection (the runner then reconnects and retries).
+        connect_timeout: seconds to wait for the connection and the greeting.
+    """
+
+    def __init__(self, host: str, port: int, timeout: float = 60.0, connect_timeout: float = 5.0):
+        self.host, self.port = host, int(port)
+        self.timeout, self.connect_timeout = float(timeout), float(connect_timeout)
+        self._sock: socket.socket | None = None
+        self._buf = b""
+        self.info: dict = {}
+
+    # -- plumbing
+    def _drop(self) -> None:
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            except OSError:
+                pass
+        self._sock, self._buf = None, b""
+
+    def _readline(self, deadline: float) -> str:
+        # bounded: at most MAX_LINE bytes, until the deadline
+        while b"\n" not in self._buf:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self._drop()
+                raise DeviceTimeout(f"tcp://{self.host}:{self.port}: no answer in {self.timeout:g} s")
+            self._sock.settimeout(left)
+            try:
+                chunk = self._sock.recv(65536)
+            except TimeoutError:
+                self._drop()
+                raise DeviceTimeout(f"tcp://{self.host}:{self.port}: no answer in {self.timeout:g} s") from None
+            except OSError as e:
+                self._drop()
+                raise DeviceDisconnected(f"tcp://{self.host}:{self.port}: {e}") from None
+            if not chunk:
+                self._drop()
+                raise DeviceDisconnected(f"tcp://{self.host}:{self.port}: connection closed by the device")
+            self._buf += chunk
+            if len(self._buf) > MAX_LINE and b"\n" not in self._buf:
+                self._drop()
+                raise DeviceProtocolError(f"tcp://{self.host}:{self.port}: line longer than {MAX_LINE} bytes")
+        line, self._buf = self._buf.split(b"\n", 1)
+        return line.decode("utf-8", "replace").strip()
+
+    def _send(self, text: str) -> None:
+        if self._sock is None:
+            raise DeviceDisconnected(f"tcp://{self.host}:{self.port}: not connected")
+        try:
+            self._sock.sendall(text.encode())
+        except OSError as e:
+            self._drop()
+            raise DeviceDisconnected(f"tcp://{self.host}:{self.port}: {e}") from None
+
+    def _check_err(self, line: str) -> None:
+        if line.startswith("ERR"):
+            parts = line.split(None, 2)
+            code = parts[1] if len(parts) > 1 else "unknown"
+            msg = parts[2] if len(parts) > 2 else ""
+            if code == "timeout":
+                raise DeviceTimeout(f"device: {msg or 'timeout'}")
+            if code in ("version", "bad-request"):
+                raise DeviceProtocolError(f"device refused the request: {code} {msg}")
+            raise DeviceError(f"device error {code}: {msg}")
+
+    # -- protocol
+    def open(self) -> dict:
+        self._drop()
+        try:
+            self._sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout)
+        except TimeoutError:
+            raise DeviceTimeout(f"tcp://{self.host}:{self.port}: connect timed out") from None
+        except OSError as e:
+            raise DeviceDisconnected(f"tcp://{self.host}:{self.port}: cannot connect ({e})") from None
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        greet = self._readline(time.monotonic() + self.connect_timeout)
+        parts = greet.split(None, 2)
+        if len(parts) < 2 or parts[0] != GREETING:
+            self._drop()
+            raise DeviceProtocolError(f"tcp://{self.host}:{self.port}: not a slicejax device (greeting {greet[:60]!r})")
+        if parts[1] != str(PROTOCOL_VERSION):
+            self._drop()
+            raise DeviceProtocolError(f"tcp://{self.host}:{self.port}: protocol version {parts[1]}, "
+                                      f"this client speaks {PROTOCOL_VERSION}")
+        try:
+            self.info = json.loads(parts[2]) if len(parts) > 2 else {}
+        except json.JSONDecodeError:
+            self.info = {"greeting": parts[2]}
+        return {"device": "tcp", "host": self.host, "port": self.port, **self.info}
+
+    def measure(self, directions) -> Reading:
+        d = np.asarray(directions, np.float64).reshape(-1, 4)
+        if not 0 < len(d) <= MAX_BATCH:
+            raise ValueError(f"a request holds 1..{MAX_BATCH} pairs, got {len(d)}")
+        lines = [f"MEASURE {len(d)}"] + [" ".join(fmt_float(x) for x in row) for row in d]
+        self._send("\n".join(lines) + "\n")
+        deadline = time.monotonic() + self.timeout
+        head = self._readline(deadline)
+        self._check_err(head)
+        parts = head.split()
+        if len(parts) != 2 or parts[0] != "OK" or parts[1] != str(len(d)):
+            self._drop()
+            raise DeviceProtocolError(f"tcp://{self.host}:{self.port}: expected 'OK {len(d)}', got {head[:60]!r}")
+        vals = np.empty((len(d), 3))
+        status = np.empty(len(d), np.int64)
+        for i in range(len(d)):
+            f = self._readline(deadline).split()
+            try:
+                status[i] = int(f[0])
+                vals[i] = [float(x) for x in f[1:4]]
+                if len(f) != 4:
+                    raise ValueError
+            except (ValueError, IndexError):
+                self._drop()
+                raise DeviceProtocolError(f"tcp://{self.host}:{self.port}: bad value line {' '.join(f)[:60]!r}") from None
+        return Reading(vals, status)
+
+    def clock(self) -> float | None:
+        """The device's virtual clock (seconds), None when it keeps none."""
+        try:
+            self._send("CLOCK\n")
+            line = self._readline(time.monotonic() + self.timeout)
+            self._check_err(line)
+            v = float(line.split()[1])
+        except (DeviceError, DeviceProtocolError, IndexError, ValueError):
+            return None
+        return None if math.isnan(v) else v
+
+    def stats(self) -> dict:
+        try:
+            self._send("STATS\n")
+            line = self._readline(time.monotonic() + self.timeout)
+            self._check_err(line)
+            return json.loads(line.split(None, 1)[1])
+        except (DeviceError, DeviceProtocolError, IndexError, ValueError):
+            return {}
+
+    def close(self) -> None:
+        if self._sock is not None:
+            try:
+                self._sock.sendall(b"QUIT\n")
+            except OSError:
+                pass
+        self._drop()
+
+
+# --------------------------------------------------------------------------- URIs
+
+_SIM_PARAMS = {
+    "noise": "relative noise sigma >= 0",
+    "seed": "noise seed (integer)",
+    "latency": "seconds per request >= 0",
+    "faults": f"kind:probability,... with kinds {', '.join(FAULT_KINDS)}",
+    "fault_seed": "seed of the fault draws (integer)",
+    "dead_after": "requests answered before an outage (integer)",
+    "profile": "device profile TOML: keep a virtual clock by it",
+}
+_TCP_PARAMS = {"timeout": "seconds per request > 0", "connect_timeout": "seconds > 0"}
+URI_FORMS = "sim:MATERIAL[?noise=σ&seed=s&latency=S&faults=...] or tcp://HOST:PORT[?timeout=S]"
+
+
+def _params(uri: str, query: str, allowed: dict) -> dict:
+    out = {}
+    for k, v in parse_qsl(query, keep_blank_values=True, strict_parsing=False):
+        if k not in allowed:
+            raise DeviceURIError(f"device {uri!r}: unknown parameter {k!r}; allowed: {', '.join(allowed)}")
+        out[k] = v
+    return out
+
+
+def _num(uri, k, v, typ=float, lo=0.0, strict=False):
+    try:
+        x = typ(v)
+    except ValueError:
+        raise DeviceURIError(f"device {uri!r}: {k}={v!r} is not {'an integer' if typ is int else 'a number'}") from None
+    if typ is float and not math.isfinite(x):
+        raise DeviceURIError(f"device {uri!r}: {k}={v!r} is not finite")
+    if lo is not None and ((x <= lo) if strict else (x < lo)):
+        raise DeviceURIError(f"device {uri!r}: {k}={v!r} must be {'>' if strict else '>='} {lo:g}")
+    return x
+
+
+def from_uri(uri: str):
+    """The device a URI names (not yet opened).
+
+    Raises:
+        DeviceURIError: unknown scheme, bad host/port or parameter (one line, listing what
+            is allowed).
+        slicejax.io.sources.SourceError: the material of a ``sim:`` URI is unknown.
+    """
+    uri = str(uri).strip()
+    if uri.startswith("sim:"):
+        rest = uri[4:]
+        name, _, query = rest.partition("?")
+        if not name:
+            raise DeviceURIError(f"device {uri!r}: no material; expected {URI_FORMS}")
+        p = _params(uri, query, _SIM_PARAMS)
+        profile = None
+        if "profile" in p:
+            from slicejax.runner.profile import ProfileError, load_profile
+
+            try:
+                profile = load_profile(p["profile"])
+            except ProfileError as e:
+                raise DeviceURIError(f"device {uri!r}: {e}") from None
+        return SimulatedDevice(
+            name,
+            noise=_num(uri, "noise", p.get("noise", "0")),
+            seed=_num(uri, "seed", p.get("seed", "0"), int, None),
+            latency=_num(uri, "latency", p.get("latency", "0")),
+            faults=parse_faults(p.get("faults", "")),
+            fault_seed=_num(uri, "fault_seed", p["fault_seed"], int, None) if "fault_seed" in p else None,
+            dead_after=_num(uri, "dead_after", p["dead_after"], int, 0) if "dead_after" in p else None,
+            profile=profile,
+        )
+    if uri.startswith("tcp://"):
+        s = urlsplit(uri)
+        try:
+            port = s.port
+        except ValueError:
+            port = None
+        if not s.hostname or port is None or s.path not in ("", "/"):
+            raise DeviceURIError(f"device {uri!r}: expected tcp://HOST:PORT with a port in 1..65535")
+        p = _params(uri, s.query, _TCP_PARAMS)
+        return TcpDevice(s.hostname, port,
+                         timeout=_num(uri, "timeout", p.get("timeout", "60"), float, 0, True),
+                         connect_timeout=_num(uri, "connect_timeout", p.get("connect_timeout", "5"), float, 0, True))
+    raise DeviceURIError(f"unknown device URI {uri!r}; expected {URI_FORMS}")

@@ -1,0 +1,602 @@
+"""Acquisition plans: what to measure, in which order, and how long it will take.
+
+A plan fixes the placement (from the placement table for the budget ``n``), the algorithm's
+parameters (Algorithm 1: ``k``, ``p1``, ``p2``), the initial directions (the slice
+intersections) in measurement order, the device profile, and an estimate of the
+acquisition time on that device.
+
+**Order within a batch** (:func:`order_batch`). The sampler says *which* samples a batch
+holds; the order is free, and on a mechanical device it decides the travel. Each pending
+sample is assigned to a slice through it (greedy set cover: the slice holding the most
+unassigned pending samples first), the samples of a slice are visited as one continuous
+sweep along it (axial/diagonal slices: phi_i and phi_v turn together; a periodic slice is
+opened at its largest gap so the sweep never crosses it; horizontal slices: theta_v runs
+monotonically), and slices are chained greedily: from where the axes are, the slice whose
+nearer end is reached fastest, swept from that end. Directions are given in the slice's own
+coordinates (the orientation in which the device drives that sweep; reciprocal images are
+the same sample, design.md decision 1) with phi = 0 where theta = 0.
+
+**Naive order**: the canonical sample-id order, as ``slicejax simulate`` records a run.
+
+**Estimate**: the later batches depend on the material, so the plan runs the adaptive
+acquisition once on a noise-free simulated device of a reference material
+(``estimate_material``) and prices every batch with the travel model of the profile
+(:func:`slicejax.runner.profile.travel`), in the optimised and in the naive order.
+
+Plan files (``.json`` or ``.h5``; layouts in docs/device-protocol.md) carry
+``format = "slicejax-plan"`` and ``format_version``; :func:`read_plan` rejects anything
+else with a one-line :class:`PlanError`.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import heapq
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+import slicejax
+from slicejax.pipeline import AlgorithmParams, structure_for
+from slicejax.runner.profile import (
+    DeviceProfile,
+    ProfileError,
+    Travel,
+    _axis_distance,
+    axis_positions,
+    load_profile,
+    move_seconds,
+    profile_from_dict,
+    travel,
+)
+from slicejax.slices import Placement, PlacementError, SliceStructure
+
+__all__ = [
+    "PLAN_FORMAT",
+    "PLAN_VERSION",
+    "ORDERING",
+    "PlanError",
+    "Plan",
+    "BatchOrder",
+    "order_batch",
+    "naive_order",
+    "make_plan",
+    "write_plan",
+    "read_plan",
+]
+
+PLAN_FORMAT = "slicejax-plan"
+PLAN_VERSION = 1
+ORDERING = "slice-sweep-greedy-chain/1"
+DEFAULT_ESTIMATE_MATERIAL = "kurt-brushed-aluminium"
+
+
+class PlanError(ValueError):
+    """A plan file is unreadable, malformed or of another version (one-line message)."""
+
+
+# --------------------------------------------------------------------------- ordering
+
+
+@dataclass(frozen=True, eq=False)
+class _SliceIndex:
+    """Distinct slices of a structure with the integer coordinates of their positions.
+
+    Attributes:
+        az_ids: (R_az, M_az) sample ids along each axial/diagonal slice.
+        az_ti, az_tv: (R_az,) theta_i / theta_v indices into ``h_t``.
+        az_pi: (R_az, M_az) phi_i quanta of each position (phi_v quanta = position index).
+        h_ids: (R_h, M_h) sample ids along each horizontal slice.
+        h_ti, h_pi, h_pv: (R_h,) theta_i index, phi_i and phi_v quanta.
+        h_t: (M_h,) theta grid, degrees; q_phi: degrees per phi quantum.
+    """
+
+    az_ids: np.ndarray
+    az_ti: np.ndarray
+    az_tv: np.ndarray
+    az_pi: np.ndarray
+    h_ids: np.ndarray
+    h_ti: np.ndarray
+    h_pi: np.ndarray
+    h_pv: np.ndarray
+    h_t: np.ndarray
+    q_phi: float
+    dirs: np.ndarray = field(repr=False)
+    U: int = 0
+
+
+@lru_cache(maxsize=4)
+def _slice_index(placement: Placement) -> _SliceIndex:
+    st: SliceStructure = structure_for(placement)
+    e_n, a_n = len(st.elev), placement.a_n
+    M_az = st.az_t.shape[0]
+    n_phi = M_az
+    slice_q = 2 * st.az_level  # a_s in phi quanta
+    f = st.rows_az
+    k = f % a_n
+    typ = (f // a_n) % 2
+    b = (f // (2 * a_n)) % e_n
+    a = f // (2 * a_n * e_n)
+    j = np.arange(M_az)[None, :]
+    pi = np.where(typ[:, None] == 0, j - k[:, None] * slice_q, k[:, None] * slice_q - j)
+    C = st.points.shape[0]
+    fh = st.rows_h
+    ah, c = fh // C, fh % C
+    pts_q = np.rint(st.points / (360.0 / n_phi)).astype(np.int64)
+    M_h = st.h_t.shape[0]
+    return _SliceIndex(
+        az_ids=st.az_u.reshape(-1, M_az)[f],
+        az_ti=a * st.h_level, az_tv=b * st.h_level, az_pi=np.mod(pi, n_phi),
+        h_ids=st.h_u.reshape(-1, M_h)[fh] if M_h and len(fh) else np.zeros((0, max(M_h, 1)), np.int32),
+        h_ti=ah * st.h_level, h_pi=pts_q[c, 0], h_pv=pts_q[c, 1],
+        h_t=st.h_t, q_phi=360.0 / n_phi, dirs=st.dirs, U=st.n_samples,
+    )
+
+
+def _pairs(ix: _SliceIndex, ti, pi, tv, pv) -> np.ndarray:
+    """Direction pairs (N, 4) in degrees from grid indices, computed with the same
+    arithmetic as the structure's canonical directions (index * quantum) so that equal
+    samples give bit-equal angles; phi = 0 where theta = 0 (design.md decision 1)."""
+    ti, pi, tv, pv = np.broadcast_arrays(*(np.asarray(x, np.int64) for x in (ti, pi, tv, pv)))
+    pi = np.where(ti == 0, 0, pi)
+    pv = np.where(tv == 0, 0, pv)
+    return np.stack([ix.h_t[ti], pi * ix.q_phi, ix.h_t[tv], pv * ix.q_phi], axis=-1)
+
+
+@dataclass(frozen=True)
+class BatchOrder:
+    """A batch in measurement order.
+
+    Attributes:
+        ids: (B,) canonical sample ids.
+        directions: (B, 4) direction pairs to drive, degrees.
+        end: (4,) axis positions after the last sample, degrees.
+        slices: number of sweeps the batch was split into.
+    """
+
+    ids: np.ndarray
+    directions: np.ndarray
+    end: np.ndarray
+    slices: int
+
+
+def _sweep(ix: _SliceIndex, kind: str, r: int, free: np.ndarray):
+    """(ids, directions) of the free samples of slice row ``r`` in sweep order, each sample
+    once. ``free`` is the (U,) mask of pending, not yet assigned samples."""
+    if kind == "az":
+        row = ix.az_ids[r]
+        pos = np.flatnonzero(free[row])
+        _, first = np.unique(row[pos], return_index=True)
+        pos = pos[np.sort(first)]
+        if len(pos) > 1:
+            # a periodic slice: open the cycle at its largest gap (wrap gap included) so the
+            # sweep covers 360 degrees minus that gap
+            gaps = np.diff(np.concatenate([pos, [pos[0] + ix.az_ids.shape[1]]]))
+            g = int(np.argmax(gaps))
+            pos = np.roll(pos, -(g + 1))
+        d = _pairs(ix, ix.az_ti[r], ix.az_pi[r, pos], ix.az_tv[r], pos)
+    else:
+        row = ix.h_ids[r]
+        pos = np.flatnonzero(free[row])
+        _, first = np.unique(row[pos], return_index=True)
+        pos = pos[np.sort(first)]
+        d = _pairs(ix, ix.h_ti[r], ix.h_pi[r], pos, ix.h_pv[r])
+    return row[pos], d
+
+
+def _cover(ix: _SliceIndex, pend: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Greedy set cover of the pending samples by slices (lazy max-heap of counts; ties go
+    to the lower row, axial/diagonal before horizontal, so the result is deterministic)."""
+    free = pend.copy()
+    heap = []
+    for g, ids in ((0, ix.az_ids), (1, ix.h_ids)):
+        if ids.shape[0] == 0:
+            continue
+        cnt = free[ids].sum(axis=1)
+        for r in np.flatnonzero(cnt >= 1):
+            heap.append((-int(cnt[r]), g, int(r)))
+    heapq.heapify(heap)
+    sweeps = []
+    remaining = int(free.sum())
+    # every pop either assigns >= 1 sample or lowers a count, so this ends; the cap is a
+    # guard, not a limit that is reached
+    for _ in range(len(heap) * 4 + 16):
+        if remaining == 0 or not heap:
+            break
+        negc, g, r = heapq.heappop(heap)
+        ids = ix.az_ids[r] if g == 0 else ix.h_ids[r]
+        c = int(free[ids].sum())
+        if c == 0:
+            continue
+        if heap and c < -heap[0][0]:
+            heapq.heappush(heap, (-c, g, r))
+            continue
+        u, d = _sweep(ix, "az" if g == 0 else "h", r, free)
+        free[u] = False
+        remaining -= len(u)
+        sweeps.append((u, d))
+    for u in np.flatnonzero(free):  # samples on no slice (possible without h/v slices)
+        sweeps.append((np.array([u]), ix.dirs[u][None].copy()))
+    return sweeps
+
+
+def _cost_to(profile: DeviceProfile, pos: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Move time (seconds) from axis positions ``pos`` (4,) to each direction pair of
+    ``targets`` (S, 4); an azimuth at theta = 0 costs nothing (the axis stays put)."""
+    t = targets.copy()
+    t[:, 1] = np.where(t[:, 0] == 0, pos[1], t[:, 1])
+    t[:, 3] = np.where(t[:, 2] == 0, pos[3], t[:, 3])
+    return move_seconds(profile, _axis_distance(profile, pos[None], t))
+
+
+def order_batch(placement: Placement, ids, start, profile: DeviceProfile) -> BatchOrder:
+    """The travel-optimised measurement order of a batch (module docstring).
+
+    Args:
+        placement: the plan's placement.
+        ids: canonical sample ids of the batch (any order).
+        start: (4,) axis positions before the batch, degrees.
+        profile: device mechanics used as the distance between sweeps.
+
+    Returns:
+        The :class:`BatchOrder`; deterministic in (ids as a set, start, profile).
+    """
+    ix = _slice_index(placement)
+    start = np.asarray(start, np.float64).reshape(4)
+    ids = np.unique(np.asarray(ids, np.int64))
+    if len(ids) == 0:
+        return BatchOrder(ids, np.zeros((0, 4)), start, 0)
+    pend = np.zeros(ix.U, bool)
+    pend[ids] = True
+    sweeps = _cover(ix, pend)
+    firsts = np.stack([d[0] for _, d in sweeps])
+    lasts = np.stack([d[-1] for _, d in sweeps])
+    left = np.ones(len(sweeps), bool)
+    pos = start
+    out_u, out_d = [], []
+    for _ in range(len(sweeps)):
+        cf = np.where(left, _cost_to(profile, pos, firsts), np.inf)
+        cl = np.where(left, _cost_to(profile, pos, lasts), np.inf)
+        i_f, i_l = int(np.argmin(cf)), int(np.argmin(cl))
+        rev = cl[i_l] < cf[i_f]
+        s = i_l if rev else i_f
+        u, d = sweeps[s]
+        if rev:
+            u, d = u[::-1], d[::-1]
+        left[s] = False
+        out_u.append(u)
+        out_d.append(d)
+        pos = axis_positions(pos, d)[-1]
+    u = np.concatenate(out_u)
+    d = np.concatenate(out_d)
+    assert len(u) == len(ids) and len(np.unique(u)) == len(u)
+    return BatchOrder(u, d, pos, len(sweeps))
+
+
+def naive_order(placement: Placement, ids) -> BatchOrder:
+    """The batch in canonical sample-id order at the canonical directions (what
+    ``slicejax simulate`` records): the baseline the optimised order is compared with."""
+    st = structure_for(placement)
+    ids = np.unique(np.asarray(ids, np.int64))
+    return BatchOrder(ids, st.dirs[ids].copy(), np.zeros(4), len(ids))
+
+
+# --------------------------------------------------------------------------- plans
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """An acquisition plan.
+
+    Attributes:
+        n: sample budget.
+        placement: slice placement (degrees).
+        algorithm: Algorithm 1's parameters.
+        n0: number of initial samples (slice intersections).
+        initial_directions: (n0, 4) initial direction pairs in measurement order, degrees.
+        profile: the device profile the order and the estimate use.
+        table: the placement table the placement came from ("" when given explicitly).
+        estimate: time and travel estimate (see :func:`make_plan`); may be empty.
+        ordering: name and version of the ordering rule.
+        created: ISO time of creation.
+        slicejax_version: the version that wrote it.
+    """
+
+    n: int
+    placement: Placement
+    algorithm: AlgorithmParams
+    n0: int
+    initial_directions: np.ndarray
+    profile: DeviceProfile
+    table: str = ""
+    estimate: dict = field(default_factory=dict)
+    ordering: str = ORDERING
+    created: str = ""
+    slicejax_version: str = slicejax.__version__
+
+    def fingerprint(self) -> str:
+        """sha256 of what decides the measurements (not the estimate or the file's path):
+        a journal written for one plan is only resumed with a plan of equal fingerprint."""
+        prof = {k: v for k, v in self.profile.to_dict().items() if k != "path"}
+        core = {"n": self.n, "placement": self.placement.__dict__,
+                "algorithm": self.algorithm.to_dict(), "ordering": self.ordering,
+                "profile": prof, "initial": np.asarray(self.initial_directions).tolist()}
+        return hashlib.sha256(json.dumps(core, sort_keys=True).encode()).hexdigest()
+
+    def header(self) -> dict:
+        """Everything but the initial directions, as plain JSON."""
+        return {
+            "format": PLAN_FORMAT, "format_version": PLAN_VERSION,
+            "slicejax_version": self.slicejax_version, "created": self.created,
+            "n": self.n, "n0": self.n0, "placement": dict(self.placement.__dict__),
+            "table": self.table, "algorithm": self.algorithm.to_dict(),
+            "ordering": self.ordering, "profile": self.profile.to_dict(),
+            "estimate": self.estimate,
+        }
+
+    def summary(self) -> dict:
+        """The ``--json`` object of ``slicejax plan``."""
+        e = self.estimate
+        return {
+            "n": self.n, "e_s": self.placement.e_s, "a_s": self.placement.a_s,
+            "theta_max": self.placement.theta_max, "n0": self.n0,
+            "algorithm": self.algorithm.to_dict(), "table": self.table,
+            "profile": self.profile.name, "ordering": self.ordering,
+            "estimated_hours": e.get("hours"), "estimated_hours_naive": e.get("hours_naive"),
+            "travel_deg": e.get("travel_deg"), "travel_deg_naive": e.get("travel_deg_naive"),
+            "estimate_material": e.get("material"), "fingerprint": self.fingerprint(),
+        }
+
+
+def initial_order(placement: Placement, profile: DeviceProfile) -> BatchOrder:
+    """Measurement order of the initial batch (the intersections) from the home position."""
+    st = structure_for(placement)
+    return order_batch(placement, np.flatnonzero(st.initial), profile.home, profile)
+
+
+def _estimate(placement, algo, n, profile, material: str, progress=None) -> dict:
+    """Run the acquisition on a noise-free simulated device of ``material`` and price each
+    batch in the optimised and the naive order (seconds, degrees)."""
+    from slicejax.runner.acquire import HostSampler
+    from slicejax.runner.devices import SimulatedDevice
+
+    dev = SimulatedDevice(material)
+    dev.open()
+    sampler = HostSampler(placement, algo, n)
+    pos = np.asarray(profile.home, np.float64)
+    pos_naive = pos.copy()
+    tot = naive = None
+    batches = []
+    for _ in range(sampler.max_batches):
+        if sampler.done:
+            break
+        ids = sampler.pending_ids()
+        o = order_batch(placement, ids, pos, profile)
+        t = travel(profile, pos, o.directions)
+        nv = naive_order(placement, ids)
+        tn = travel(profile, pos_naive, nv.directions)
+        tot = t if tot is None else tot + t
+        naive = tn if naive is None else naive + tn
+        batches.append({"batch": sampler.batch, "samples": int(len(ids)), "sweeps": o.slices,
+                        "seconds": t.seconds, "seconds_naive": tn.seconds,
+                        "travel_deg": t.travel_deg, "travel_deg_naive": tn.travel_deg})
+        # one request per sample, exactly as the runner measures, so the values (and with
+        # them the later batches) are bit-equal to a real run on this simulated device
+        vals = np.concatenate([dev.measure(d[None]).values for d in o.directions])
+        sampler.absorb(o.ids, vals)
+        pos, pos_naive = t.end, tn.end
+        if progress:
+            progress(sampler)
+    dev.close()
+    return {
+        "material": material, "method": "noise-free simulated acquisition, travel model of the profile",
+        "samples": int(tot.samples), "exhausted": bool(sampler.exhausted),
+        "hours": tot.seconds / 3600.0, "hours_naive": naive.seconds / 3600.0,
+        "seconds": tot.seconds, "seconds_naive": naive.seconds,
+        "travel_deg": tot.travel_deg, "travel_deg_naive": naive.travel_deg,
+        "optimised": tot.to_dict(), "naive": naive.to_dict(), "batches": batches,
+    }
+
+
+def make_plan(n: int, placement: Placement, table: str = "",
+              algo: AlgorithmParams = AlgorithmParams(), profile: DeviceProfile | None = None,
+              estimate_material: str | None = DEFAULT_ESTIMATE_MATERIAL, progress=None) -> Plan:
+    """Build a plan (and its time estimate unless ``estimate_material`` is None).
+
+    Raises:
+        slicejax.sampling.BudgetError: n < n0 or bad algorithm parameters.
+    """
+    from slicejax import sampling
+
+    profile = profile or load_profile()
+    st = structure_for(placement)
+    sampling.schedule(n, st.n0, algo.k, algo.p1, algo.p2)  # validates n and algo
+    init = initial_order(placement, profile)
+    est = _estimate(placement, algo, n, profile, estimate_material, progress) if estimate_material else {}
+    return Plan(
+        n=n, placement=placement, algorithm=algo, n0=st.n0,
+        initial_directions=init.directions, profile=profile, table=table, estimate=est,
+        created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    )
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def write_plan(plan: Plan, path) -> Path:
+    """Write a plan as JSON (``.json``) or HDF5 (``.h5``/``.hdf5``), atomically."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".json", ".h5", ".hdf5"):
+        raise PlanError(f"--out {path}: a plan is .json or .h5")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    head = plan.header()
+    if suffix == ".json":
+        obj = {**head, "initial_directions": np.asarray(plan.initial_directions).tolist()}
+        tmp.write_text(json.dumps(obj, indent=1, default=_json_default) + "\n")
+    else:
+        import h5py
+
+        with h5py.File(tmp, "w") as f:
+            for k, v in head.items():
+                f.attrs[k] = v if isinstance(v, (str, int, float)) else json.dumps(v, default=_json_default)
+            f.create_dataset("initial_directions", data=np.asarray(plan.initial_directions, np.float64))
+    os.replace(tmp, path)
+    return path
+
+
+def _load_raw(path: Path) -> dict:
+    if not path.is_file():
+        raise PlanError(f"{path}: no such plan file")
+    if path.suffix.lower() == ".json":
+        try:
+            d = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise PlanError(f"{path}: not a JSON plan ({e.__class__.__name__}: {e})") from None
+        if not isinstance(d, dict):
+            raise PlanError(f"{path}: not a JSON plan (top level is {type(d).__name__})")
+        return d
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise PlanError(f"{path}: not an HDF5 or JSON plan") from None
+    with f:
+        d = {}
+        for k, v in f.attrs.items():
+            v = v.decode() if isinstance(v, bytes) else v
+            if isinstance(v, str) and v[:1] in "{[":
+                try:
+                    v = json.loads(v)
+                except json.JSONDecodeError:
+                    raise PlanError(f"{path}: attribute {k!r} is not valid JSON") from None
+            d[k] = v.item() if isinstance(v, np.generic) else v
+        if "initial_directions" in f:
+            d["initial_directions"] = f["initial_directions"][...]
+    return d
+
+
+def _need(path, d: dict, key: str, types, what: str):
+    if key not in d:
+        raise PlanError(f"{path}: missing {key!r} ({what})")
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, types):
+        raise PlanError(f"{path}: {key} = {str(v)[:60]!r} is not {what}")
+    return v
+
+
+def read_plan(path) -> Plan:
+    """Read and validate a plan file.
+
+    Raises:
+        PlanError: one line naming the file and what is wrong (no such file, not JSON/HDF5,
+            other format, other format_version, missing or bad key, directions that are not
+            the placement's intersections).
+    """
+    path = Path(path)
+    d = _load_raw(path)
+    fmt = d.get("format")
+    if fmt != PLAN_FORMAT:
+        raise PlanError(f"{path}: format is {fmt!r}, expected {PLAN_FORMAT!r}")
+    ver = d.get("format_version")
+    if ver != PLAN_VERSION:
+        raise PlanError(f"{path}: plan format_version {ver!r}; this slicejax "
+                        f"{slicejax.__version__} reads version {PLAN_VERSION}")
+    n = _need(path, d, "n", int, "a positive integer budget")
+    pl = _need(path, d, "placement", dict, "a placement table {e_s, a_s, theta_max, min_step, hv}")
+    try:
+        placement = Placement(**pl)
+    except TypeError as e:
+        raise PlanError(f"{path}: placement {pl!r} is invalid ({e})") from None
+    except PlacementError as e:
+        raise PlanError(f"{path}: {e}") from None
+    al = _need(path, d, "algorithm", dict, "a table {k, p1, p2}")
+    try:
+        algo = AlgorithmParams(**al)
+    except TypeError as e:
+        raise PlanError(f"{path}: algorithm {al!r} is invalid ({e})") from None
+    from slicejax.sampling import BudgetError, schedule
+
+    st = structure_for(placement)
+    try:
+        schedule(n, st.n0, float(algo.k), int(algo.p1), int(algo.p2))
+    except (BudgetError, TypeError, ValueError) as e:
+        raise PlanError(f"{path}: {e}") from None
+    try:
+        profile = profile_from_dict(_need(path, d, "profile", dict, "a device profile table"),
+                                    f"{path}: profile")
+    except ProfileError as e:
+        raise PlanError(str(e)) from None
+    ordering = _need(path, d, "ordering", str, "an ordering name")
+    if ordering != ORDERING:
+        raise PlanError(f"{path}: ordering {ordering!r} is not {ORDERING!r} (written by another slicejax?)")
+    raw = d.get("initial_directions")
+    try:
+        init = np.asarray(raw, np.float64)
+    except (TypeError, ValueError):
+        raise PlanError(f"{path}: initial_directions is not an (n0, 4) array of degrees") from None
+    if init.ndim != 2 or init.shape[1:] != (4,) or not np.all(np.isfinite(init)):
+        raise PlanError(f"{path}: initial_directions has shape {init.shape}, expected ({st.n0}, 4) finite degrees")
+    ids = st.sample_ids(init)
+    if len(init) != st.n0 or np.any(ids < 0) or len(np.unique(ids)) != len(ids) or \
+            not np.all(st.initial[ids]):
+        raise PlanError(f"{path}: initial_directions are not the {st.n0} slice intersections of "
+                        f"e_s={placement.e_s:g}, a_s={placement.a_s:g}")
+    est = d.get("estimate", {})
+    if not isinstance(est, dict):
+        raise PlanError(f"{path}: estimate must be a table")
+    n0 = d.get("n0", st.n0)
+    if n0 != st.n0:
+        raise PlanError(f"{path}: n0 = {n0!r} but the placement has {st.n0} intersections")
+    return Plan(n=n, placement=placement, algorithm=algo, n0=st.n0, initial_directions=init,
+                profile=profile, table=str(d.get("table", "")), estimate=est, ordering=ordering,
+                created=str(d.get("created", "")),
+                slicejax_version=str(d.get("slicejax_version", "")))
+
+
+def describe(plan: Plan) -> str:
+    """Human-readable summary for ``slicejax plan --show``."""
+    p, e = plan.placement, plan.estimate
+    lines = [
+        f"plan: n = {plan.n} samples, placement e_s={p.e_s:g} a_s={p.a_s:g} "
+        f"theta_max={p.theta_max:g} (min step {p.min_step:g} deg)"
+        + (f" from {plan.table}" if plan.table else ""),
+        f"algorithm: k={plan.algorithm.k:g} p1={plan.algorithm.p1} p2={plan.algorithm.p2}; "
+        f"n0 = {plan.n0} initial samples",
+        f"device profile: {plan.profile.name} (settle {plan.profile.settle_s:g} s, "
+        f"{plan.profile.sample_s:g} s per sample)",
+        f"ordering: {plan.ordering}",
+    ]
+    if e:
+        gain = (1 - e["hours"] / e["hours_naive"]) * 100 if e.get("hours_naive") else math.nan
+        lines += [
+            f"estimate ({e.get('material')}): {e['hours']:.2f} h optimised, "
+            f"{e['hours_naive']:.2f} h naive order ({gain:.1f} % less)",
+            f"travel: {e['travel_deg']:.0f} deg optimised, {e['travel_deg_naive']:.0f} deg naive",
+        ]
+        for b in e.get("batches", []):
+            lines.append(f"  batch {b['batch']:2d}: {b['samples']:6d} samples in {b['sweeps']:5d} "
+                         f"sweeps, {b['seconds'] / 3600:.2f} h (naive {b['seconds_naive'] / 3600:.2f} h)")
+    lines.append(f"fingerprint: {plan.fingerprint()}")
+    return "\n".join(lines)
+
+
+def travel_of(plan: Plan) -> Travel:
+    """Travel of the initial batch from home (used by tests and --show)."""
+    return travel(plan.profile, plan.profile.home, plan.initial_directions)

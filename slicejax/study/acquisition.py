@@ -1,0 +1,106 @@
+"""``python -m slicejax.study acquisition``: MRE of adaptive acquisition + reconstruction per
+material, budget, method (slices with horizontal/vertical slices, or the paper's Ref. [2]
+variant) and interpolation along slices, on the full evaluation grid. The placement for each
+budget comes from the paper's Table 1 (the study's own table when ``--table`` names it).
+
+Writes ``results.csv`` and ``results.md`` (with the command and commit that produced them)
+to ``--out`` (default ``studies/acquisition/``).
+"""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from slicejax import pipeline
+from slicejax.io.materials import library
+from slicejax.io.reference import reference_grid
+from slicejax.io.sources import resolve
+from slicejax.io.tables import PAPER_TABLE, placement_for
+from slicejax.slices import Placement
+
+__all__ = ["register", "run"]
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
+def default_materials() -> list[str]:
+    return [n for n in library() if n.startswith("kurt-") and "-rot" not in n]
+
+
+def run(args) -> int:
+    mats = args.materials or default_materials()
+    table = args.table or str(PAPER_TABLE)
+    rows = []
+    t0 = time.perf_counter()
+    for mi, name in enumerate(mats):
+        src = resolve(name)
+        ref = reference_grid(src)
+        for n in args.n:
+            e_s, a_s, _ = placement_for(n, table)
+            for method in args.methods:
+                pl = Placement(e_s, a_s, hv=(method == "slices"))
+                state = pipeline.simulate(src.brdf, n, pl)
+                for interp in args.interp:
+                    mre, left = pipeline.grid_mre(pl, state.measured, state.values, ref, interp=interp)
+                    rows.append({"material": name, "n": n, "e_s": e_s, "a_s": a_s, "method": method,
+                                 "interp": interp, "mre_percent": round(mre, 4), "left_out": left})
+                    print(f"  [{mi + 1}/{len(mats)}] {name} n={n} {method} {interp}: {mre:.3f} % "
+                          f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    cmd = "python -m slicejax.study acquisition " + " ".join(sys.argv[2:])
+    lines = [
+        "# Adaptive acquisition: MRE on the full grid",
+        "",
+        f"Produced by `{cmd.strip()}` at commit `{_commit()}`; placement from `{Path(table).name}`.",
+        "MRE in percent over 41 x 41 x 180 x 180 x 3 values; `slices` = this method (axial, diagonal,",
+        "horizontal, vertical slices), `ref2` = the paper's Ref. [2] variant (axial and diagonal only).",
+        "",
+    ]
+    keys = [(m, i) for m in args.methods for i in args.interp]
+    for n in args.n:
+        lines += [f"## n = {n}", "", "| material | " + " | ".join(f"{m} {i}" for m, i in keys) + " |",
+                  "|---|" + "---|" * len(keys)]
+        for name in mats:
+            cells = []
+            for m, i in keys:
+                v = [r["mre_percent"] for r in rows if (r["material"], r["n"], r["method"], r["interp"]) ==
+                     (name, n, m, i)]
+                cells.append(f"{v[0]:.3f}" if v else "")
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        means = []
+        for m, i in keys:
+            v = [r["mre_percent"] for r in rows if (r["n"], r["method"], r["interp"]) == (n, m, i)]
+            means.append(f"**{np.mean(v):.3f}**")
+        lines += ["| mean | " + " | ".join(means) + " |", ""]
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("acquisition", help="MRE of adaptive acquisition per material, budget, method, "
+                       "interpolation (full grid)")
+    p.add_argument("--materials", nargs="*", help="library names (default: the ten Kurt materials)")
+    p.add_argument("--n", type=int, nargs="+", default=[8911, 18721])
+    p.add_argument("--methods", nargs="+", choices=("slices", "ref2"), default=["slices", "ref2"])
+    p.add_argument("--interp", nargs="+", choices=("linear", "pchip"), default=["linear", "pchip"])
+    p.add_argument("--table", help="placement table (default: the paper's Table 1)")
+    p.add_argument("--out", default="studies/acquisition")
+    p.set_defaults(func=run)
