@@ -59,6 +59,7 @@ FAULT_KINDS = {
 }
 MAX_LINE = 1 << 16  # bytes; a protocol line is far shorter
 MAX_BATCH = 100_000  # pairs per MEASURE request
+EVAL_BLOCK = 64  # pairs per BRDF evaluation (a multiple of any SIMD width)
 
 
 class DeviceError(Exception):
@@ -223,14 +224,20 @@ class SimulatedDevice:
         return {"faults_injected": dict(self._injected), "requests_answered": self._answered}
 
     def clean_values(self, directions) -> np.ndarray:
-        """Noise-free values (B, 3) at the physical samples of ``directions``, 1/sr."""
+        """Noise-free values (B, 3) at the physical samples of ``directions``, 1/sr.
+
+        Always evaluated in padded blocks of :data:`EVAL_BLOCK` pairs: XLA computes a lone
+        pair and a pair inside a vector-width block with different instructions (the last
+        bits differ), so a fixed block makes a sample's value independent of the requests it
+        arrives in (one at a time, in batches, over TCP).
+        """
         from slicejax.brdf import evaluate
 
         c = canonical_pairs(directions)
         b = len(c)
-        size = 1 << max(0, math.ceil(math.log2(max(b, 1))))  # power-of-two pads: few compiles
+        size = -(-max(b, 1) // EVAL_BLOCK) * EVAL_BLOCK
         pad = np.concatenate([c, np.zeros((size - b, 4))]) if size > b else c
-        return np.asarray(evaluate(self._brdf, pad, chunk=size)[:b], np.float64)
+        return np.asarray(evaluate(self._brdf, pad, chunk=EVAL_BLOCK)[:b], np.float64)
 
     def _advance_clock(self, directions) -> None:
         # Independent scalar implementation of the profile's physics (the planner's is
@@ -422,7 +429,8 @@ class TcpDevice:
                     raise ValueError
             except (ValueError, IndexError):
                 self._drop()
-                raise DeviceProtocolError(f"tcp://{self.host}:{self.port}: bad value line {' '.join(f)[:60]!r}") from None
+                raise DeviceProtocolError(
+                    f"tcp://{self.host}:{self.port}: bad value line {' '.join(f)[:60]!r}") from None
         return Reading(vals, status)
 
     def clock(self) -> float | None:
@@ -516,10 +524,10 @@ def from_uri(uri: str):
         return SimulatedDevice(
             name,
             noise=_num(uri, "noise", p.get("noise", "0")),
-            seed=_num(uri, "seed", p.get("seed", "0"), int, None),
+            seed=_num(uri, "seed", p.get("seed", "0"), int, 0),
             latency=_num(uri, "latency", p.get("latency", "0")),
             faults=parse_faults(p.get("faults", "")),
-            fault_seed=_num(uri, "fault_seed", p["fault_seed"], int, None) if "fault_seed" in p else None,
+            fault_seed=_num(uri, "fault_seed", p["fault_seed"], int, 0) if "fault_seed" in p else None,
             dead_after=_num(uri, "dead_after", p["dead_after"], int, 0) if "dead_after" in p else None,
             profile=profile,
         )

@@ -11,8 +11,11 @@ sample is assigned to a slice through it (greedy set cover: the slice holding th
 unassigned pending samples first), the samples of a slice are visited as one continuous
 sweep along it (axial/diagonal slices: phi_i and phi_v turn together; a periodic slice is
 opened at its largest gap so the sweep never crosses it; horizontal slices: theta_v runs
-monotonically), and slices are chained greedily: from where the axes are, the slice whose
-nearer end is reached fastest, swept from that end. Directions are given in the slice's own
+monotonically), and the sweeps are chained greedily (from where the axes are, the sweep
+whose nearer end is reached fastest, swept from that end), then improved by 2-opt (reverse a
+stretch of the chain, and each sweep in it, while that shortens the move time), and last by
+2-opt on the samples themselves (batches up to 1500 samples), which may cut a sweep across a
+wide gap of its slice where visiting other samples in between is faster. Directions are given in the slice's own
 coordinates (the orientation in which the device drives that sweep; reciprocal images are
 the same sample, design.md decision 1) with phi = 0 where theta = 0.
 
@@ -73,7 +76,7 @@ __all__ = [
 
 PLAN_FORMAT = "slicejax-plan"
 PLAN_VERSION = 1
-ORDERING = "slice-sweep-greedy-chain/1"
+ORDERING = "slice-sweeps-greedy-2opt/1"
 DEFAULT_ESTIMATE_MATERIAL = "kurt-brushed-aluminium"
 
 
@@ -235,6 +238,70 @@ def _cost_to(profile: DeviceProfile, pos: np.ndarray, targets: np.ndarray) -> np
     return move_seconds(profile, _axis_distance(profile, pos[None], t))
 
 
+def _pair_costs(profile: DeviceProfile, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Symmetric move time (seconds) between every direction pair of ``a`` (S, 4) and of
+    ``b`` (T, 4): an azimuth counts for nothing where either end has theta = 0 (the hold
+    rule of :func:`axis_positions`, made symmetric so that reversing a stretch of the chain
+    does not change its cost)."""
+    d = _axis_distance(profile, a[:, None, :], b[None, :, :])
+    for th, ph in ((0, 1), (2, 3)):
+        free = (a[:, None, th] == 0) | (b[None, :, th] == 0)
+        d[..., ph] = np.where(free, 0.0, d[..., ph])
+    return move_seconds(profile, d)
+
+
+MAX_2OPT_NODES = 1500  # sweeps or samples; a (2K)^2 cost matrix is 72 MB at this size
+MAX_2OPT_PASSES = 50
+
+
+def _two_opt(profile: DeviceProfile, start: np.ndarray, S: np.ndarray, E: np.ndarray | None = None):
+    """Improve a chain of sweeps (first directions ``S``, last directions ``E``, (K, 4),
+    in chain order) by 2-opt moves: reversing a stretch of the chain reverses each sweep in
+    it. ``E=None`` means single samples (a sweep's first is its last). Returns (order,
+    flipped) with order a permutation of range(K). The start position is fixed and the
+    chain is open (no return)."""
+    K = len(S)
+    order = np.arange(K)
+    flip = np.zeros(K, bool)
+    if K < 2 or K > MAX_2OPT_NODES:
+        return order, flip
+    single = E is None
+    pts = S if single else np.concatenate([S, E])  # endpoint ids: k (first), K + k (last)
+    C = _pair_costs(profile, pts, pts)
+    c0 = _pair_costs(profile, start[None], pts)[0]
+
+    def ends():
+        if single:
+            return order, order
+        return np.where(flip, order + K, order), np.where(flip, order, order + K)
+
+    first, last = ends()  # endpoint entered first / left last at each chain position
+    for _ in range(MAX_2OPT_PASSES):
+        improved = False
+        for i in range(K):
+            js = np.arange(i, K)
+            nxt = first[np.minimum(js + 1, K - 1)]
+            has_next = js + 1 < K
+            # reversing positions i..j: enter at last[j], leave through first[i]
+            if i == 0:
+                old_in, new_in = c0[first[0]], c0[last[js]]
+            else:
+                old_in, new_in = C[last[i - 1], first[i]], C[last[i - 1], last[js]]
+            old_out = np.where(has_next, C[last[js], nxt], 0.0)
+            new_out = np.where(has_next, C[first[i], nxt], 0.0)
+            delta = new_in + new_out - old_in - old_out
+            j = int(np.argmin(delta))
+            if delta[j] < -1e-9:
+                jj = i + j
+                order[i:jj + 1] = order[i:jj + 1][::-1].copy()
+                flip[i:jj + 1] = ~flip[i:jj + 1][::-1]
+                first, last = ends()
+                improved = True
+        if not improved:
+            break
+    return order, flip
+
+
 def order_batch(placement: Placement, ids, start, profile: DeviceProfile) -> BatchOrder:
     """The travel-optimised measurement order of a batch (module docstring).
 
@@ -257,26 +324,41 @@ def order_batch(placement: Placement, ids, start, profile: DeviceProfile) -> Bat
     sweeps = _cover(ix, pend)
     firsts = np.stack([d[0] for _, d in sweeps])
     lasts = np.stack([d[-1] for _, d in sweeps])
+    # greedy chain: from where the axes are, the sweep whose nearer end is reached fastest
     left = np.ones(len(sweeps), bool)
     pos = start
-    out_u, out_d = [], []
+    chain, flipped = [], []
     for _ in range(len(sweeps)):
         cf = np.where(left, _cost_to(profile, pos, firsts), np.inf)
         cl = np.where(left, _cost_to(profile, pos, lasts), np.inf)
         i_f, i_l = int(np.argmin(cf)), int(np.argmin(cl))
-        rev = cl[i_l] < cf[i_f]
+        rev = bool(cl[i_l] < cf[i_f])
         s = i_l if rev else i_f
-        u, d = sweeps[s]
-        if rev:
-            u, d = u[::-1], d[::-1]
         left[s] = False
+        chain.append(s)
+        flipped.append(rev)
+        d = sweeps[s][1][::-1] if rev else sweeps[s][1]
+        pos = axis_positions(pos, d)[-1]
+    chain, flipped = np.array(chain), np.array(flipped)
+    # then 2-opt on the chain (reversing a stretch reverses its sweeps)
+    S = np.where(flipped[:, None], lasts[chain], firsts[chain])
+    E = np.where(flipped[:, None], firsts[chain], lasts[chain])
+    perm, flip2 = _two_opt(profile, start, S, E)
+    out_u, out_d = [], []
+    for k, f in zip(perm, flip2):
+        u, d = sweeps[chain[k]]
+        if flipped[k] != f:
+            u, d = u[::-1], d[::-1]
         out_u.append(u)
         out_d.append(d)
-        pos = axis_positions(pos, d)[-1]
     u = np.concatenate(out_u)
     d = np.concatenate(out_d)
+    # finally 2-opt on the samples themselves: a sweep across a wide gap of its slice may be
+    # cut where visiting a neighbouring slice's samples in between is faster
+    perm, _ = _two_opt(profile, start, d)
+    u, d = u[perm], d[perm]
     assert len(u) == len(ids) and len(np.unique(u)) == len(u)
-    return BatchOrder(u, d, pos, len(sweeps))
+    return BatchOrder(u, d, axis_positions(start, d)[-1], len(sweeps))
 
 
 def naive_order(placement: Placement, ids) -> BatchOrder:
@@ -324,8 +406,10 @@ class Plan:
         """sha256 of what decides the measurements (not the estimate or the file's path):
         a journal written for one plan is only resumed with a plan of equal fingerprint."""
         prof = {k: v for k, v in self.profile.to_dict().items() if k != "path"}
-        core = {"n": self.n, "placement": self.placement.__dict__,
-                "algorithm": self.algorithm.to_dict(), "ordering": self.ordering,
+        # numbers normalised so that a hand-edited 28 and a written 28.0 are the same plan
+        pl = {k: (v if isinstance(v, bool) else float(v)) for k, v in self.placement.__dict__.items()}
+        al = {"k": float(self.algorithm.k), "p1": int(self.algorithm.p1), "p2": int(self.algorithm.p2)}
+        core = {"n": int(self.n), "placement": pl, "algorithm": al, "ordering": self.ordering,
                 "profile": prof, "initial": np.asarray(self.initial_directions).tolist()}
         return hashlib.sha256(json.dumps(core, sort_keys=True).encode()).hexdigest()
 
@@ -422,7 +506,7 @@ def make_plan(n: int, placement: Placement, table: str = "",
     return Plan(
         n=n, placement=placement, algorithm=algo, n0=st.n0,
         initial_directions=init.directions, profile=profile, table=table, estimate=est,
-        created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        created=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
     )
 
 

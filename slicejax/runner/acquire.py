@@ -1,0 +1,447 @@
+"""The hardware runner: a plan, a device and a journal in, a measured table out.
+
+The runner drives the same pure :func:`slicejax.sampling.step` that the simulation runs in
+a ``lax.while_loop``, from a host loop (:class:`HostSampler`): the pending batch is ordered
+for travel (:func:`slicejax.runner.plan.order_batch`), measured request by request, every
+reading journaled (:class:`slicejax.runner.journal.Journal`) before the next request, and
+the batch's values handed to ``step`` for the next batch.
+
+Resume is a replay: the journaled values are fed batch by batch through the same ``step``,
+which reproduces the sampler state exactly; inside the batch that was interrupted the
+journaled samples are a prefix of the batch's (deterministic) order, and the run continues
+with the rest. With a device whose readings depend only on the sample (the simulated
+device's noise is a function of (seed, sample)), a run killed any number of times and
+resumed writes the same journal as one that was never interrupted.
+
+Reliability rules:
+
+* device errors (timeouts, dropped connections) are retried ``retries`` times with
+  exponential backoff, reopening the device each time; then the run stops cleanly, the
+  journal closed and resumable;
+* a reading that is non-finite, negative or flagged by the device is measured once more;
+  the row records whether that helped (flags in :mod:`slicejax.runner.journal`) and the
+  result reports it;
+* SIGINT (Ctrl-C) stops after the current request; a second SIGINT stops at once (the
+  write-ahead log keeps the journal safe even then).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from slicejax import sampling
+from slicejax.pipeline import AlgorithmParams, _geometry, structure_for
+from slicejax.runner.devices import DeviceError, DeviceProtocolError, Reading
+from slicejax.runner.journal import (
+    FLAG_INVALID,
+    FLAG_OK,
+    FLAG_REMEASURED,
+    Journal,
+    JournalError,
+    wal_path,
+)
+from slicejax.runner.plan import Plan, order_batch
+from slicejax.runner.profile import axis_positions
+from slicejax.slices import Placement
+
+__all__ = ["HostSampler", "AcquireOptions", "AcquireResult", "acquire"]
+
+_step_jit = jax.jit(sampling.step)
+_done_jit = jax.jit(sampling.is_done)  # one compile instead of one per primitive
+
+
+class HostSampler:
+    """The adaptive sampler (Algorithms 1-2) stepped from a host loop.
+
+    Args:
+        placement: slice placement.
+        algo: Algorithm 1's parameters.
+        n: sample budget.
+    """
+
+    def __init__(self, placement: Placement, algo: AlgorithmParams, n: int):
+        self.structure = structure_for(placement)
+        self.geom = _geometry(placement)
+        t = sampling.schedule(n, self.structure.n0, algo.k, algo.p1, algo.p2)
+        self.targets = jnp.asarray(t)
+        self.n = int(n)
+        self._n = jnp.asarray(n)
+        self.state = sampling.init(self.geom)
+        # step() gives up after P + MAX_EXTRA_ITERATIONS batches; one more for the last absorb
+        self.max_batches = len(t) + sampling.MAX_EXTRA_ITERATIONS + 2
+
+    @property
+    def dtype(self) -> str:
+        return str(self.state.values.dtype)
+
+    @property
+    def batch(self) -> int:
+        """Index of the pending batch (0 = the intersections)."""
+        return int(self.state.it)
+
+    @property
+    def done(self) -> bool:
+        return bool(_done_jit(self.state, self._n))
+
+    @property
+    def exhausted(self) -> bool:
+        return bool(self.state.exhausted)
+
+    @property
+    def measured(self) -> int:
+        return int(np.asarray(self.state.measured).sum())
+
+    def pending_ids(self) -> np.ndarray:
+        return np.flatnonzero(np.asarray(self.state.pending))
+
+    def absorb(self, ids, values) -> None:
+        """Hand the values (B, 3) measured at the pending samples ``ids`` to ``step``."""
+        ids = np.asarray(ids, np.int64)
+        pend = self.pending_ids()
+        if not np.array_equal(np.sort(ids), pend):
+            raise RuntimeError("absorb() needs exactly the pending samples")
+        table = np.zeros((self.structure.n_samples, 3), self.dtype)
+        table[ids] = np.asarray(values, np.float64)
+        self.state = _step_jit(self.geom, self.targets, self._n, self.state, jnp.asarray(table))
+
+
+@dataclass(frozen=True)
+class AcquireOptions:
+    """How the runner treats the device and the journal.
+
+    Attributes:
+        retries: retries of a failed request before the run stops.
+        backoff_s: wait before the first retry, seconds; doubles with each retry.
+        backoff_max_s: longest wait between retries, seconds.
+        request_size: direction pairs per device request.
+        fsync: fsync the journal's write-ahead log after every request.
+        progress_interval_s: seconds between progress lines on stderr (0: every request).
+    """
+
+    retries: int = 5
+    backoff_s: float = 0.5
+    backoff_max_s: float = 30.0
+    request_size: int = 1
+    fsync: bool = True
+    progress_interval_s: float = 5.0
+
+
+@dataclass
+class AcquireResult:
+    """What a call of :func:`acquire` did (its ``to_dict`` is the ``--json`` output)."""
+
+    n: int
+    budget: int
+    complete: bool
+    exhausted: bool
+    batches: int
+    journal: str
+    device: str
+    stopped: str | None = None
+    interrupted: bool = False
+    resumed: bool = False
+    replayed: int = 0
+    measured_now: int = 0
+    remeasured: int = 0
+    still_invalid: int = 0
+    invalid_rows: list = field(default_factory=list)
+    device_errors: dict = field(default_factory=dict)
+    retries: int = 0
+    seconds: float = 0.0
+    device_stats: dict = field(default_factory=dict)
+    device_clock_s: float | None = None
+    journal_notes: list = field(default_factory=list)
+    flags_total: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["rate_per_s"] = self.measured_now / self.seconds if self.seconds > 0 else None
+        return d
+
+
+class _Stop(Exception):
+    """Ends the measuring loop cleanly (reason in args[0])."""
+
+
+def _fmt_eta(s: float) -> str:
+    if not math.isfinite(s):
+        return "?"
+    s = int(round(s))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+class _Runner:
+    def __init__(self, plan: Plan, device, uri: str, opts: AcquireOptions, log):
+        self.plan, self.device, self.uri, self.opts, self.log = plan, device, uri, opts, log
+        self.is_open = False
+        self.stop_requested = False
+        self.errors: dict[str, int] = {}
+        self.retries = 0
+
+    # -- device with retries
+    def _sleep(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        for _ in range(100000):  # bounded: wakes every 50 ms to notice Ctrl-C
+            left = end - time.monotonic()
+            if left <= 0 or self.stop_requested:
+                return
+            time.sleep(min(left, 0.05))
+
+    def request(self, directions: np.ndarray) -> Reading:
+        o = self.opts
+        for attempt in range(o.retries + 1):
+            try:
+                if not self.is_open:
+                    self.device.open()
+                    self.is_open = True
+                r = self.device.measure(directions)
+                v = np.asarray(r.values, np.float64).reshape(-1, 3)
+                s = np.asarray(r.status, np.int64).reshape(-1)
+                if len(v) != len(directions) or len(s) != len(directions):
+                    raise DeviceProtocolError(f"device answered {len(v)} values for {len(directions)} pairs")
+                return Reading(v, s)
+            except DeviceError as e:
+                kind = type(e).__name__
+                self.errors[kind] = self.errors.get(kind, 0) + 1
+                try:
+                    self.device.close()
+                except Exception:  # noqa: BLE001 - closing a broken device may fail any way
+                    pass
+                self.is_open = False
+                if attempt == o.retries:
+                    raise _Stop(f"device failed {o.retries + 1} times in a row; last: {e}") from None
+                wait = min(o.backoff_s * 2**attempt, o.backoff_max_s)
+                self.log(f"acquire: device error ({e}); retry {attempt + 1}/{o.retries} in {wait:.2g} s")
+                self.retries += 1
+                self._sleep(wait)
+                if self.stop_requested:
+                    raise _Stop("interrupted") from None
+            except DeviceProtocolError as e:
+                raise _Stop(f"device protocol: {e}") from None
+        raise AssertionError("unreachable")
+
+    def measure(self, directions: np.ndarray):
+        """Values (B, 3), flags (B,) and (row-local index, first, second) of still-bad
+        readings; invalid readings are measured once more."""
+        r = self.request(directions)
+        v = r.values.copy()
+        bad = (r.status != 0) | ~np.all(np.isfinite(v), axis=1) | np.any(v < 0, axis=1)
+        flags = np.full(len(v), FLAG_OK, np.int64)
+        still = []
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            r2 = self.request(directions[idx])
+            bad2 = (r2.status != 0) | ~np.all(np.isfinite(r2.values), axis=1) | np.any(r2.values < 0, axis=1)
+            for j, i in enumerate(idx):
+                if bad2[j]:
+                    flags[i] = FLAG_INVALID
+                    still.append((int(i), v[i].tolist(), r2.values[j].tolist()))
+                    # keep the sampler defined: a non-finite reading counts as 0, a negative
+                    # one as its clipped value; the flag tells reconstruct users which rows
+                    x = r2.values[j]
+                    v[i] = np.where(np.isfinite(x), np.maximum(x, 0.0), 0.0)
+                else:
+                    flags[i] = FLAG_REMEASURED
+                    v[i] = r2.values[j]
+        return v, flags, still
+
+
+def _journal_attrs(plan: Plan, plan_path: str, uri: str, sampler: HostSampler) -> dict:
+    return {
+        "placement": dict(plan.placement.__dict__),
+        "algorithm": {"n": plan.n, **plan.algorithm.to_dict()},
+        "plan": {"path": str(plan_path), "fingerprint": plan.fingerprint(), "ordering": plan.ordering,
+                 "profile": plan.profile.name},
+        "device": uri,
+        "source": uri.split("?")[0][4:] if uri.startswith("sim:") else uri,
+        "sampler": {"dtype": sampler.dtype, "jax": jax.__version__,
+                    "x64": bool(jax.config.read("jax_enable_x64"))},
+        "command": "slicejax acquire",
+    }
+
+
+def acquire(plan: Plan, device, journal_path, *, uri: str = "", plan_path: str = "",
+            resume: bool = False, options: AcquireOptions = AcquireOptions(),
+            log=None) -> AcquireResult:
+    """Run (or resume) a plan on a device, journaling every reading.
+
+    Args:
+        plan: the acquisition plan.
+        device: an object speaking the device protocol (:mod:`slicejax.runner.devices`).
+        journal_path: the RUN.h5 journal.
+        uri: the device's URI (recorded in the journal).
+        plan_path: the plan's file (recorded).
+        resume: continue an existing journal (a missing one is started).
+        options: retries, backoff, request size, fsync, progress.
+        log: a function taking one line (default: stderr).
+
+    Returns:
+        An :class:`AcquireResult`; ``complete`` is False when the run stopped (device
+        failure or interrupt) with the journal closed and resumable.
+
+    Raises:
+        JournalError: the journal exists (without ``resume``), belongs to another plan, or
+            does not follow this plan.
+    """
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    t0 = time.monotonic()
+    placement = plan.placement
+    st = structure_for(placement)
+    sampler = HostSampler(placement, plan.algorithm, plan.n)
+    attrs = _journal_attrs(plan, plan_path, uri, sampler)
+    exists = journal_path is not None and (
+        Path(journal_path).exists() or wal_path(journal_path).exists())
+    if resume and exists:
+        journal = Journal.resume(journal_path, fsync=options.fsync)
+        jp = journal.attrs.get("plan")
+        fp = jp.get("fingerprint") if isinstance(jp, dict) else None
+        if fp != plan.fingerprint():
+            journal.close(journal.attrs.get("journal_state", "stopped"))
+            raise JournalError(f"--journal {journal_path} was written for another plan "
+                               f"(fingerprint {str(fp)[:12]}, this plan {plan.fingerprint()[:12]})")
+        old = journal.attrs.get("sampler", {})
+        if isinstance(old, dict) and (old.get("dtype"), old.get("x64")) != (sampler.dtype, attrs["sampler"]["x64"]):
+            log(f"acquire: warning: the journal was written with sampler dtype {old.get('dtype')}, "
+                f"now {sampler.dtype}; the replay may not follow it")
+        for note in journal.notes:
+            log(f"acquire: journal: {note}")
+    else:
+        if resume:
+            log(f"acquire: {journal_path}: no journal yet, starting one")
+        journal = Journal.create(journal_path, attrs, fsync=options.fsync)
+
+    runner = _Runner(plan, device, uri, options, log)
+    res = AcquireResult(n=len(journal), budget=plan.n, complete=False, exhausted=False, batches=0,
+                        journal=str(journal_path), device=uri, resumed=bool(resume and exists),
+                        journal_notes=list(journal.notes))
+    rows = journal.rows()
+    row_ids = st.sample_ids(rows.directions) if len(rows) else np.zeros(0, np.int64)
+    cursor = 0
+    pos = np.asarray(plan.profile.home, np.float64)
+    initial_ids = st.sample_ids(plan.initial_directions)
+
+    old_handler = None
+    if threading.current_thread() is threading.main_thread():
+        def on_sigint(signum, frame):
+            if runner.stop_requested:
+                raise KeyboardInterrupt
+            runner.stop_requested = True
+            log("acquire: interrupt: stopping after the current sample (Ctrl-C again to stop now)")
+
+        old_handler = signal.signal(signal.SIGINT, on_sigint)
+
+    last_progress = time.monotonic()
+    measured_at_start = len(journal)
+    state = "stopped"
+    try:
+        for _ in range(sampler.max_batches):
+            if sampler.done:
+                break
+            b = sampler.batch
+            ids = sampler.pending_ids()
+            if b == 0:
+                order_ids, order_dirs = initial_ids, np.asarray(plan.initial_directions, np.float64)
+                if not np.array_equal(np.sort(order_ids), ids):
+                    raise JournalError("the plan's initial directions are not the sampler's first batch")
+            else:
+                o = order_batch(placement, ids, pos, plan.profile)
+                order_ids, order_dirs = o.ids, o.directions
+            # journaled rows of this batch (a replay), then the rest of its order
+            k = 0
+            while cursor + k < len(rows) and rows.step[cursor + k] == b:  # ends at the journal's end
+                k += 1
+            done_ids = row_ids[cursor:cursor + k]
+            if np.any(done_ids < 0) or len(np.unique(done_ids)) != k or not np.all(np.isin(done_ids, ids)):
+                raise JournalError(f"--journal {journal_path}: rows {cursor}..{cursor + k - 1} are not samples "
+                                   f"of batch {b} of this plan (another slicejax version or JAX precision?)")
+            values = np.zeros((len(ids), 3))
+            where = {int(u): i for i, u in enumerate(ids)}
+            for j in range(k):
+                values[where[int(done_ids[j])]] = rows.values[cursor + j]
+            todo = ~np.isin(order_ids, done_ids)
+            if todo.any() and cursor + k < len(rows):
+                raise JournalError(f"--journal {journal_path}: batch {b} is incomplete but later rows follow "
+                                   f"(row {cursor + k})")
+            cursor += k
+            res.replayed += k
+            t_ids, t_dirs = order_ids[todo], order_dirs[todo]
+            rs = max(1, int(options.request_size))
+            for s in range(0, len(t_ids), rs):
+                d = t_dirs[s:s + rs]
+                v, flags, still = runner.measure(d)
+                journal.append(d, v, b, flags)
+                for i, u in enumerate(t_ids[s:s + rs]):
+                    values[where[int(u)]] = v[i]
+                res.remeasured += int(np.sum(flags == FLAG_REMEASURED))
+                for i, first, second in still:
+                    res.still_invalid += 1
+                    if len(res.invalid_rows) < 100:
+                        res.invalid_rows.append({"row": len(journal) - len(d) + i, "direction": d[i].tolist(),
+                                                 "first": first, "second": second})
+                now = time.monotonic()
+                if now - last_progress >= options.progress_interval_s or s + rs >= len(t_ids):
+                    last_progress = now
+                    got = len(journal) - measured_at_start
+                    rate = got / max(now - t0, 1e-9)
+                    eta = (plan.n - len(journal)) / rate if rate > 0 else math.inf
+                    log(f"acquire: {len(journal)}/{plan.n} samples ({100 * len(journal) / plan.n:.1f} %), "
+                        f"batch {b}, {rate:.2f} samples/s, ETA {_fmt_eta(eta)}")
+                if runner.stop_requested:
+                    raise _Stop("interrupted")
+            sampler.absorb(ids, values)
+            pos = axis_positions(pos, order_dirs)[-1]
+            res.batches = sampler.batch
+        if cursor != len(rows):
+            raise JournalError(f"--journal {journal_path}: {len(rows) - cursor} rows beyond the end of the plan")
+        if sampler.done:
+            state = "complete"
+            res.complete = True
+            res.exhausted = sampler.exhausted
+            if res.exhausted:
+                log(f"acquire: no candidate left after {sampler.measured} samples; "
+                    f"the placement cannot hold n={plan.n}")
+    except _Stop as e:
+        res.stopped = str(e.args[0])
+        res.interrupted = res.stopped == "interrupted"
+        log(f"acquire: stopped: {res.stopped}; {len(journal)} samples journaled in {journal_path} "
+            f"(continue with --resume)")
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
+        res.n = len(journal)
+        res.measured_now = len(journal) - measured_at_start
+        res.device_errors = dict(runner.errors)
+        res.retries = runner.retries
+        for name in ("clock", "stats"):
+            fn = getattr(device, name, None)
+            if fn is not None:
+                try:
+                    val = fn()
+                except Exception:  # noqa: BLE001 - optional diagnostics must not mask the result
+                    val = None
+                if name == "clock":
+                    res.device_clock_s = val
+                elif val:
+                    res.device_stats = val
+        if runner.is_open:
+            try:
+                device.close()
+            except Exception:  # noqa: BLE001
+                pass
+        flags = journal.rows().flag
+        res.flags_total = {"remeasured": int(np.sum(flags == FLAG_REMEASURED)),
+                           "still_invalid": int(np.sum(flags == FLAG_INVALID))}
+        journal.close(state, stop_reason=res.stopped or "",
+                      invalid={"remeasured": res.remeasured, "still_invalid": res.still_invalid})
+        res.seconds = time.monotonic() - t0
+    return res

@@ -1,0 +1,240 @@
+"""Commands of the runner: ``slicejax plan``, ``slicejax acquire``, ``slicejax device-emulator``.
+
+Registered into the main parser by :func:`register` (``slicejax.cli._COMMAND_MODULES``).
+Errors of the input (files, URIs, options) are re-raised as ``slicejax.cli.UserError`` so
+the CLI prints one line and exits 2. ``acquire`` exits 0 when the run is complete, 1 when
+it stopped on a device failure (journal intact, ``--resume`` continues), 130 on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+__all__ = ["register"]
+
+EXIT_DEVICE_FAILED = 1
+EXIT_INTERRUPTED = 130
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _user_error(e: Exception):
+    from slicejax.cli import UserError
+
+    return UserError(" ".join(str(e).split()))
+
+
+def _runner_errors() -> tuple[type[BaseException], ...]:
+    from slicejax.runner.devices import DeviceURIError
+    from slicejax.runner.journal import JournalError
+    from slicejax.runner.plan import PlanError
+    from slicejax.runner.profile import ProfileError
+
+    return (DeviceURIError, JournalError, PlanError, ProfileError)
+
+
+def _emit(args, obj: dict, text: str) -> None:
+    if getattr(args, "json", False):
+        print(json.dumps(obj))
+    else:
+        print(text)
+
+
+# --------------------------------------------------------------------------- plan
+
+
+def cmd_plan(args) -> int:
+    from slicejax.cli import UserError
+    from slicejax.pipeline import AlgorithmParams, structure_for
+    from slicejax.runner import plan as planmod
+    from slicejax.runner.profile import load_profile
+    from slicejax.slices import Placement
+
+    try:
+        if args.show:
+            if args.n is not None or args.out:
+                raise UserError("--show PLAN takes no --n or --out")
+            p = planmod.read_plan(args.show)
+            _emit(args, {**p.summary(), "path": args.show, "estimate": p.estimate}, planmod.describe(p))
+            return 0
+        if args.n is None or not args.out:
+            raise UserError("give --n N and --out PLAN.(json|h5), or --show PLAN")
+        if args.n <= 0:
+            raise UserError(f"--n {args.n}: the budget must be a positive number of samples")
+        if not str(args.out).lower().endswith((".json", ".h5", ".hdf5")):
+            raise UserError(f"--out {args.out}: a plan is .json or .h5")
+        table = ""
+        if args.e_s is None and args.a_s is None:
+            from slicejax.io.tables import placement_for
+
+            e_s, a_s, table = placement_for(args.n, args.table)
+        elif args.e_s is None or args.a_s is None:
+            raise UserError("give both --e-s and --a-s, or neither (then the placement table decides)")
+        else:
+            e_s, a_s = args.e_s, args.a_s
+        placement = Placement(e_s=e_s, a_s=a_s, theta_max=args.theta_max, min_step=args.min_step)
+        st = structure_for(placement)
+        if args.n < st.n0:
+            raise UserError(f"--n {args.n} is smaller than n0 = {st.n0} (the slice intersections of "
+                            f"e_s={e_s:g}, a_s={a_s:g})")
+        profile = load_profile(args.device_profile)
+        algo = AlgorithmParams(args.k, args.p1, args.p2)
+        material = None if args.no_estimate else args.estimate_material
+        if material:
+            from slicejax.io.sources import resolve
+
+            resolve(material=material)  # fail early, one line, on an unknown name
+        _log(f"plan: n={args.n}, e_s={e_s:g}, a_s={a_s:g}, n0={st.n0}"
+             + (f" (placement from {table})" if table else "")
+             + (f"; estimating on {material} with {profile.name}" if material else ""))
+
+        def progress(sampler):
+            _log(f"  estimate: {sampler.measured}/{args.n} samples, batch {sampler.batch}")
+
+        p = planmod.make_plan(args.n, placement, table, algo, profile, material, progress)
+        planmod.write_plan(p, args.out)
+        _log(f"  wrote {args.out}")
+        _emit(args, {**p.summary(), "path": str(args.out)}, planmod.describe(p))
+        return 0
+    except _runner_errors() as e:
+        raise _user_error(e) from None
+
+
+# --------------------------------------------------------------------------- acquire
+
+
+def cmd_acquire(args) -> int:
+    from slicejax.cli import UserError
+    from slicejax.runner import devices
+    from slicejax.runner.acquire import AcquireOptions, acquire
+    from slicejax.runner.plan import read_plan
+
+    try:
+        if args.retries < 0 or args.backoff < 0 or args.request_size < 1:
+            raise UserError("--retries and --backoff must be >= 0 and --request-size >= 1")
+        plan = read_plan(args.plan)
+        device = devices.from_uri(args.device)
+        opts = AcquireOptions(retries=args.retries, backoff_s=args.backoff, request_size=args.request_size,
+                              fsync=not args.no_fsync, progress_interval_s=args.progress_interval)
+        _log(f"acquire: {args.plan} (n={plan.n}, e_s={plan.placement.e_s:g}, a_s={plan.placement.a_s:g}) "
+             f"on {args.device} -> {args.journal}" + (" (resume)" if args.resume else ""))
+        res = acquire(plan, device, args.journal, uri=args.device, plan_path=args.plan, resume=args.resume,
+                      options=opts)
+    except _runner_errors() as e:
+        raise _user_error(e) from None
+    d = res.to_dict()
+    text = (f"{args.journal}: {res.n}/{res.budget} samples, "
+            + ("complete" if res.complete else f"stopped ({res.stopped})")
+            + f"; this session {res.measured_now} measured, {res.replayed} replayed, "
+              f"{res.remeasured} re-measured, {res.still_invalid} still invalid, {res.retries} retries")
+    _emit(args, d, text)
+    if res.complete:
+        return 0
+    return EXIT_INTERRUPTED if res.interrupted else EXIT_DEVICE_FAILED
+
+
+# --------------------------------------------------------------------------- emulator
+
+
+def cmd_emulator(args) -> int:
+    from slicejax.cli import UserError
+    from slicejax.runner import devices
+    from slicejax.runner.emulator import HOST, run_emulator
+
+    if not 0 <= args.port <= 65535:
+        raise UserError(f"--port {args.port}: must be in 0..65535 (0 picks a free port)")
+    try:
+        profile = None
+        if args.profile:
+            from slicejax.runner.profile import load_profile
+
+            profile = load_profile(args.profile)
+        faults = devices.parse_faults(args.faults or "")
+        if args.noise < 0 or args.latency < 0 or args.seed < 0 or (args.fault_seed or 0) < 0:
+            raise UserError("--noise, --latency, --seed and --fault-seed must be >= 0")
+        dev = devices.SimulatedDevice(args.material, noise=args.noise, seed=args.seed, latency=args.latency,
+                                      faults=faults, fault_seed=args.fault_seed, dead_after=args.dead_after,
+                                      profile=profile)
+    except _runner_errors() as e:
+        raise _user_error(e) from None
+
+    def ready(emu):
+        info = {"host": HOST, "port": emu.port, "material": dev.material, "protocol": devices.PROTOCOL_VERSION,
+                "uri": f"tcp://{HOST}:{emu.port}"}
+        _log(f"device-emulator: {dev.material} on tcp://{HOST}:{emu.port} (protocol {devices.PROTOCOL_VERSION})")
+        if args.json:
+            print(json.dumps(info), flush=True)
+
+    try:
+        emu = run_emulator(dev, args.port, args.idle_timeout, args.max_seconds, on_ready=ready)
+    except OSError as e:
+        raise UserError(f"--port {args.port}: cannot listen on {HOST} ({e.strerror or e})") from None
+    _log(f"device-emulator: served {emu.connections} connections, {emu.requests} requests")
+    return 0
+
+
+# --------------------------------------------------------------------------- parsers
+
+
+def register(sub) -> None:
+    """Add ``plan``, ``acquire`` and ``device-emulator`` to the CLI's subparsers."""
+    p = sub.add_parser("plan", help="acquisition plan: placement, parameters, initial directions "
+                       "in measurement order, time estimate on a device profile")
+    p.add_argument("--n", type=int, help="sample budget")
+    p.add_argument("--table", help="placement table (CSV or TOML); default studies/placement/table1.csv, "
+                   "else the paper's Table 1")
+    p.add_argument("--e-s", type=float, dest="e_s", help="elevation step, degrees (instead of the table)")
+    p.add_argument("--a-s", type=float, dest="a_s", help="azimuthal step, degrees (instead of the table)")
+    p.add_argument("--theta-max", type=float, default=80.0, help="maximal elevation, degrees (default 80)")
+    p.add_argument("--min-step", type=float, default=0.5, help="shortest interval split, degrees (default 0.5)")
+    p.add_argument("--k", type=float, default=0.9, help="Algorithm 1's k (default 0.9)")
+    p.add_argument("--p1", type=int, default=5, help="Algorithm 1's p1 (default 5)")
+    p.add_argument("--p2", type=int, default=5, help="Algorithm 1's p2 (default 5)")
+    p.add_argument("--device-profile", metavar="PROFILE.toml",
+                   help="device profile (default configs/devices/generic-4axis.toml)")
+    p.add_argument("--estimate-material", default="kurt-brushed-aluminium",
+                   help="material of the simulated run that prices the adaptive batches "
+                        "(default kurt-brushed-aluminium)")
+    p.add_argument("--no-estimate", action="store_true", help="skip the time estimate")
+    p.add_argument("--out", metavar="PLAN.(json|h5)", help="plan file to write")
+    p.add_argument("--show", metavar="PLAN", help="print an existing plan instead")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("acquire", help="run a plan on a device, journaled and resumable")
+    p.add_argument("plan", metavar="PLAN", help="plan file (slicejax plan --out)")
+    p.add_argument("--device", required=True, metavar="URI",
+                   help="sim:MATERIAL[?noise=σ&seed=s&latency=S&faults=kind:p,...] or tcp://HOST:PORT")
+    p.add_argument("--journal", required=True, metavar="RUN.h5", help="measurement journal (RUN.h5 layout)")
+    p.add_argument("--resume", action="store_true", help="continue the journal (starts it when missing)")
+    p.add_argument("--retries", type=int, default=5, help="retries of a failed device request (default 5)")
+    p.add_argument("--backoff", type=float, default=0.5,
+                   help="seconds before the first retry, doubling each time (default 0.5)")
+    p.add_argument("--request-size", type=int, default=1, help="direction pairs per device request (default 1)")
+    p.add_argument("--no-fsync", action="store_true",
+                   help="do not fsync the journal after each request (survives a killed process, "
+                        "not a power cut)")
+    p.add_argument("--progress-interval", type=float, default=5.0,
+                   help="seconds between progress lines on stderr (default 5)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_acquire)
+
+    p = sub.add_parser("device-emulator", help="serve a simulated device over the TCP line protocol "
+                       "on 127.0.0.1 (tests, demos)")
+    p.add_argument("--port", type=int, required=True, help="TCP port on 127.0.0.1 (0: a free one, reported)")
+    p.add_argument("--material", required=True, help="library material, material .toml or .bsdf file")
+    p.add_argument("--noise", type=float, default=0.0, help="relative noise sigma (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--latency", type=float, default=0.0, help="seconds per request (default 0)")
+    p.add_argument("--faults", help="kind:probability,... (kinds: timeout, drop, nan, negative)")
+    p.add_argument("--fault-seed", type=int, help="seed of the fault draws (default: --seed)")
+    p.add_argument("--dead-after", type=int, help="requests answered before an outage")
+    p.add_argument("--profile", help="device profile TOML: keep a virtual clock (CLOCK command)")
+    p.add_argument("--idle-timeout", type=float, default=300.0,
+                   help="seconds without a client before exiting (default 300)")
+    p.add_argument("--max-seconds", type=float, default=86400.0, help="lifetime in seconds (default 86400)")
+    p.add_argument("--json", action="store_true", help="print {host, port, uri} on stdout when listening")
+    p.set_defaults(func=cmd_emulator)

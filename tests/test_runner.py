@@ -1,0 +1,436 @@
+"""The runner in-process: travel model, ordering, devices, plans, journal, faults, estimate.
+
+The subprocess tests (SIGKILL + resume, the TCP emulator) are in test_runner_process.py.
+Budgets are small (placement e_s = 28, a_s = 180, n0 = 55) to keep the run short.
+"""
+
+import json
+import math
+import os
+import signal
+
+import h5py
+import numpy as np
+import pytest
+
+from slicejax.cli import _setup_jax, main
+from slicejax.pipeline import structure_for
+from slicejax.runner import devices as D
+from slicejax.runner import journal as J
+from slicejax.runner import plan as P
+from slicejax.runner.acquire import AcquireOptions, acquire
+from slicejax.runner.profile import load_profile, move_seconds, profile_from_dict, travel
+from slicejax.slices import Placement
+
+PL = Placement(28.0, 180.0)
+N = 200
+MATERIAL = "kurt-red-velvet"
+FAST = AcquireOptions(retries=2, backoff_s=0.001, fsync=False, progress_interval_s=1e9)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _jax_cache():
+    _setup_jax()  # the persistent compilation cache main() uses: later runs recompile nothing
+
+
+@pytest.fixture(scope="module")
+def profile():
+    return load_profile()
+
+
+@pytest.fixture(scope="module")
+def plan(profile):
+    return P.make_plan(N, PL, "", profile=profile, estimate_material=MATERIAL)
+
+
+def run_cli(capsys, *argv):
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+# --------------------------------------------------------------------------- travel model
+
+
+def test_move_time_against_integrated_motion(profile):
+    """Trapezoid/triangle durations against a numerical integration of the motion
+    (accelerate at a up to v, cruise, decelerate) that shares no formula with the code."""
+    ax = profile.axes[0]
+    v, a = ax.speed_deg_s, ax.accel_deg_s2
+    dt = 5e-5
+    for d in (0.05, 0.5, v * v / a * 0.999, v * v / a * 1.001, 25.0):
+        x, vel, t = 0.0, 0.0, 0.0
+        for _ in range(10**6):  # bounded: at most 50 s of motion at dt
+            stop_dist = vel * vel / (2 * a)
+            if x + stop_dist >= d:
+                vel = max(vel - a * dt, 0.0)
+            else:
+                vel = min(vel + a * dt, v)
+            x += vel * dt
+            t += dt
+            if vel == 0.0 and x > 0:
+                break
+        dist = np.zeros(4)
+        dist[0] = d
+        # tolerance: the Euler scheme is off by a few steps dt at each change of phase
+        assert abs(float(move_seconds(profile, dist[None])[0]) - t) < 10 * dt
+
+
+def test_device_clock_matches_planner_travel(profile):
+    """The simulated device's scalar clock and the planner's vectorised travel model agree
+    on random paths (wrap-around azimuths, theta = 0 holds included)."""
+    rng = np.random.default_rng(1)
+    path = np.column_stack([rng.choice([0.0, 20.0, 40.0, 80.0], 60), rng.uniform(0, 360, 60),
+                            rng.choice([0.0, 28.0, 56.0], 60), rng.uniform(0, 360, 60)])
+    path[5] = path[4]  # a repeat: no move, no settle
+    dev = D.SimulatedDevice("lambert-grey", profile=profile)
+    dev.open()
+    for d in path:
+        dev.measure(d[None])
+    t = travel(profile, profile.home, path)
+    assert dev.clock() == pytest.approx(t.seconds, rel=1e-12)
+    assert t.settle_s == pytest.approx(profile.settle_s * 59)
+
+
+def test_profile_validation(tmp_path):
+    d = load_profile().to_dict()
+    d["axes"]["phi_v"]["speed_deg_s"] = -1
+    with pytest.raises(Exception, match="speed_deg_s = -1 must be > 0"):
+        profile_from_dict(d)
+    d = load_profile().to_dict()
+    d["warp"] = 1
+    with pytest.raises(Exception, match="unknown key 'warp'"):
+        profile_from_dict(d)
+
+
+# --------------------------------------------------------------------------- ordering
+
+
+def test_order_is_a_sweep_permutation_and_beats_naive(profile):
+    st = structure_for(PL)
+    ids = np.flatnonzero(st.initial)
+    o = P.order_batch(PL, ids, profile.home, profile)
+    assert sorted(o.ids.tolist()) == ids.tolist()
+    # each direction names its sample (possibly as the reciprocal image)
+    assert np.array_equal(st.sample_ids(o.directions), o.ids)
+    # bit-equal physical samples: the simulated device evaluates at the same angles
+    assert np.array_equal(D.canonical_pairs(o.directions), st.dirs[o.ids])
+    assert o.slices < len(ids)  # samples were grouped into sweeps
+    t_opt = travel(profile, profile.home, o.directions)
+    t_naive = travel(profile, profile.home, P.naive_order(PL, ids).directions)
+    assert t_opt.move_s < t_naive.move_s and t_opt.travel_deg < t_naive.travel_deg
+    again = P.order_batch(PL, ids[::-1], profile.home, profile)
+    assert np.array_equal(again.ids, o.ids)  # deterministic in the set
+
+
+def test_plan_estimate_reports_naive_and_optimised(plan):
+    e = plan.estimate
+    assert e["samples"] == N and e["hours"] < e["hours_naive"]
+    assert e["travel_deg"] < e["travel_deg_naive"]
+    assert sum(b["samples"] for b in e["batches"]) == N
+
+
+# --------------------------------------------------------------------------- devices
+
+
+def test_noise_is_a_function_of_seed_and_sample():
+    dev = D.SimulatedDevice("kurt-red-velvet", noise=0.05, seed=7)
+    dev.open()
+    a = np.array([[28.0, 90.0, 56.0, 270.0], [0.0, 45.0, 28.0, 10.0]])
+    recip = a[:, [2, 3, 0, 1]]
+    v1 = dev.measure(a).values
+    v2 = dev.measure(a[::-1]).values[::-1]  # other call order
+    v3 = dev.measure(recip).values  # reciprocal images are the same sample
+    assert np.array_equal(v1, v2) and np.array_equal(v1, v3)
+    clean = dev.clean_values(a)
+    assert not np.allclose(v1, clean)
+    other = D.SimulatedDevice("kurt-red-velvet", noise=0.05, seed=8)
+    other.open()
+    assert not np.array_equal(other.measure(a).values, v1)
+
+
+def test_noise_statistics():
+    """z is standard normal: mean 0, variance 1 over many samples (5 sigma bounds)."""
+    rng = np.random.default_rng(0)
+    canon = np.column_stack([rng.uniform(0, 80, 20000), rng.uniform(0, 360, 20000),
+                             rng.uniform(0, 80, 20000), rng.uniform(0, 360, 20000)])
+    z = D.noise_normals(3, canon).ravel()
+    n = len(z)
+    assert abs(z.mean()) < 5 / math.sqrt(n)
+    assert abs(z.var() - 1) < 5 * math.sqrt(2 / n)
+
+
+@pytest.mark.parametrize("uri, msg", [
+    ("foo:bar", "unknown device URI 'foo:bar'"),
+    ("sim:", "no material"),
+    ("sim:lambert-grey?nosie=0.1", "unknown parameter 'nosie'"),
+    ("sim:lambert-grey?noise=-1", "noise='-1' must be >= 0"),
+    ("sim:lambert-grey?faults=fire:0.1", "fault kind 'fire' is unknown"),
+    ("sim:lambert-grey?faults=nan:2", "probability must be in [0, 1]"),
+    ("sim:no-such-material", "'no-such-material' is not in the library"),
+    ("tcp://127.0.0.1", "expected tcp://HOST:PORT"),
+    ("tcp://127.0.0.1:99999", "expected tcp://HOST:PORT"),
+    ("tcp://127.0.0.1:5000?timeout=0", "timeout='0' must be > 0"),
+])
+def test_bad_device_uri_is_one_line_exit_2(capsys, tmp_path, plan, uri, msg):
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    rc, out, err = run_cli(capsys, "acquire", pf, "--device", uri, "--journal", tmp_path / "r.h5")
+    assert rc == 2, err
+    assert msg in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "r.h5").exists()
+
+
+# --------------------------------------------------------------------------- plans
+
+
+def test_plan_cli_json_h5_roundtrip_and_show(capsys, tmp_path):
+    rc, out, err = run_cli(capsys, "plan", "--n", 120, "--out", tmp_path / "p.json", "--json")
+    assert rc == 0, err
+    d = json.loads(out)
+    assert {"n", "e_s", "a_s", "n0", "estimated_hours", "estimated_hours_naive"} <= set(d)
+    assert (d["n"], d["e_s"], d["a_s"], d["n0"]) == (120, 28, 180, 55)  # Table 1: n <= 667
+    p = P.read_plan(tmp_path / "p.json")
+    P.write_plan(p, tmp_path / "p.h5")
+    q = P.read_plan(tmp_path / "p.h5")
+    assert q.fingerprint() == p.fingerprint() == d["fingerprint"]
+    assert np.array_equal(q.initial_directions, p.initial_directions)
+    assert q.estimate["hours"] == p.estimate["hours"]
+    rc, out, err = run_cli(capsys, "plan", "--show", tmp_path / "p.h5")
+    assert rc == 0 and "naive order" in out and "batch  0" in out
+    rc, out, _ = run_cli(capsys, "plan", "--show", tmp_path / "p.h5", "--json")
+    assert json.loads(out)["fingerprint"] == p.fingerprint()
+
+
+def _plan_variants(plan, tmp_path):
+    good = json.loads(P.write_plan(plan, tmp_path / "good.json").read_text())
+    yield "not json", "{oops", "not a JSON plan"
+    yield "list", "[1, 2]", "top level is list"
+    yield "format", json.dumps({**good, "format": "slicejax-run"}), "expected 'slicejax-plan'"
+    yield "version", json.dumps({**good, "format_version": 2}), "plan format_version 2"
+    missing = dict(good)
+    del missing["placement"]
+    yield "missing", json.dumps(missing), "missing 'placement'"
+    yield "placement", json.dumps({**good, "placement": {**good["placement"], "a_s": 7}}), "a_s = 7 must divide 360"
+    yield "n", json.dumps({**good, "n": 10}), "smaller than n0 = 55"
+    yield "n type", json.dumps({**good, "n": "many"}), "is not a positive integer budget"
+    yield "dirs shape", json.dumps({**good, "initial_directions": [[1, 2, 3]]}), "initial_directions has shape"
+    bad = [list(r) for r in good["initial_directions"]]
+    bad[0] = [1.0, 2.0, 3.0, 4.0]
+    yield "dirs", json.dumps({**good, "initial_directions": bad}), "are not the 55 slice intersections"
+    prof = json.loads(json.dumps(good["profile"]))
+    prof["axes"]["theta_i"]["accel_deg_s2"] = 0
+    yield "profile", json.dumps({**good, "profile": prof}), "accel_deg_s2 = 0 must be > 0"
+    yield "ordering", json.dumps({**good, "ordering": "tsp/9"}), "ordering 'tsp/9'"
+
+
+def test_malformed_plans_are_one_line_exit_2(capsys, tmp_path, plan):
+    for name, text, msg in _plan_variants(plan, tmp_path):
+        f = tmp_path / f"{name.replace(' ', '_')}.json"
+        f.write_text(text)
+        for argv in (["plan", "--show", f], ["acquire", f, "--device", "sim:lambert-grey",
+                                             "--journal", tmp_path / "r.h5"]):
+            rc, out, err = run_cli(capsys, *argv)
+            assert rc == 2, (name, err)
+            assert msg in err, (name, err)
+            assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    h = tmp_path / "garbage.h5"
+    h.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)
+    rc, _, err = run_cli(capsys, "plan", "--show", h)
+    assert rc == 2 and "not an HDF5 or JSON plan" in err
+    rc, _, err = run_cli(capsys, "plan", "--show", tmp_path / "none.json")
+    assert rc == 2 and "no such plan file" in err
+    rc, _, err = run_cli(capsys, "plan", "--n", 100, "--out", tmp_path / "p.txt")
+    assert rc == 2 and "a plan is .json or .h5" in err
+    rc, _, err = run_cli(capsys, "plan", "--n", 100, "--out", tmp_path / "p.json",
+                         "--device-profile", tmp_path / "none.toml")
+    assert rc == 2 and "no such file" in err
+
+
+# --------------------------------------------------------------------------- journal
+
+
+def _rows(n, step=0):
+    rng = np.random.default_rng(n)
+    return rng.uniform(0, 80, (n, 4)), rng.uniform(0, 1, (n, 3)), np.zeros(n, np.int64)
+
+
+def test_journal_recovers_from_wal(tmp_path):
+    path = tmp_path / "run.h5"
+    j = J.Journal.create(path, {"placement": {"e_s": 28}}, fsync=False)
+    d, v, f = _rows(5)
+    for i in range(5):
+        j.append(d[i:i + 1], v[i:i + 1], 0, f[i:i + 1])
+    # a kill: the process lets go of its files without closing the journal (HDF5 would
+    # otherwise share the still-open file with the resume below). A torn line at the end of
+    # the WAL is dropped...
+    j._h5.close()
+    os.close(j._fd)
+    with open(J.wal_path(path), "ab") as fh:
+        fh.write(b'{"i": 5, "s": 0, "f": 0, "d": [1.0, 2')
+    r = J.Journal.resume(path, fsync=False)
+    assert len(r) == 5 and np.array_equal(r.rows().values, v)
+    assert any("torn" in n for n in r.notes)
+    r.close()
+    # ... rows in the WAL but not in the HDF5 file are recovered ...
+    with h5py.File(path, "a") as fh:
+        for k in ("directions", "values", "step", "flag"):
+            fh["samples"][k].resize(3, axis=0)
+    r = J.Journal.resume(path, fsync=False)
+    assert len(r) == 5 and np.array_equal(r.rows().directions, d)
+    r.close()
+    # ... and an HDF5 file that cannot be read is rebuilt from the WAL
+    path.write_bytes(b"garbage")
+    r = J.Journal.resume(path, fsync=False)
+    assert len(r) == 5 and np.array_equal(r.rows().values, v)
+    assert any("rebuilt" in n for n in r.notes)
+    r.close("complete")
+    assert not J.wal_path(path).exists()
+    with h5py.File(path) as fh:
+        assert fh.attrs["journal_state"] == "complete" and fh["samples/values"].shape == (5, 3)
+
+
+def test_journal_refuses_overwrite_and_damage(tmp_path):
+    path = tmp_path / "run.h5"
+    J.Journal.create(path, {}, fsync=False).close()
+    with pytest.raises(J.JournalError, match="exists; pass --resume"):
+        J.Journal.create(path, {}, fsync=False)
+    lines = J.wal_path(path).read_bytes().split(b"\n")
+    J.wal_path(path).write_bytes(lines[0] + b"\nnot json\n" + _fake_line(1) + b"\n")
+    with pytest.raises(J.JournalError, match="damaged in the middle"):
+        J.Journal.resume(path, fsync=False)
+
+
+def _fake_line(i):
+    return json.dumps({"i": i, "s": 0, "f": 0, "d": [0, 0, 0, 0], "v": [0, 0, 0]}).encode()
+
+
+# --------------------------------------------------------------------------- runner
+
+
+def _read(path):
+    with h5py.File(path) as f:
+        g = f["samples"]
+        return {k: g[k][...] for k in ("directions", "values", "step", "flag")}
+
+
+def test_acquire_completes_and_reconstructs(capsys, tmp_path, plan):
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    run = tmp_path / "run.h5"
+    rc, out, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}?noise=0.01&seed=2",
+                           "--journal", run, "--no-fsync", "--json")
+    assert rc == 0, err
+    d = json.loads(out)
+    assert d["n"] == N and d["complete"] is True
+    assert "samples/s" in err and "ETA" in err  # progress on stderr
+    r = _read(run)
+    st = structure_for(PL)
+    ids = st.sample_ids(r["directions"])
+    assert len(np.unique(ids)) == N and np.all(ids >= 0)
+    assert np.all(np.diff(r["step"]) >= 0)  # batch by batch
+    # batch 0 in the plan's order
+    assert np.array_equal(r["directions"][:plan.n0], plan.initial_directions)
+    assert not J.wal_path(run).exists()
+    # the journal is a RUN.h5 that reconstruct reads as it is
+    from slicejax.io.runs import read_run
+    from slicejax.pipeline import state_from_samples
+
+    rr = read_run(run)
+    measured, _ = state_from_samples(st, rr.directions, rr.values)
+    assert int(np.asarray(measured).sum()) == N and rr.attrs["placement"]["e_s"] == PL.e_s
+    # an existing journal is not overwritten; --resume of a complete one measures nothing
+    rc, _, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}", "--journal", run)
+    assert rc == 2 and "exists; pass --resume" in err
+    rc, out, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}?noise=0.01&seed=2",
+                           "--journal", run, "--resume", "--json", "--no-fsync")
+    d = json.loads(out)
+    assert rc == 0 and d["measured_now"] == 0 and d["replayed"] == N
+    # another plan's journal is refused
+    other = P.make_plan(N + 1, PL, profile=plan.profile, estimate_material=None)
+    pf2 = P.write_plan(other, tmp_path / "p2.json")
+    rc, _, err = run_cli(capsys, "acquire", pf2, "--device", f"sim:{MATERIAL}", "--journal", run, "--resume")
+    assert rc == 2 and "written for another plan" in err
+
+
+def test_time_estimate_against_clocked_device(plan, profile, tmp_path):
+    """A device keeping time by the profile measures the plan's estimate: exactly for the
+    estimate's material (same batches, same order), approximately for another one."""
+    dev = D.SimulatedDevice(MATERIAL, profile=profile)
+    res = acquire(plan, dev, tmp_path / "a.h5", options=FAST)
+    assert res.complete and res.n == N
+    # rel 1e-9: the same sums in another order (the device adds move by move)
+    assert res.device_clock_s == pytest.approx(plan.estimate["seconds"], rel=1e-9)
+    dev2 = D.SimulatedDevice("kurt-yellow-satin", profile=profile)
+    res2 = acquire(plan, dev2, tmp_path / "b.h5", options=FAST)
+    # another material picks other adaptive samples; exposure and settling (same count)
+    # dominate, so the estimate holds closely (measured: 0.2-1 % for Kurt and Ward
+    # materials, 5 % for a Lambertian one, whose flat errors make the batches ties)
+    assert res2.device_clock_s == pytest.approx(plan.estimate["seconds"], rel=0.03)
+
+
+class _Interrupting(D.SimulatedDevice):
+    """Sends itself SIGINT (Ctrl-C) during the k-th request."""
+
+    def __init__(self, *a, at=0, **kw):
+        super().__init__(*a, **kw)
+        self.at = at
+
+    def measure(self, directions):
+        if self._answered == self.at:
+            os.kill(os.getpid(), signal.SIGINT)
+        return super().measure(directions)
+
+
+def test_ctrl_c_stops_after_current_sample(plan, tmp_path):
+    run = tmp_path / "run.h5"
+    res = acquire(plan, _Interrupting(MATERIAL, at=70), run, options=FAST)
+    assert res.interrupted and not res.complete and res.n == 71  # the current one journaled
+    with h5py.File(run) as f:  # closed cleanly: a readable RUN.h5
+        assert f.attrs["journal_state"] == "stopped" and f["samples/values"].shape == (71, 3)
+    res = acquire(plan, D.SimulatedDevice(MATERIAL), run, resume=True, options=FAST)
+    assert res.complete and res.replayed == 71 and res.n == N
+    ref = acquire(plan, D.SimulatedDevice(MATERIAL), tmp_path / "ref.h5", options=FAST)
+    assert ref.complete
+    a, b = _read(run), _read(tmp_path / "ref.h5")
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_fault_injection_never_loses_a_journaled_sample(plan, tmp_path):
+    """Every fault kind, retries exhausted now and then (clean stops), resumed until done:
+    what was journaled stays journaled, unchanged; every good row holds the device's true
+    value; the flags account for the invalid readings."""
+    run = tmp_path / "run.h5"
+    faults = {"timeout": 0.08, "drop": 0.08, "nan": 0.05, "negative": 0.05}
+    injected = dict.fromkeys([*D.FAULT_KINDS, "outage"], 0)
+    snapshot = None
+    stops = 0
+    res = None
+    for session in range(40):  # bounded; a session ends complete or on a device failure
+        # the first session ends in an outage longer than the retries, the others in
+        # random faults of every kind
+        dev = D.SimulatedDevice(MATERIAL, faults=faults if session else {}, fault_seed=session,
+                                dead_after=30 if session == 0 else None)
+        res = acquire(plan, dev, run, resume=session > 0, options=AcquireOptions(
+            retries=1, backoff_s=0.0005, fsync=False, progress_interval_s=1e9))
+        for k, c in dev.stats()["faults_injected"].items():
+            injected[k] += c
+        rows = _read(run)
+        if snapshot is not None:  # nothing journaled before was lost or changed
+            n0 = len(snapshot["step"])
+            assert all(np.array_equal(rows[k][:n0], snapshot[k], equal_nan=True) for k in rows)
+        snapshot = rows
+        if res.complete:
+            break
+        stops += 1
+        assert res.stopped.startswith("device failed")
+    assert res.complete and len(snapshot["step"]) == N
+    assert stops >= 1 and all(injected[k] > 0 for k in injected), injected
+    st = structure_for(PL)
+    ids = st.sample_ids(snapshot["directions"])
+    assert len(np.unique(ids)) == N  # no sample measured twice, none left out
+    clean = D.SimulatedDevice(MATERIAL)
+    clean.open()
+    good = snapshot["flag"] != J.FLAG_INVALID
+    assert np.array_equal(snapshot["values"][good], clean.clean_values(snapshot["directions"][good]))
+    assert np.all(np.isfinite(snapshot["values"])) and np.all(snapshot["values"] >= 0)
+    n_flagged = int(np.sum(snapshot["flag"] != J.FLAG_OK))
+    assert 0 < n_flagged <= injected["nan"] + injected["negative"]
