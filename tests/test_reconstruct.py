@@ -6,6 +6,7 @@ import pytest
 from test_sampling import run
 
 from slicejax import pipeline
+from slicejax import pointwise as P
 from slicejax import reconstruct as R
 from slicejax.grid import Grid
 from slicejax.io.materials import library
@@ -33,10 +34,10 @@ def test_reconstruction_returns_measured_values(hv, interp):
     st, g, s, _ = run(Placement(20, 60, hv=hv), 2000)
     m = np.asarray(s.measured)
     d = st.dirs[m]
-    got = R.reconstruct_points(st, s.measured, s.values, d, interp)
+    got = P.reconstruct_at_jit(P.point_geometry(st, d), s.measured, s.values, interp)
     np.testing.assert_allclose(got, np.asarray(s.values)[m], rtol=1e-12, atol=1e-14)
     # the same directions given as their reciprocal images
-    got = R.reconstruct_points(st, s.measured, s.values, d[:, [2, 3, 0, 1]], interp)
+    got = P.reconstruct_at_jit(P.point_geometry(st, d[:, [2, 3, 0, 1]]), s.measured, s.values, interp)
     np.testing.assert_allclose(got, np.asarray(s.values)[m], rtol=1e-12, atol=1e-14)
 
 
@@ -47,6 +48,17 @@ def test_reconstruction_of_reciprocal_material_is_reciprocal(hv):
     rec = np.asarray(R.reconstruct_grid_jit(rg, s.measured, s.values, "pchip"))
     recip = np.transpose(rec, (1, 0, 3, 2, 4))  # f(ti, tv, pi, pv) -> f(tv, ti, pv, pi)
     np.testing.assert_allclose(rec, recip, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("hv", [True, False])
+def test_pointwise_reconstruction_is_reciprocal_off_grid(hv):
+    st, g, s, _ = run(Placement(16, 36, hv=hv), 5000)
+    rng = np.random.default_rng(3)
+    d = np.stack([rng.uniform(0, 80, 4000), rng.uniform(0, 360, 4000),
+                  rng.uniform(0, 80, 4000), rng.uniform(0, 360, 4000)], 1)
+    a = P.reconstruct_at_jit(P.point_geometry(st, d), s.measured, s.values, "pchip")
+    b = P.reconstruct_at_jit(P.point_geometry(st, d[:, [2, 3, 0, 1]]), s.measured, s.values, "pchip")
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 
 
 def test_mre_falls_as_n_grows_on_a_smooth_kurt_material():

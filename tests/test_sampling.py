@@ -22,7 +22,19 @@ def smooth_table(dirs_deg, scale=1.0, width=0.25):
     return np.stack([0.1 + spec, 0.05 + 0.7 * spec, 0.2 + 0.4 * spec], 1)
 
 
+_RUNS = {}
+
+
 def run(placement, n, table=None, **kw):
+    """(structure, geometry, final state, truth table) of a simulated acquisition; memoised
+    so that tests sharing a configuration share its compilation and run."""
+    key = (placement, n, table, tuple(sorted(kw.items())))
+    if key not in _RUNS:
+        _RUNS[key] = _run(placement, n, table, **kw)
+    return _RUNS[key]
+
+
+def _run(placement, n, table=None, **kw):
     st = build_structure(placement)
     tab = jnp.asarray(smooth_table(st.dirs) if table is None else table(st.dirs))
     targets = jnp.asarray(S.schedule(n, st.n0, **kw))
