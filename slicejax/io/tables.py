@@ -1,12 +1,13 @@
 """Placement tables: which (e_s, a_s) to use for a budget n (the paper's Table 1 or the
 placement study's own). Formats: TOML with ``rows = [{n_max, e_s, a_s}, ...]`` (see
 configs/paper_table1.toml) or CSV with header ``n_max,e_s,a_s`` (the study writes
-studies/placement/table1.csv); ``n_max = inf`` marks the open last row."""
+studies/placement/table1.csv); ``n_max = inf`` marks an open last row. A table whose
+last row is closed (a study that did not reach the largest budgets) defers larger budgets to
+the paper's Table 1."""
 
 from __future__ import annotations
 
 import csv
-import math
 import tomllib
 from pathlib import Path
 
@@ -62,8 +63,6 @@ def load_table(path=None) -> list[tuple[float, float, float]]:
         raise TableError(f"{path}: no rows")
     if any(b[0] <= a[0] for a, b in zip(out, out[1:])):
         raise TableError(f"{path}: n_max must increase from row to row")
-    if not math.isinf(out[-1][0]):
-        out[-1] = (math.inf, out[-1][1], out[-1][2])
     return out
 
 
@@ -73,4 +72,6 @@ def placement_for(n: int, path=None) -> tuple[float, float, str]:
     for n_max, e_s, a_s in load_table(p):
         if n <= n_max:
             return e_s, a_s, str(p)
-    raise AssertionError("unreachable: the last row is open")
+    if p != PAPER_TABLE:
+        return placement_for(n, PAPER_TABLE)
+    raise TableError(f"{p}: no row covers n = {n} (its last row must have n_max = inf)")

@@ -1,0 +1,61 @@
+"""Figures of BRDFs, slices and acquisitions (matplotlib; every function returns a
+:class:`matplotlib.figure.Figure` and touches no global pyplot state).
+
+Two layers: :mod:`slicejax.plotting.data` computes what a figure shows from the core
+(subspace images, slice curves, sample positions, allocation counts) as NumPy arrays;
+the figure functions draw them.
+
+* :func:`subspace_figure`: one subspace (theta_i, theta_v) over (phi_i, phi_v) with the
+  axial/diagonal slices and measured samples (paper Figs. 2-3); reference,
+  reconstruction, difference.
+* :func:`mosaic_figure`: the 4D BRDF as a mosaic of subspaces, same three panels.
+* :func:`slice_figure`: values along one slice: reference, samples, interpolant.
+* :func:`allocation_figure`: where the adaptive samples went.
+* :func:`render_figure`: rendered images side by side with a caption.
+* :func:`mre_curves_figure`, :func:`placement_map_figure`: the placement study's Figs. 6
+  and 17 (MRE against the budget; optimal placement per budget and its stability).
+"""
+
+from .data import SLICE_KINDS as SLICE_KINDS
+from .data import Allocation as Allocation
+from .data import SliceCurve as SliceCurve
+from .data import SubspaceImages as SubspaceImages
+from .data import SubspaceSamples as SubspaceSamples
+from .data import allocation as allocation
+from .data import evaluate_dirs as evaluate_dirs
+from .data import grid_subspaces as grid_subspaces
+from .data import reconstruct_dirs as reconstruct_dirs
+from .data import slice_curve as slice_curve
+from .data import subspace_images as subspace_images
+from .data import subspace_samples as subspace_samples
+from .renders import render_figure as render_figure
+from .slices import allocation_figure as allocation_figure
+from .slices import slice_figure as slice_figure
+from .study import mre_curves_figure as mre_curves_figure
+from .study import placement_label as placement_label
+from .study import placement_map_figure as placement_map_figure
+from .subspace import mosaic_figure as mosaic_figure
+from .subspace import subspace_figure as subspace_figure
+
+__all__ = [
+    "SLICE_KINDS",
+    "Allocation",
+    "SliceCurve",
+    "SubspaceImages",
+    "SubspaceSamples",
+    "allocation",
+    "allocation_figure",
+    "evaluate_dirs",
+    "grid_subspaces",
+    "mosaic_figure",
+    "mre_curves_figure",
+    "placement_label",
+    "placement_map_figure",
+    "reconstruct_dirs",
+    "render_figure",
+    "slice_curve",
+    "slice_figure",
+    "subspace_figure",
+    "subspace_images",
+    "subspace_samples",
+]

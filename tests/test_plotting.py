@@ -1,0 +1,166 @@
+"""Figures build for every panel type on a small placement, and the numbers they show
+(sample positions, slice samples, allocation counts) agree with brute-force recounts."""
+
+import io
+
+import numpy as np
+import pytest
+from matplotlib.figure import Figure
+
+from slicejax import pipeline
+from slicejax import plotting as pl
+from slicejax.brdf import evaluate
+from slicejax.io.sources import resolve
+from slicejax.slices import Placement
+
+PLACEMENT = Placement(e_s=40, a_s=90, min_step=2.0)
+
+
+@pytest.fixture(scope="module")
+def acq():
+    src = resolve(material="kurt-purple-satin")
+    st = pipeline.structure_for(PLACEMENT)
+    state = pipeline.simulate(src.brdf, st.n0 + 150, PLACEMENT)
+    return src.brdf, st, state
+
+
+def _png(fig):
+    assert isinstance(fig, Figure)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    assert buf.getvalue()[:4] == b"\x89PNG"
+
+
+def test_subspace_figure_panels(acq):
+    brdf, st, s = acq
+    imgs = pl.subspace_images(40, 80, brdf=brdf, structure=st, measured=s.measured, values=s.values,
+                              phi_step=15)
+    assert imgs.reference.shape == imgs.reconstruction.shape == (24, 24, 3)
+    smp = pl.subspace_samples(st, s.measured, 40, 80, s.step_of)
+    fig = pl.subspace_figure(imgs, smp)
+    titles = [a.get_title() for a in fig.axes[:3]]  # the three panels, then their colour bars
+    assert titles[:2] == ["reference", "reconstruction"] and titles[2].startswith("difference (MRE")
+    _png(fig)
+    # reference only (a material preview) and a channel instead of the luminance
+    ref_only = pl.subspace_images(20, 20, brdf=brdf, phi_step=30)
+    _png(pl.subspace_figure(ref_only, channel=2))
+    with pytest.raises(ValueError, match="nothing to show"):
+        pl.subspace_figure(pl.SubspaceImages(0, 0, ref_only.phi, None, None))
+
+
+def test_subspace_samples_match_brute_force(acq):
+    _, st, s = acq
+    m = np.asarray(s.measured)
+    smp = pl.subspace_samples(st, m, 40, 80, s.step_of)
+    got = {(round(a, 6), round(b, 6)) for a, b in zip(smp.phi_i, smp.phi_v)}
+    # every lattice position of the subspace that lies on an axial (phi_v - phi_i = k a_s)
+    # or diagonal (phi_i + phi_v = k a_s) slice and whose physical sample is measured
+    q = st.az_t[1]
+    grid = np.arange(round(360 / q)) * q
+    want = set()
+    for pi in grid:
+        for pv in grid:
+            on = (round((pv - pi) / PLACEMENT.a_s, 9) % 1 == 0) or (round((pv + pi) / PLACEMENT.a_s, 9) % 1 == 0)
+            if on:
+                u = st.sample_ids([[40, pi, 80, pv]])[0]
+                if u >= 0 and m[u]:
+                    want.add((round(pi, 6), round(pv, 6)))
+    assert got == want
+    assert smp.initial.sum() == len(st.points)  # every intersection is measured
+    assert np.all(smp.step[smp.initial] == 0) and np.all(smp.step[~smp.initial] > 0)
+    with pytest.raises(ValueError, match="not an elevation"):
+        pl.subspace_samples(st, m, 30, 80)
+
+
+def test_mosaic_figure(acq):
+    brdf, st, s = acq
+    th = st.elev
+    phi = np.arange(0, 360, 30.0)
+    P = len(phi)
+    d = np.stack(np.meshgrid(th, th, phi, phi, indexing="ij"), -1)  # (ti, tv, pi, pv)
+    dirs = d[..., [0, 2, 1, 3]].reshape(-1, 4)
+    ref = evaluate(brdf, dirs).reshape(len(th), len(th), P, P, 3)
+    rec = pl.reconstruct_dirs(st, s.measured, s.values, dirs).reshape(ref.shape)
+    samples = {(i, j): pl.subspace_samples(st, s.measured, th[i], th[j]) for i in range(3) for j in range(3)}
+    _png(pl.mosaic_figure(th, th, phi, ref, rec, samples=samples))
+    _png(pl.mosaic_figure(th[:2], th, phi, reference=ref[:2]))
+    # from a dense table on a grid
+    from slicejax.grid import Grid
+
+    grid = Grid(theta_step=40, phi_step=30)
+    ti, tv, sub = pl.grid_subspaces(ref, grid, [0, 41], [79, 80])
+    assert list(ti) == [0, 40] and list(tv) == [80, 80] and sub.shape == (2, 2, P, P, 3)
+    with pytest.raises(ValueError, match="shape"):
+        pl.mosaic_figure(th, th, phi[:-1], ref)
+
+
+@pytest.mark.parametrize(
+    "kind, kw",
+    [
+        ("axial", dict(theta_i=40, theta_v=40, k=2)),
+        ("diagonal", dict(theta_i=40, theta_v=80, k=1)),
+        ("horizontal", dict(theta_i=40, point=(0, 180))),
+        ("vertical", dict(theta_v=40, point=(45, 135))),
+    ],
+)
+def test_slice_figure_each_kind(acq, kind, kw):
+    brdf, st, s = acq
+    c = pl.slice_curve(st, s.measured, s.values, kind, step_of=s.step_of, brdf=brdf, n_dense=181, **kw)
+    assert c.kind == kind and len(c.sample_t) >= 2
+    # the samples are the material's values at the samples' own directions (the simulated
+    # device measured the model exactly), and those directions are measured samples
+    np.testing.assert_allclose(c.sample_values, evaluate(brdf, c.sample_dirs), rtol=1e-5, atol=1e-7)
+    ids = st.sample_ids(c.sample_dirs)
+    assert np.all(ids >= 0) and np.all(np.asarray(s.measured)[ids])
+    # the interpolant passes through its samples (linear interpolation between them)
+    at = np.array([np.interp(ts, c.t, c.interpolant[:, 0]) for ts in c.sample_t[:-1]])
+    assert np.max(np.abs(at - c.sample_values[:-1, 0])) < 0.05 * np.abs(c.reference).max()
+    _png(pl.slice_figure(c, log=True))
+
+
+def test_slice_curve_rejects_bad_slices(acq):
+    _, st, s = acq
+    with pytest.raises(ValueError, match="not a slice intersection"):
+        pl.slice_curve(st, s.measured, s.values, "horizontal", theta_i=40, point=(10, 10))
+    with pytest.raises(ValueError, match="kind"):
+        pl.slice_curve(st, s.measured, s.values, "oblique", theta_i=40, theta_v=40)
+    with pytest.raises(ValueError, match="slice numbers"):
+        pl.slice_curve(st, s.measured, s.values, "axial", theta_i=40, theta_v=40, k=9)
+
+
+def test_allocation_counts_and_figure(acq):
+    _, st, s = acq
+    al = pl.allocation(st, s.measured, s.step_of)
+    m = np.asarray(s.measured)
+    assert al.n_initial == st.n0 and al.n_initial + al.n_adaptive == int(m.sum())
+    # every adaptive sample lies on at least one slice; one on several counts for each
+    total = sum(v.sum() for v in al.by_type.values())
+    assert total >= al.n_adaptive
+    # brute-force count of the subspace (40, 80): distinct adaptive ids on its slices
+    a, b = 1, 2
+    ids = set(st.az_u[a, b].ravel().tolist())
+    assert al.per_subspace[a, b] == sum(1 for u in ids if m[u] and not st.initial[u])
+    assert al.per_subspace[a, b] == al.per_subspace[b, a]  # reciprocity serves both
+    # horizontal positions away from theta_i = 0 are distinct samples
+    assert al.per_horizontal[1:].sum() <= al.by_type["horizontal"].sum() <= al.per_horizontal.sum()
+    _png(pl.allocation_figure(al))
+
+
+def test_render_figure():
+    img = np.random.default_rng(0).uniform(size=(16, 24, 3))
+    fig = pl.render_figure([("a", [img, img]), ("b", [img, img])], caption="x\ny", row_labels=["s", "p"],
+                           title="t")
+    _png(fig)
+    with pytest.raises(ValueError, match="same number"):
+        pl.render_figure([("a", [img]), ("b", [img, img])])
+
+
+def test_study_figures():
+    b = np.array([100, 300, 1000, 3000])
+    curves = {"a_s = 20": np.array([40.0, 20, 10, np.nan]), "a_s = 36": np.array([30.0, 25, 12, 8])}
+    _png(pl.mre_curves_figure([("e_s = 14", b, curves), ("a_s = 20", b, curves)],
+                              se=[{"a_s = 20": np.full(4, 1.0)}, None]))
+    rows = {"all": ["28/180", "20/180", "20/60", "14/36"], "- wood": ["28/180", "", "16/60", "14/36"]}
+    _png(pl.placement_map_figure(b, rows, title="t"))
+    with pytest.raises(ValueError, match="one placement per budget"):
+        pl.placement_map_figure(b, {"x": ["28/180"]})
