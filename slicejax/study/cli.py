@@ -56,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_compare)
+
+    from slicejax.study.acquisition import register as register_acquisition
+
+    register_acquisition(sub)
     return ap
 
 
