@@ -108,8 +108,11 @@ def test_table_rows_merge_and_thresholds():
     rows = tb.table_rows(opt, a_s, e_s, budgets, n0)
     got = [(r["n_max"], r["e_s"], r["a_s"]) for r in rows]
     # 20/180 covers n <= 378: the next row's 28/60 needs n >= 379 (extension past 300);
-    # 28/60 ends at its last budget 700 (20/60 is possible from 649)
-    assert got == [(150, 28.0, 180.0), (378, 20.0, 180.0), (700, 28.0, 60.0), (math.inf, 20.0, 60.0)]
+    # 28/60 ends at its last budget 700 (20/60 is possible from 649); the last row ends at the
+    # largest budget studied (open only when the budgets reach the paper's 354,061)
+    assert got == [(150, 28.0, 180.0), (378, 20.0, 180.0), (700, 28.0, 60.0), (1500, 20.0, 60.0)]
+    rows = tb.table_rows(opt, a_s, e_s, budgets[:-1] + [tb.FULL_RANGE], n0)
+    assert math.isinf(rows[-1]["n_max"])
 
 
 def test_subset_terms_ratio_estimator():
@@ -208,8 +211,9 @@ def test_tiny_study_end_to_end(tiny_cfg, baseline, tmp_path, capsys):
         text = (out / name).read_text()
         assert "python -m slicejax.study placement" in text and res.attrs["git_commit"] in text
     rows = load_table(out / "table1.csv")  # what slicejax plan/simulate --table read
-    assert math.isinf(rows[-1][0]) and all(a == 180 for _, _, a in rows)
-    assert [r["n_max"] for r in s["table1"]][-1] is None
+    # the tiny study stops below 354,061 samples: its last row ends at its largest budget
+    assert rows[-1][0] == max(res.config.budgets) and all(a == 180 for _, _, a in rows)
+    assert [r["n_max"] for r in s["table1"]][-1] == max(res.config.budgets)
 
     assert main(["stability", "--from", str(out), "--json"]) == 0
     st = json.loads(capsys.readouterr().out)
