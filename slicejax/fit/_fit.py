@@ -24,21 +24,28 @@ residual of one sample and channel is
 
 The solver
 ----------
-`optimistix.LevenbergMarquardt` (trust-region LM, damped Gauss–Newton steps solved by QR
-on the augmented system). Chosen over dogleg because these problems are routinely
-rank-deficient or nearly so: γ is unidentifiable for an isotropic material, Kurt's ks and
-F0 trade against each other, two lobes can collapse onto one. LM's damping regularises
-(JᵀJ + λI) in exactly those directions, while dogleg needs the undamped Gauss–Newton
-step, which does not exist when JᵀJ is singular; with N·3 ≈ 10⁴ residuals and ≤ ~50
-parameters the dense Jacobian is cheap, so nothing favours a matrix-free method either.
+`optimistix.LevenbergMarquardt` (trust-region LM: damped Gauss–Newton steps). Chosen over
+dogleg because these problems are routinely rank-deficient or nearly so: γ is
+unidentifiable for an isotropic material, Kurt's ks and F0 trade against each other, two
+lobes can collapse onto one. LM's damping regularises (JᵀJ + λI) in exactly those
+directions, while dogleg needs the undamped Gauss–Newton step, which does not exist when
+JᵀJ is singular; with N·3 ≈ 10⁴ residuals and ≤ ~50 parameters the dense Jacobian is
+cheap, so nothing favours a matrix-free method either.
+The damped step solves the normal equations (JᵀJ + λI) δ = −Jᵀr by Cholesky
+(`lineax.Normal(lineax.Cholesky())`) rather than Optimistix's default QR of [J; √λ I]:
+measured on a 6000-residual Kurt fit, 35 steps took 0.1 s against 10.6 s for 49 steps with
+QR (which works on an (m + p)-row matrix at every trial step). Squaring the condition number
+is harmless in float64 and softened by the damping, which keeps the matrix definite.
 
 Parameters
 ----------
 Every physical parameter x with bounds `[lo, hi]` from `slicejax.models.param_bounds` is
 x = lo + (hi − lo) · sigmoid(z) with z unconstrained: smooth, never leaves the range, and
 log-like near lo (so roughness 0.01 and 0.1 are equally easy to reach). The orientation γ
-(when free) is unconstrained in radians: the models are periodic in it. Reported γ is
-wrapped to [−90°, 90°) (all models here are invariant under γ → γ + 180°).
+(when free) is unconstrained in radians: the models are periodic in it. Reported results
+are canonical (`canonical`): Kurt lobes sorted narrowest first, a free γ in [−45°, 45°)
+(the models are invariant under γ → γ + 180° and under γ → γ + 90° with the two
+roughnesses swapped).
 
 Several seeded starts (drawn from typical ranges of each parameter, the first one a
 deterministic "typical material") are solved together under `jax.vmap`, and the lowest loss
@@ -51,6 +58,7 @@ ill-conditioned Kurt fits. Everything works in float32 too.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -58,6 +66,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
@@ -71,10 +80,19 @@ __all__ = [
     "FitInputError",
     "FitResult",
     "Layout",
+    "canonical",
     "fit",
+    "fit_prepared",
+    "initial_points",
     "layout_for",
+    "linearised_covariance",
+    "model_from_physical",
     "prepare_data",
     "residuals",
+    "residuals_physical",
+    "solve",
+    "to_physical",
+    "to_unconstrained",
 ]
 
 FIT_MODELS = ("kurt", "ward", "ward-duer", "ward-gmd")
@@ -125,7 +143,7 @@ class Layout:
         shared_shape: whether the lobe shape (Kurt mx, my, alpha; Ward ax, ay) is one value
             for all three channels; weights (kd, ks, F0; rho_d, rho_s) stay per channel.
         free_gamma: whether γ is a fitted parameter (the last entry).
-        gamma_deg: γ in DEGREES when it is fixed.
+        gamma_deg: γ in DEGREES when it is fixed; when free, the first start's γ only.
         names: entry names, e.g. "kd.r", "lobes[0].mx" (shared), "lobes[0].ks.g", "gamma_deg".
         lo: lower bound of each entry (−inf for γ).
         hi: upper bound of each entry (+inf for γ).
@@ -171,7 +189,7 @@ def layout_for(
         lobes: Kurt lobes L ≥ 1 (must be 1 for the Ward family).
         shared_shape: one lobe shape for all channels (see `Layout`).
         free_gamma: fit the orientation γ.
-        gamma_deg: γ in DEGREES when it is fixed (ignored when free).
+        gamma_deg: γ in DEGREES when it is fixed (when free: the first start's γ).
 
     Raises:
         FitInputError: unknown model, bad number of lobes, γ out of range.
@@ -240,10 +258,11 @@ def to_physical(layout: Layout, z: Float[Array, " p"]) -> Float[Array, " p"]:
 
 
 def to_unconstrained(layout: Layout, x: Float[Array, " p"]) -> Float[Array, " p"]:
-    """Physical x → z; x at a bound maps to a large finite z (clipped 1e-12 inside)."""
+    """Physical x → z; x at a bound maps to a large finite z (clipped a few ulps inside)."""
     x = jnp.asarray(x)
     lo, span, m = _bounds_arrays(layout, x.dtype)
-    u = jnp.clip((x - lo) / span, 1e-12, 1.0 - 1e-12)
+    tiny = 4 * float(jnp.finfo(x.dtype).eps)  # 1 − tiny must stay < 1 in float32 too
+    u = jnp.clip((x - lo) / span, tiny, 1.0 - tiny)
     return jnp.where(jnp.asarray(m), jnp.log(u) - jnp.log1p(-u), x * (np.pi / 180.0))
 
 
@@ -370,9 +389,14 @@ def loss(layout: Layout, z, data: FitData) -> Float[Array, ""]:
 # --------------------------------------------------------------------------- solve
 
 
+def _kernel(layout: Layout) -> Layout:
+    """The layout as a jit key: a free γ's start value must not cause a recompile."""
+    return dataclasses.replace(layout, gamma_deg=0.0) if layout.free_gamma else layout
+
+
 @eqx.filter_jit
 def _solve_starts(layout: Layout, data: FitData, z0: Float[Array, "s p"], max_steps: int, rtol: float, atol: float):
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
 
     def one(z_start):
         sol = optx.least_squares(
@@ -397,7 +421,7 @@ def solve(layout: Layout, data: FitData, z0, max_steps: int = 400, rtol: float =
         (z (S, P), loss (S,), steps (S,), converged (S,)) as NumPy arrays.
     """
     z0 = jnp.asarray(z0, data.values.dtype)
-    out = _solve_starts(layout, data, z0, int(max_steps), float(rtol), float(atol))
+    out = _solve_starts(_kernel(layout), data, z0, int(max_steps), float(rtol), float(atol))
     return tuple(np.asarray(a) for a in out)
 
 
@@ -405,7 +429,8 @@ def initial_points(layout: Layout, data: FitData, starts: int, seed: int) -> np.
     """Seeded starting points (S, P) in unconstrained space.
 
     Start 0 is deterministic: diffuse albedo = π × the 10th percentile of each channel
-    (the darkest samples are mostly diffuse), typical lobe values (`_TYPICAL`), γ = 0.
+    (the darkest samples are mostly diffuse), typical lobe values (`_TYPICAL`), γ =
+    `layout.gamma_deg`.
     The others scale the albedo by a log-uniform factor in [1/3, 1] and draw lobe
     parameters from `_START_RANGES`, γ uniformly in [−90°, 90°).
     """
@@ -416,7 +441,7 @@ def initial_points(layout: Layout, data: FitData, starts: int, seed: int) -> np.
     xs = np.empty((starts, layout.size))
     for j, name in enumerate(layout.names):
         if name == "gamma_deg":
-            xs[0, j] = 0.0
+            xs[0, j] = layout.gamma_deg  # the caller's guess (0 unless given)
             xs[1:, j] = rng.uniform(-90.0, 90.0, starts - 1)
             continue
         parts = name.split(".")
@@ -428,12 +453,13 @@ def initial_points(layout: Layout, data: FitData, starts: int, seed: int) -> np.
             vals = np.concatenate([[base], base * np.exp(rng.uniform(np.log(1 / 3), 0.0, starts - 1))])
         else:
             kind, a, b = _START_RANGES[key]
-            draw = np.exp(rng.uniform(np.log(a), np.log(b), starts - 1)) if kind == "log" else rng.uniform(a, b, starts - 1)
+            if kind == "log":
+                draw = np.exp(rng.uniform(np.log(a), np.log(b), starts - 1))
+            else:
+                draw = rng.uniform(a, b, starts - 1)
             vals = np.concatenate([[_TYPICAL[key]], draw])
         # keep starts strictly inside the bounds, where the sigmoid is not saturated
         xs[:, j] = np.clip(vals, lo + 1e-3 * (hi - lo), hi - 1e-3 * (hi - lo))
-    # shared parameters repeat per channel in the draws above only by name, so nothing
-    # more to do; channels of one per-channel parameter share the random draw's scale
     return np.asarray(to_unconstrained(layout, jnp.asarray(xs)))
 
 
@@ -451,18 +477,21 @@ class FitResult:
         params: per-channel parameters in the material-file form (`make_model` accepts
             it): each value [r, g, b]; Kurt: {"kd", "lobes": [{"ks", "F0", "mx", "my",
             "alpha"}, …]}, lobes sorted from narrowest to widest (mean mx·my).
-        gamma_deg: orientation, DEGREES, in [−90, 90).
+        gamma_deg: orientation, DEGREES; when fitted, in [−45, 45) (see `canonical`).
         stderr: linearised standard errors of x (σ̂² (JᵀJ)⁻¹ with σ̂² = Σr²/(m − p)); inf
             where the data do not determine a parameter (e.g. γ of an isotropic fit).
         loss: 0.5 Σ r² at the optimum (dimensionless; r are weighted log residuals).
         rms: sqrt(mean r²), a typical weighted relative error (dimensionless).
         mre_percent: mean relative error |f_model − f_data| / f_data over the fitted
             samples and channels with f_data > 0, percent.
-        iterations: LM steps of the winning start.
-        converged: whether the winning start met the tolerances within `max_steps`.
+        iterations: LM steps of the winning start (both phases).
+        converged: whether the winning start converged within `max_steps`.
         n_points: number of direction pairs fitted.
         start_losses: final loss of every start (S,).
         seed: seed of the starts.
+        termination: "tolerance" (Optimistix's criterion), "loss_stalled" (loss changed
+            < stall_rtol relative over a round; see `fit_prepared`) or "max_steps".
+        extra: further JSON-friendly entries for `to_dict` (callers may add provenance).
     """
 
     model: str
@@ -479,6 +508,7 @@ class FitResult:
     n_points: int
     start_losses: np.ndarray
     seed: int
+    termination: str = "tolerance"
     extra: dict = field(default_factory=dict)
 
     @property
@@ -504,6 +534,7 @@ class FitResult:
             "rms": self.rms,
             "iterations": self.iterations,
             "converged": self.converged,
+            "termination": self.termination,
             "n_points": self.n_points,
             "starts": len(self.start_losses),
             "seed": self.seed,
@@ -518,10 +549,10 @@ def _wrap_deg(g: float) -> float:
 
 
 def params_from_physical(layout: Layout, x: np.ndarray) -> tuple[dict, float]:
-    """Physical vector → (material-form params with [r, g, b] lists, γ in degrees)."""
+    """Physical vector → (material-form params with [r, g, b] lists, γ in degrees as stored)."""
     x = np.asarray(x, np.float64)
     arrays = {name: x[np.asarray(idx)] for name, idx in layout.fields}
-    gamma = _wrap_deg(x[-1]) if layout.free_gamma else layout.gamma_deg
+    gamma = float(x[-1]) if layout.free_gamma else layout.gamma_deg
     if layout.model != "kurt":
         return {k: arrays[k].tolist() for k in _WARD_FIELDS}, gamma
     lobes = [{k: arrays[k][i].tolist() for k in _KURT_LOBE_FIELDS} for i in range(layout.lobes)]
@@ -545,17 +576,29 @@ def physical_from_params(layout: Layout, params: dict, gamma_deg: float = 0.0) -
     return x
 
 
-def _sort_lobes(layout: Layout, x: np.ndarray) -> np.ndarray:
-    """Kurt lobes are exchangeable: order them narrowest first so results compare."""
-    if layout.model != "kurt" or layout.lobes == 1:
-        return x
+def canonical(layout: Layout, x: np.ndarray) -> np.ndarray:
+    """The canonical one of the physically identical parameter vectors equal to x.
+
+    Two symmetries make optima non-unique, and results would not compare without this:
+    Kurt lobes are exchangeable (sorted here narrowest first, by mean mx·my), and with γ
+    free, (γ, mx, my) ≡ (γ + 90°, my, mx) (and γ ≡ γ + 180°): the free γ is brought into
+    [−45°, 45°), swapping the two roughnesses of every lobe when that takes a 90° turn.
+    """
     params, gamma = params_from_physical(layout, x)
-    width = [float(np.mean(np.asarray(lb["mx"]) * np.asarray(lb["my"]))) for lb in params["lobes"]]
-    params["lobes"] = [params["lobes"][i] for i in np.argsort(width, kind="stable")]
-    out = physical_from_params(layout, params, gamma)
     if layout.free_gamma:
-        out[-1] = x[-1]
-    return out
+        g180 = _wrap_deg(gamma)
+        g90 = float((g180 + 45.0) % 90.0 - 45.0)
+        if abs(g90 - g180) > 1.0:  # a quarter turn: the axes trade places
+            pairs = [("mx", "my")] if layout.model == "kurt" else [("ax", "ay")]
+            tables = params["lobes"] if layout.model == "kurt" else [params]
+            for t in tables:
+                for a, b in pairs:
+                    t[a], t[b] = t[b], t[a]
+        gamma = g90
+    if layout.model == "kurt" and layout.lobes > 1:
+        width = [float(np.mean(np.asarray(lb["mx"]) * np.asarray(lb["my"]))) for lb in params["lobes"]]
+        params["lobes"] = [params["lobes"][i] for i in np.argsort(width, kind="stable")]
+    return physical_from_params(layout, params, gamma)
 
 
 @eqx.filter_jit
@@ -573,7 +616,7 @@ def linearised_covariance(layout: Layout, x, data: FitData) -> tuple[np.ndarray,
         (cov (P, P), jacobian (m, P)); directions with a singular JᵀJ get inf variance.
     """
     x = jnp.asarray(x, data.values.dtype)
-    J = np.asarray(_jac_physical(layout, x, data), np.float64)
+    J = np.asarray(_jac_physical(_kernel(layout), x, data), np.float64)
     r = np.asarray(residuals_physical(layout, x, data), np.float64).reshape(-1)
     m, p = J.shape
     s2 = float(r @ r) / max(m - p, 1)
@@ -609,6 +652,8 @@ def fit(
     max_steps: int = 400,
     rtol: float = 1e-8,
     atol: float = 1e-10,
+    explore_steps: int = 40,
+    stall_rtol: float = 1e-6,
 ) -> FitResult:
     """Fit a model to BRDF samples by Levenberg–Marquardt from several seeded starts.
 
@@ -619,12 +664,15 @@ def fit(
         lobes: number of Kurt lobes (1..L).
         shared_shape: one lobe shape (roughness, alpha) for all channels.
         free_gamma: fit the orientation γ; else it is fixed at `gamma_deg`.
-        gamma_deg: fixed orientation, DEGREES.
+        gamma_deg: fixed orientation, DEGREES (with `free_gamma`: the first start's γ).
         starts: number of seeded starts (≥ 1).
         seed: seed of the starts.
         max_steps: LM iteration cap per start.
         rtol, atol: LM termination tolerances (Optimistix's Cauchy criterion on the step
             and the objective).
+        explore_steps: LM steps per round (all starts together; see `fit_prepared`).
+        stall_rtol: a round that lowers the best loss by less than this (relative) ends
+            the fit as converged ("loss_stalled").
 
     Returns:
         The `FitResult` of the start with the lowest loss.
@@ -642,20 +690,47 @@ def fit(
             f"{data.n} samples give {3 * data.n} residuals for {layout.size} parameters of "
             f"{model} (lobes={lobes}); give more samples or fewer parameters"
         )
-    return fit_prepared(layout, data, starts=starts, seed=seed, max_steps=max_steps, rtol=rtol, atol=atol)
+    return fit_prepared(layout, data, starts=starts, seed=seed, max_steps=max_steps, rtol=rtol, atol=atol,
+                        explore_steps=explore_steps, stall_rtol=stall_rtol)
 
 
 def fit_prepared(layout: Layout, data: FitData, *, starts: int = 8, seed: int = 0, max_steps: int = 400,
-                 rtol: float = 1e-8, atol: float = 1e-10) -> FitResult:
-    """`fit` on already prepared data and layout (same arguments)."""
-    z0 = initial_points(layout, data, int(starts), int(seed))
-    z, losses, steps, ok = solve(layout, data, z0, max_steps, rtol, atol)
-    losses = np.where(np.isfinite(losses), losses, np.inf)
-    best = int(np.argmin(losses))
-    x = np.array(to_physical(layout, jnp.asarray(z[best])), np.float64)
-    x = _sort_lobes(layout, x)
-    if layout.free_gamma:
-        x[-1] = _wrap_deg(x[-1])
+                 rtol: float = 1e-8, atol: float = 1e-10, explore_steps: int = 40,
+                 stall_rtol: float = 1e-6) -> FitResult:
+    """`fit` on already prepared data and layout (same arguments).
+
+    The starts run together under `vmap` in rounds of at most `explore_steps` LM steps,
+    each round continuing from where the last one stopped, until the best start (lowest
+    loss) has converged or `max_steps` are spent. Rounds rather than one long solve
+    because under `vmap` every start pays for the slowest: a start stuck near a bound
+    would otherwise cost `max_steps` for all; and every round reuses one compiled solve
+    (the step cap is static), where a separate "polish the best" solve would compile again.
+
+    Convergence is either Optimistix's criterion (step and objective both below the
+    tolerances) or, between rounds, a best loss that changed by less than `stall_rtol`
+    (1e-6) relative over a whole round: far below what moves the MRE, whose square-law
+    counterpart the loss is. The second catches parameters going to a bound of their range
+    (Kurt's F0 → 1 or α → 1 on real data): their z creeps towards ±∞ with ever smaller
+    effect, so the step criterion in z is never met although the fit is done.
+    """
+    z = initial_points(layout, data, int(starts), int(seed))
+    per_round = max(1, min(int(explore_steps), int(max_steps)))
+    total = np.zeros(len(z), dtype=int)
+    previous = np.inf
+    while True:
+        z, losses, steps, ok = solve(layout, data, z, per_round, rtol, atol)
+        total += steps
+        losses = np.where(np.isfinite(losses), losses, np.inf)
+        best = int(np.argmin(losses))
+        converged = bool(ok[best])  # met the tolerances (else: stopped at the round's cap)
+        termination = "tolerance" if converged else "max_steps"
+        if not converged and previous - losses[best] <= stall_rtol * losses[best]:
+            converged, termination = True, "loss_stalled"
+        if converged or total[best] + per_round > max_steps or not np.isfinite(losses[best]):
+            break
+        previous = losses[best]
+    z_best, n_steps = z[best], int(total[best])
+    x = canonical(layout, np.asarray(to_physical(layout, jnp.asarray(z_best)), np.float64))
     params, gamma = params_from_physical(layout, x)
     cov, _ = linearised_covariance(layout, x, data)
     xj = jnp.asarray(x, data.values.dtype)
@@ -676,9 +751,10 @@ def fit_prepared(layout: Layout, data: FitData, *, starts: int = 8, seed: int = 
         loss=0.5 * float(np.sum(r * r)),
         rms=float(np.sqrt(np.mean(r * r))),
         mre_percent=mre,
-        iterations=int(steps[best]),
-        converged=bool(ok[best]),
+        iterations=n_steps,
+        converged=converged,
         n_points=data.n,
         start_losses=losses,
         seed=int(seed),
+        termination=termination,
     )

@@ -22,7 +22,7 @@ class Source:
 
     Attributes:
         name: what to call it in reports.
-        kind: "material" (library), "bsdf" (measured RGL file).
+        kind: "material" (library), "bsdf" (measured RGL file), "fit" (FIT.h5).
         brdf: the JAX module.
         fingerprint: sha256 of the defining file's bytes (cache key).
         path: the defining file.
@@ -64,6 +64,14 @@ def resolve(material: str | None = None, bsdf: str | None = None) -> Source:
 
             spec = load_material_file(p)
             return Source(spec.name, "material", spec.build(), _sha256(p), str(p))
+        if p.suffix == ".h5" and p.is_file():  # a fitted model (slicejax fit --out FIT.h5)
+            from slicejax.fit.io import FitFormatError, load_fit
+
+            try:
+                brdf = load_fit(p)
+            except FitFormatError as e:
+                raise SourceError(f"--material: {e}") from None
+            return Source(p.stem, "fit", brdf, _sha256(p), str(p))
         raise SourceError(
             f"--material {material!r} is not in the library; `slicejax materials` lists "
             f"{len(lib)} names"

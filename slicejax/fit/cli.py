@@ -1,0 +1,251 @@
+"""`slicejax fit`: fit Kurt / Ward models to a measurement table, a dense BRDF or a measured
+file, optionally with an emcee posterior, and write FIT.h5 (usable as `--material FIT.h5`).
+
+Where the data come from:
+
+* RUN.h5 (a sparse measurement table): every sample is fitted (it is what was measured);
+  tables larger than `--points` are subsampled (seeded) to keep the fit fast.
+* BRDF.h5 (dense grid) and `--bsdf FILE` / `--material NAME` (continuous): `--points`
+  (default 4096) seeded direction pairs, 3/4 uniform over θ ≤ θmax and 1/4 near the mirror
+  direction (`slicejax.fit._points`); the MRE is also reported on `--holdout` (default 4096)
+  seeded random nodes of the evaluation grid (the dense file's grid, else the paper's
+  2° grid), an estimate of the grid MRE (design.md decision 5) with its standard error.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+
+__all__ = ["register", "cmd_fit"]
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def register(subparsers) -> None:
+    """Add the `fit` command to the CLI's subparsers."""
+    from slicejax.fit import FIT_MODELS
+
+    p = subparsers.add_parser(
+        "fit", help="fit a Kurt / Ward model (Levenberg-Marquardt; optional emcee posterior)",
+        description="Fit an analytic BRDF model to a measurement table (RUN.h5), a dense BRDF "
+        "(BRDF.h5), a measured file (--bsdf) or a library material (--material).",
+    )
+    p.add_argument("input", nargs="?", metavar="RUN.h5|BRDF.h5", help="measurement table or dense BRDF")
+    p.add_argument("--bsdf", help="measured RGL .bsdf file")
+    p.add_argument("--material", help="library material (or .toml / FIT.h5) to fit, e.g. to compare models")
+    # no argparse `choices`: its error is a usage block, and bad input gets one line here
+    p.add_argument("--model", required=True, help=f"model to fit: {', '.join(FIT_MODELS)}")
+    p.add_argument("--lobes", type=int, default=1, help="Kurt lobes (default 1)")
+    p.add_argument("--shared-shape", action="store_true",
+                   help="one lobe shape (roughness, alpha) for all channels; weights stay per channel")
+    p.add_argument("--free-gamma", action="store_true", help="fit the orientation gamma")
+    p.add_argument("--gamma", type=float, default=0.0, dest="gamma_deg",
+                   help="orientation, degrees (default 0): fixed, or with --free-gamma the first start's")
+    p.add_argument("--points", type=int, default=4096,
+                   help="direction pairs fitted: drawn from a dense or measured source; a larger RUN.h5 "
+                   "table is subsampled to this many (default 4096)")
+    p.add_argument("--holdout", type=int, default=4096,
+                   help="held-out random grid nodes for the MRE of dense/measured sources (default 4096; 0: none)")
+    p.add_argument("--starts", type=int, default=8, help="seeded starts (default 8)")
+    p.add_argument("--seed", type=int, default=0, help="seed of subsampling, starts and MCMC (default 0)")
+    p.add_argument("--max-steps", type=int, default=400, help="Levenberg-Marquardt step cap (default 400)")
+    p.add_argument("--mcmc", action="store_true", help="also sample the posterior with emcee")
+    p.add_argument("--walkers", type=int, default=None, help="emcee walkers (default max(32, 2P+2))")
+    p.add_argument("--steps", type=int, default=2000, help="emcee steps (default 2000)")
+    p.add_argument("--burn", type=int, default=None, help="steps discarded (default steps/2)")
+    p.add_argument("--corner", metavar="PNG", help="corner plot of the posterior (default with --out: "
+                   "FIT.corner.png)")
+    p.add_argument("--out", metavar="FIT.h5", help="write the fit (and FIT.chains.h5 with --mcmc)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_fit)
+
+
+def _positive(name: str, v: int, zero_ok: bool = False) -> int:
+    from slicejax.cli import UserError
+
+    if v < 0 or (v == 0 and not zero_ok):
+        raise UserError(f"{name} {v} must be {'>= 0' if zero_ok else 'a positive integer'}")
+    return v
+
+
+def _load_samples(args):
+    """(dirs_deg, values, source info, holdout (dirs, values) or None)."""
+    from slicejax.brdf import evaluate
+    from slicejax.cli import UserError
+    from slicejax.fit import _points
+    from slicejax.fit import io as fio
+    from slicejax.grid import FULL_GRID
+
+    given = [x is not None for x in (args.input, args.bsdf, args.material)]
+    if sum(given) != 1:
+        raise UserError("give exactly one of RUN.h5 / BRDF.h5, --bsdf FILE or --material NAME")
+    rng_seed = args.seed
+    if args.input is not None:
+        try:
+            kind = fio.input_kind(args.input)
+        except fio.FitFormatError as e:
+            raise UserError(str(e)) from None
+        if kind == "run":
+            from slicejax.io.runs import read_run
+
+            run = read_run(args.input)
+            d, v = run.directions, run.values
+            if len(d) > args.points:
+                keep = np.sort(np.random.default_rng(rng_seed).choice(len(d), args.points, replace=False))
+                _log(f"  {len(d)} samples; fitting a seeded subset of {args.points} (--points)")
+                d, v = d[keep], v[keep]
+            return d, v, {"kind": "run", "path": str(args.input), "name": str(run.attrs.get("source", ""))}, None
+        try:
+            grid = fio.dense_grid(args.input)
+        except fio.FitFormatError as e:
+            raise UserError(str(e)) from None
+        idx = _points.grid_points(grid, args.points, seed=rng_seed)
+        d = _points.grid_directions(grid, idx)
+        v = fio.read_grid_points(args.input, idx)
+        hold = None
+        if args.holdout:
+            hidx = _points.grid_points(grid, args.holdout, seed=rng_seed + 1, specular_fraction=0.0)
+            hold = (_points.grid_directions(grid, hidx), fio.read_grid_points(args.input, hidx))
+        return d, v, {"kind": "brdf", "path": str(args.input), "grid": grid.to_dict()}, hold
+    from slicejax.io.sources import resolve
+
+    src = resolve(material=args.material, bsdf=args.bsdf)
+    d = _points.continuous_points(args.points, seed=rng_seed)
+    v = evaluate(src.brdf, d).astype(np.float64)
+    hold = None
+    if args.holdout:
+        # random nodes of the paper's evaluation grid: the held-out MRE estimates the grid MRE
+        hidx = _points.grid_points(FULL_GRID, args.holdout, seed=rng_seed + 1, specular_fraction=0.0)
+        hd = _points.grid_directions(FULL_GRID, hidx)
+        hold = (hd, evaluate(src.brdf, hd).astype(np.float64))
+    return d, v, {"kind": src.kind, "path": src.path, "name": src.name, "fingerprint": src.fingerprint}, hold
+
+
+def _holdout_mre(brdf, hold) -> dict:
+    """MRE on held-out points with its standard error (design.md decision 5), percent."""
+    from slicejax.brdf import evaluate
+
+    d, ref = hold
+    rec = evaluate(brdf, d).astype(np.float64)
+    pos = ref > 0
+    rel = np.abs(rec[pos] - ref[pos]) / ref[pos]
+    # per direction pair, the three channels are correlated: the standard error is over pairs
+    per_pair = np.where(pos, np.abs(rec - ref) / np.where(pos, ref, 1.0), 0.0).sum(1) / np.maximum(pos.sum(1), 1)
+    per_pair = per_pair[pos.any(1)]
+    se = 100.0 * per_pair.std(ddof=1) / np.sqrt(len(per_pair)) if len(per_pair) > 1 else float("nan")
+    return {"mre_holdout_percent": 100.0 * float(rel.mean()), "mre_holdout_stderr": float(se),
+            "holdout_points": int(len(d)), "holdout_left_out": int((~pos).sum())}
+
+
+def cmd_fit(args) -> int:
+    """Run `slicejax fit` (see the module docstring); returns the exit status."""
+    import jax
+
+    # LM's normal equations square the condition number: float32 would limit the fitted
+    # parameters to ~1e-3 relative on ill-conditioned Kurt fits (see slicejax.fit._fit).
+    jax.config.update("jax_enable_x64", True)
+
+    from slicejax.cli import UserError
+    from slicejax.fit import FitInputError, fit, layout_for, prepare_data
+
+    t0 = time.perf_counter()
+    try:  # options first: a bad --model fails before any file is read
+        layout_for(args.model, args.lobes, args.shared_shape, args.free_gamma, args.gamma_deg)
+    except FitInputError as e:
+        raise UserError(str(e)) from None
+    _positive("--points", args.points)
+    _positive("--holdout", args.holdout, zero_ok=True)
+    _positive("--starts", args.starts)
+    _positive("--max-steps", args.max_steps)
+    if args.mcmc:
+        _positive("--steps", args.steps)
+    elif args.corner:
+        raise UserError("--corner needs --mcmc")
+    d, v, source, hold = _load_samples(args)
+    where = source.get("path") or "input"
+    try:  # validate before the progress line, so bad data give exactly one line on stderr
+        prepare_data(d, v)
+    except FitInputError as e:
+        raise UserError(f"{where}: {e}") from None
+    _log(f"fit {args.model} to {source['kind']} {source.get('path')}: {len(d)} direction pairs, "
+         f"{args.starts} starts")
+    try:
+        res = fit(d, v, args.model, lobes=args.lobes, shared_shape=args.shared_shape, free_gamma=args.free_gamma,
+                  gamma_deg=args.gamma_deg, starts=args.starts, seed=args.seed, max_steps=args.max_steps)
+    except FitInputError as e:
+        raise UserError(f"{where}: {e}") from None
+    t_fit = time.perf_counter() - t0
+    _log(f"  MRE {res.mre_percent:.2f} % on the fitted points, {res.iterations} LM steps, "
+         f"converged={res.converged} ({t_fit:.1f} s)")
+    out = res.to_dict()
+    out["source"] = source
+    extra = {}
+    if hold is not None:
+        extra = _holdout_mre(res.brdf, hold)
+        out.update(extra)
+        _log(f"  MRE {extra['mre_holdout_percent']:.2f} ± {extra['mre_holdout_stderr']:.2f} % on "
+             f"{extra['holdout_points']} held-out grid nodes")
+    out["seconds_fit"] = t_fit
+
+    post = None
+    if args.mcmc:
+        from slicejax.fit.mcmc import sample_posterior
+
+        burn = args.burn
+        if burn is not None and not 0 <= burn < args.steps:
+            raise UserError(f"--burn {burn} must be in [0, --steps {args.steps})")
+        if args.walkers is not None and args.walkers < 2 * res.layout.size:
+            raise UserError(f"--walkers {args.walkers} must be >= 2 x {res.layout.size} parameters")
+        _log(f"  emcee: {args.steps} steps ...")
+        post = sample_posterior(res, prepare_data(d, v), nwalkers=args.walkers, nsteps=args.steps, burn=burn,
+                                seed=args.seed)
+        out["posterior"] = post.to_dict()
+        _log(f"  emcee: acceptance {post.acceptance:.2f}, max autocorrelation time "
+             f"{np.nanmax(post.autocorr):.0f} steps")
+
+    attrs = {"source": source, "command": "slicejax " + " ".join(sys.argv[1:]) if sys.argv else "", **extra}
+    if args.out:
+        from slicejax.fit import io as fio
+
+        fio.write_fit(args.out, res, d, v, attrs, posterior=post)
+        out["out"] = str(args.out)
+        if post is not None:
+            cp = fio.write_chains(fio.chains_path(args.out), post)
+            out["chains"] = str(cp)
+    corner = args.corner
+    if corner is None and post is not None and args.out:
+        from slicejax.fit import io as fio
+
+        corner = str(fio.chains_path(args.out)).replace(".chains.h5", ".corner.png")
+    if corner and post is not None:
+        from slicejax.fit.mcmc import corner_figure
+
+        corner_figure(post.samples, post.names, truths=res.x).savefig(corner, dpi=80)
+        out["corner"] = corner
+    out["seconds"] = time.perf_counter() - t0
+
+    text = (f"{args.model} fit to {source.get('path')}: MRE {res.mre_percent:.2f} % (fitted points)"
+            + (f", {out['mre_holdout_percent']:.2f} % (held out)" if "mre_holdout_percent" in out else "")
+            + f", converged={res.converged}, {out['seconds']:.1f} s"
+            + (f"\nwrote {args.out}" if args.out else ""))
+    print(json.dumps(_jsonable(out)) if args.json else text)
+    return 0
+
+
+def _jsonable(obj):
+    """Strict JSON: non-finite floats (an undetermined parameter's stderr) become null."""
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float | np.floating):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer | np.bool_):
+        return obj.item()
+    return obj
