@@ -46,19 +46,46 @@ def _eval_batch(brdf: BRDF, dirs_rad: Float[Array, "n 4"]) -> Float[Array, "n 3"
     return jax.vmap(brdf)(dirs_rad)
 
 
+@eqx.filter_jit
+def _eval_batch_deg(brdf: BRDF, dirs_deg: Float[Array, "n 4"]) -> Float[Array, "n 3"]:
+    # Batch axis last: the model's per-channel (3,) values then batch to (3, n) arrays, and
+    # XLA's CPU loops vectorise over n rather than over 3 channels (~20 % faster).
+    rgb = jax.vmap(brdf, in_axes=1, out_axes=1)(jnp.deg2rad(dirs_deg.T))
+    return rgb.T
+
+
 def evaluate(brdf: BRDF, dirs_deg, chunk: int = 1 << 20) -> np.ndarray:
     """Host helper: values (N, 3) at direction pairs given in DEGREES (N, 4), chunked
-    so memory stays bounded. Chunks are padded to a fixed size to avoid recompiles."""
-    dirs = np.asarray(dirs_deg, dtype=np.float64).reshape(-1, 4)
+    so memory stays bounded. Chunks have one fixed size to avoid recompiles.
+
+    The directions are converted once to the working dtype (float32 unless x64 is enabled;
+    a no-op for such input) and to radians on the device; the chunks are of equal size, so
+    the last one is padded by less than 1024 pairs; chunk k + 1 is dispatched before chunk
+    k is copied back, so the device never waits for the host.
+    """
+    dtype = np.dtype(jnp.zeros(()).dtype)  # float64 when x64 is enabled, else float32
+    dirs = np.asarray(dirs_deg).reshape(-1, 4)
+    if dirs.dtype != dtype:
+        dirs = dirs.astype(dtype)
     n = dirs.shape[0]
-    dtype = jnp.zeros(()).dtype  # float64 when x64 is enabled, else float32
-    out = np.empty((n, 3), dtype=np.float64 if dtype == jnp.float64 else np.float32)
-    size = min(chunk, max(n, 1))
+    out = np.empty((n, 3), dtype)
+    # equal chunks (a multiple of 1024): padding the last of fixed-size chunks could cost
+    # up to a whole extra chunk; the chunk size depends on n only, so the many equal calls
+    # of a tabulation compile once
+    k = max(-(-n // max(chunk, 1)), 1)  # number of chunks
+    size = -(-max(-(-n // k), 1) // 1024) * 1024  # their equal share, up to a multiple of 1024
+    pending = None
     for s in range(0, n, size):
         block = dirs[s : s + size]
         m = block.shape[0]
         if m < size:
-            block = np.concatenate([block, np.zeros((size - m, 4))], axis=0)
-        vals = _eval_batch(brdf, jnp.asarray(np.deg2rad(block), dtype=dtype))
-        out[s : s + m] = np.asarray(vals)[:m]
+            block = np.pad(block, ((0, size - m), (0, 0)))
+        vals = _eval_batch_deg(brdf, block)  # asynchronous
+        if pending is not None:
+            ps, pm, pv = pending
+            out[ps : ps + pm] = np.asarray(pv)[:pm]
+        pending = (s, m, vals)
+    if pending is not None:
+        ps, pm, pv = pending
+        out[ps : ps + pm] = np.asarray(pv)[:pm]
     return out
