@@ -140,7 +140,7 @@ def test_agrees_with_scipy_least_squares(ward_problem):
     # Optimistix: the 8 starts in one vmapped call (the same compiled solve `fit` used)
     F.solve(layout, data, z0, 40)
     t = time.perf_counter()
-    z_o, loss_o, _, ok_o = F.solve(layout, data, z0, 40)
+    z_o, loss_o, steps_o, ok_o = F.solve(layout, data, z0, 40)
     t_optx = time.perf_counter() - t
 
     res_fn = jax.jit(lambda z: residuals(layout, z, data).reshape(-1))
@@ -156,8 +156,10 @@ def test_agrees_with_scipy_least_squares(ward_problem):
     sols = [least_squares(fun, z, jac=jac, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12) for z in z0]
     t_scipy = time.perf_counter() - t
     loss_s = np.array([s.cost for s in sols])  # scipy's cost is 0.5 Σ r², as Optimistix's
-    print(f"\nOptimistix LM (8 starts, vmapped) {t_optx * 1e3:.1f} ms; scipy least_squares(lm) "
-          f"{t_scipy * 1e3:.1f} ms; ratio optimistix/scipy = {t_optx / t_scipy:.2f}")
+    # under vmap every start runs until the slowest stops (max(steps) lockstep iterations)
+    print(f"\nOptimistix LM (8 starts, vmapped: {int(steps_o.max())} lockstep steps) {t_optx * 1e3:.1f} ms; "
+          f"scipy least_squares(lm) ({sum(s.nfev for s in sols)} evaluations over 8 runs) {t_scipy * 1e3:.1f} ms; "
+          f"ratio optimistix/scipy = {t_optx / t_scipy:.2f}")
     bo, bs = int(np.argmin(loss_o)), int(np.argmin(loss_s))
     # same minimum: losses agree to 1e-9 relative (both solvers stop at ~1e-12 tolerances)
     assert abs(loss_o[bo] - loss_s[bs]) <= 1e-9 * loss_s[bs]

@@ -39,6 +39,7 @@ import numpy as np
 
 import slicejax
 from slicejax.brdf import BRDF
+from slicejax.io.runs import decode_attrs
 
 __all__ = [
     "FIT_FORMAT",
@@ -124,20 +125,6 @@ def _attr(v):
     return json.dumps(v)
 
 
-def _attrs_in(attrs) -> dict:
-    out = {}
-    for k, v in attrs.items():
-        if isinstance(v, bytes):
-            v = v.decode()
-        if isinstance(v, str) and v[:1] in "{[":
-            try:
-                v = json.loads(v)
-            except json.JSONDecodeError:
-                pass
-        out[k] = v.item() if isinstance(v, np.generic) else v
-    return out
-
-
 def write_fit(path, result, data_dirs_deg, data_values, attrs: dict | None = None, posterior=None) -> Path:
     """Write a fit atomically.
 
@@ -220,7 +207,7 @@ def read_fit(path) -> FitFile:
     except OSError as e:
         raise FitFormatError(f"{path}: not an HDF5 file ({e.__class__.__name__})") from None
     with f:
-        attrs = _attrs_in(f.attrs)
+        attrs = decode_attrs(f.attrs)
         if attrs.get("format") != FIT_FORMAT:
             raise FitFormatError(f"{path}: format attribute is {attrs.get('format')!r}, expected {FIT_FORMAT!r}")
         if attrs.get("format_version") != FORMAT_VERSION:
@@ -239,7 +226,7 @@ def read_fit(path) -> FitFile:
         post = None
         if "posterior" in f:
             g = f["posterior"]
-            post = {q: g[q][...] for q in ("median", "lo", "hi")} | {"attrs": _attrs_in(g.attrs)}
+            post = {q: g[q][...] for q in ("median", "lo", "hi")} | {"attrs": decode_attrs(g.attrs)}
     return FitFile(model, params, gamma, attrs, names, value, stderr, dirs, vals, post)
 
 
@@ -352,7 +339,7 @@ def dense_grid(path):
     from slicejax.grid import Grid
 
     with h5py.File(path, "r") as f:
-        attrs = _attrs_in(f.attrs)
+        attrs = decode_attrs(f.attrs)
         shape = f["brdf"].shape if "brdf" in f else None
     g = attrs.get("grid")
     grid = Grid(**g) if isinstance(g, dict) else Grid()

@@ -32,7 +32,7 @@ import numpy as np
 import slicejax
 from slicejax.grid import Grid
 
-__all__ = ["RunFormatError", "Run", "write_run", "read_run", "write_brdf", "read_brdf"]
+__all__ = ["RunFormatError", "Run", "write_run", "read_run", "write_brdf", "read_brdf", "decode_attrs"]
 
 RUN_FORMAT = "slicejax-run"
 BRDF_FORMAT = "slicejax-brdf"
@@ -62,9 +62,11 @@ def _attrs_out(f, attrs: dict):
         f.attrs[k] = v if isinstance(v, (str, int, float, np.integer, np.floating)) else json.dumps(v)
 
 
-def _attrs_in(f) -> dict:
+def decode_attrs(attrs) -> dict:
+    """HDF5 attributes as Python values: bytes decoded, JSON strings parsed, NumPy scalars
+    unwrapped (the inverse of how slicejax writes them)."""
     out = {}
-    for k, v in f.attrs.items():
+    for k, v in attrs.items():
         if isinstance(v, bytes):
             v = v.decode()
         if isinstance(v, str) and v[:1] in "{[":
@@ -123,7 +125,7 @@ def read_run(path) -> Run:
             d, v, s = g["directions"][...], g["values"][...], g["step"][...]
         except KeyError as e:
             raise RunFormatError(f"{path}: missing dataset {e}") from None
-        attrs = _attrs_in(f)
+        attrs = decode_attrs(f.attrs)
     if d.ndim != 2 or d.shape[1] != 4 or v.shape != (len(d), 3) or s.shape != (len(d),):
         raise RunFormatError(
             f"{path}: /samples shapes {d.shape}, {v.shape}, {s.shape}; expected (N,4), (N,3), (N,)"
@@ -156,7 +158,7 @@ def write_brdf(path, brdf: np.ndarray, grid: Grid, attrs: dict) -> Path:
 def read_brdf(path) -> tuple[np.ndarray, Grid, dict]:
     with _open(path, BRDF_FORMAT) as f:
         data = f["brdf"][...]
-        attrs = _attrs_in(f)
+        attrs = decode_attrs(f.attrs)
     g = attrs.get("grid", {})
     grid = Grid(**g) if isinstance(g, dict) else Grid()
     return data, grid, attrs

@@ -35,7 +35,7 @@ import h5py
 import numpy as np
 
 import slicejax
-from slicejax.io.runs import FORMAT_VERSION, RUN_FORMAT, _attrs_in, _attrs_out
+from slicejax.io.runs import FORMAT_VERSION, RUN_FORMAT, _attrs_out, decode_attrs
 
 __all__ = ["JournalError", "JournalRows", "Journal", "wal_path", "FLAG_OK", "FLAG_REMEASURED",
            "FLAG_INVALID"]
@@ -148,7 +148,7 @@ def _read_h5(path: Path) -> tuple[dict, JournalRows] | None:
                                g["step"][...].astype(np.int64),
                                g["flag"][...].astype(np.int64) if "flag" in g else
                                np.zeros(g["step"].shape[0], np.int64))
-            attrs = _attrs_in(f)
+            attrs = decode_attrs(f.attrs)
     except (OSError, KeyError, ValueError, RuntimeError):
         return None
     n = len(rows.step)
