@@ -107,5 +107,5 @@ def grid_mre(placement: Placement, measured, values, ref, grid: Grid = FULL_GRID
              interp: str = "linear") -> tuple[float, int]:
     """(MRE in percent, points left out) of the reconstruction against ``ref``."""
     rg = recon_geometry(placement, grid)
-    terms = rec.grid_mre_jit(rg, measured, values, jnp.asarray(ref), interp)
+    terms = rec.grid_mre_jit(rg, measured, values, rec.prepare_reference(rg, ref), interp)
     return rec.mre_from_terms(terms)

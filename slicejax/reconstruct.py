@@ -27,6 +27,7 @@ slice tables before the per-point gathers.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import equinox as eqx
@@ -38,7 +39,6 @@ from jaxtyping import Array, Bool, Float, Int
 
 from slicejax.grid import Grid
 from slicejax.interp1d import eval_rows, prepare_rows
-from slicejax.metrics import mre_terms
 from slicejax.slices import SliceStructure
 
 __all__ = [
@@ -50,6 +50,8 @@ __all__ = [
     "reconstruct_grid",
     "grid_mre",
     "mre_from_terms",
+    "PreparedReference",
+    "prepare_reference",
 ]
 
 
@@ -120,7 +122,15 @@ def _point_lut(structure: SliceStructure) -> np.ndarray:
 
 class ReconGeometry(eqx.Module):
     """Static arrays of one placement on one grid (device arrays; build with
-    :func:`recon_geometry`)."""
+    :func:`recon_geometry`).
+
+    The ``cl_*`` fields describe the *cell layout* of the phi plane that the fast grid path
+    uses (None where it does not apply, see :func:`recon_geometry`): every cell of the slice
+    lattice holds the same pattern of grid points, ``(p, jy, jx)`` with local position
+    ``ly = 2 jy + p`` between the axial slices and ``lx = 2 jx + p`` between the diagonal
+    ones, so axial values depend on ``(p, jx, cell)`` only, diagonal values on
+    ``(p, jy, cell)`` only and corner values on the cell only.
+    """
 
     elev: Float[Array, " E"]
     az_u: Int[Array, "Raz Maz"]  # all axial/diagonal rows, (a, b, type, k) flattened
@@ -141,15 +151,84 @@ class ReconGeometry(eqx.Module):
     x: Float[Array, "V P"]
     corners: Int[Array, "4 V P"]
     variant: Int[Array, "G G"]
+    # cell layout (variant 0): table index of the axial (A0, A1) and diagonal (D0, D1) values
+    cl_idx: Int[Array, "4 2 J Cn"] | None
+    cl_corner: Int[Array, "4 Cn"] | None  # corner point of each cell, order 00, 01, 10, 11
+    cl_y: Float[Array, "2 J"] | None  # y of (p, jy)
+    cl_x: Float[Array, "2 J"] | None  # x of (p, jx)
+    cl_pos: Int[Array, " P"] | None  # flat cell-layout index (p, jy, jx, cell) of each phi point
+    cl_nat: Int[Array, " P"] | None  # phi point of each flat cell-layout index (inverse)
     e_n: int = eqx.field(static=True)
     a_n: int = eqx.field(static=True)
     n_targets: int = eqx.field(static=True)
     hv: bool = eqx.field(static=True)
     a_s: float = eqx.field(static=True)
+    n_phi: int = eqx.field(static=True, default=0)
+    # runs (b, g0, g1) of the theta_v indices g0 <= g < g1 (all > 0) sharing bracket b; empty
+    # when the cell layout does not apply
+    groups: tuple = eqx.field(static=True, default=())
+
+    @property
+    def fast(self) -> bool:
+        """Whether the cell-layout path applies (see :func:`recon_geometry`)."""
+        return bool(self.groups)
+
+
+def _cell_layout(L: float, P: int, ax_idx, dg_idx, y, x, corners):
+    """Cell layout of the phi plane from the per-point arrays of variant 0, or None when the
+    cells do not all hold the same point pattern (``a_s / phi_step`` not an even integer).
+
+    Every consistency the fast path relies on is checked here against the per-point arrays
+    (which follow the reference formula), so a layout that is returned is exact."""
+    Li = int(round(L))
+    if abs(L - Li) > 1e-9 or Li < 2 or Li % 2:
+        return None
+    J = Li // 2
+    ly = np.rint(y * Li).astype(np.int64)
+    lx = np.rint(x * Li).astype(np.int64)
+    if (
+        np.abs(y * Li - ly).max() > 1e-6 or np.abs(x * Li - lx).max() > 1e-6
+        or ly.min() < 0 or lx.min() < 0 or ly.max() >= Li or lx.max() >= Li
+        or np.any(ly % 2 != lx % 2)
+    ):
+        return None
+    p, jy, jx = ly % 2, ly // 2, lx // 2
+    cells, cell = np.unique(corners[0], return_inverse=True)
+    Cn = len(cells)
+    if Cn * 2 * J * J != P:
+        return None
+    pos = ((p * J + jy) * J + jx) * Cn + cell
+    if len(np.unique(pos)) != P:
+        return None
+
+    def table(vals, keys, shape):
+        t = np.zeros(shape, vals.dtype)
+        t[(slice(None),) * (vals.ndim - 1) + keys] = vals
+        got = t[(slice(None),) * (vals.ndim - 1) + keys]
+        # y, x differ between cells by rounding only (u / a_s - floor(u / a_s))
+        ok = np.array_equal(got, vals) if vals.dtype.kind == "i" else np.allclose(got, vals, 0, 1e-12)
+        return t if ok else None
+
+    ax = table(ax_idx, (p, jx, cell), (2, 2, J, Cn))
+    dg = table(dg_idx, (p, jy, cell), (2, 2, J, Cn))
+    cy = table(y[None], (p, jy), (1, 2, J))
+    cx = table(x[None], (p, jx), (1, 2, J))
+    cc = table(corners, (cell,), (4, Cn))
+    if any(t is None for t in (ax, dg, cy, cx, cc)):
+        return None
+    nat = np.empty(P, np.int64)
+    nat[pos] = np.arange(P)
+    return dict(cl_idx=np.concatenate([ax, dg]), cl_corner=cc, cl_y=cy[0], cl_x=cx[0],
+                cl_pos=pos, cl_nat=nat)
 
 
 def recon_geometry(structure: SliceStructure, grid: Grid) -> ReconGeometry:
-    """Precompute the static index arrays of a placement on a grid (host, NumPy)."""
+    """Precompute the static index arrays of a placement on a grid (host, NumPy).
+
+    The fast cell-layout path of :func:`grid_mre`/:func:`reconstruct_grid` applies when
+    ``a_s / phi_step`` is an even integer (true for every placement of the paper's Table 1 on
+    the 2-degree evaluation grid); other combinations use the gather path.
+    """
     p = structure.placement
     if abs(grid.theta_max - p.theta_max) > 1e-9:
         raise ValueError(
@@ -182,6 +261,25 @@ def recon_geometry(structure: SliceStructure, grid: Grid) -> ReconGeometry:
     M_h = structure.h_u.shape[-1]
     h_u = structure.h_u.reshape(-1, M_h) if M_h else np.zeros((1, 1), np.int32)
     h_t = structure.h_t if M_h else np.zeros(1)
+    theta = grid.theta
+    variant = (theta[:, None] == 0) * 1 + (theta[None, :] == 0) * 2
+    P = pi.shape[1]
+    cl = _cell_layout(p.a_s / grid.phi_step, P, ax_idx[:, 0], dg_idx[:, 0], y[0], x[0],
+                      corners[:, 0])
+    groups = ()
+    # the fast path handles the theta = 0 slabs (collapsed phi plane) apart: they must be
+    # exactly the first row and column
+    if cl is not None and theta[0] == 0 and np.all(theta[1:] > 0) and len(theta) > 1:
+        g = np.arange(1, len(theta))
+        cuts = np.flatnonzero(np.diff(th_a[g])) + 1
+        groups = tuple(
+            (int(th_a[r[0]]), int(r[0]), int(r[-1]) + 1) for r in np.split(g, cuts)
+        )
+    else:
+        cl = None
+    cl = cl or dict.fromkeys(("cl_idx", "cl_corner", "cl_y", "cl_x", "cl_pos", "cl_nat"))
+    as_int = lambda v: None if v is None else jnp.asarray(v, jnp.int32)  # noqa: E731
+    as_float = lambda v: None if v is None else jnp.asarray(v)  # noqa: E731
     return ReconGeometry(
         elev=jnp.asarray(structure.elev),
         az_u=jnp.asarray(structure.az_u.reshape(-1, M_az), jnp.int32),
@@ -191,7 +289,7 @@ def recon_geometry(structure: SliceStructure, grid: Grid) -> ReconGeometry:
         h_t=jnp.asarray(h_t),
         corner_u=jnp.asarray(structure.corner_u, jnp.int32),
         swap=jnp.asarray(structure.swap, jnp.int32),
-        theta=jnp.asarray(grid.theta),
+        theta=jnp.asarray(theta),
         th_a=jnp.asarray(th_a),
         th_z=jnp.asarray(th_z),
         ax_idx=jnp.asarray(ax_idx, jnp.int32),
@@ -199,14 +297,20 @@ def recon_geometry(structure: SliceStructure, grid: Grid) -> ReconGeometry:
         y=jnp.asarray(y),
         x=jnp.asarray(x),
         corners=jnp.asarray(corners, jnp.int32),
-        variant=jnp.asarray(
-            (grid.theta[:, None] == 0) * 1 + (grid.theta[None, :] == 0) * 2, jnp.int32
-        ),
+        variant=jnp.asarray(variant, jnp.int32),
+        cl_idx=as_int(cl["cl_idx"]),
+        cl_corner=as_int(cl["cl_corner"]),
+        cl_y=as_float(cl["cl_y"]),
+        cl_x=as_float(cl["cl_x"]),
+        cl_pos=as_int(cl["cl_pos"]),
+        cl_nat=as_int(cl["cl_nat"]),
         e_n=e_n,
         a_n=a_n,
         n_targets=T,
         hv=bool(p.hv and M_h),
         a_s=float(p.a_s),
+        n_phi=len(grid.phi),
+        groups=groups,
     )
 
 
@@ -241,16 +345,16 @@ def slice_tables(
     return SliceTables(az, h, values[rg.corner_u])
 
 
-# --------------------------------------------------------------------------- grid evaluation
+# --------------------------------------------------------------------------- gather path
 
 
 def _gather(tab, idx):
-    """tab (G, K, 3) at per-row indices idx (G, P) -> (G, P, 3)."""
+    """tab (S, K, 3) at per-row indices idx (S, Q) -> (S, Q, 3)."""
     return jnp.take_along_axis(tab, idx[..., None], axis=1)
 
 
 def _bilinear(c00, c01, c10, c11, x, y):
-    """Eq. (1): corners c[x̄ȳ] (G, P, 3), weights (G, P)."""
+    """Eq. (1): corners c[x̄ȳ] (S, Q, 3), weights (S, Q)."""
     x = x[..., None]
     y = y[..., None]
     return (1 - x) * ((1 - y) * c00 + y * c01) + x * ((1 - y) * c10 + y * c11)
@@ -325,33 +429,413 @@ def reconstruct_slab(rg: ReconGeometry, tabs: SliceTables, gi: Int[Array, ""]) -
     return jnp.maximum(r, mn)
 
 
+
+# --------------------------------------------------------------------------- cell path
+#
+# In the cell layout the phi plane of a slab is an array [p, jy, jx, cell, channel]. At a
+# point, with F, H, MA functions of (p, jx, cell) and G, J, MD of (p, jy, cell),
+#
+#     r = max(F + G + y H + x J, min(MA, MD))
+#
+# hv=True: F = A0 + k00, H = A1 - A0 + (k01 - k00) + x kxy, G = D0, J = D1 - D0 + (k10 - k00),
+# with A0/A1 (D0/D1) the elevation-weighted axial (diagonal) values, k.. the corner values
+# of kc = h + v - 3 c and kxy = k11 - k10 - k01 + k00 (the bilinear corner term expanded);
+# MA/MD are the minima over all four subspaces of the axial/diagonal values, MA also over
+# the h/v values of the four corners. hv=False (Ref. [2]) sums four such terms, one per
+# subspace, each times its elevation weight (wt max(r, m) = max(wt r, wt m), wt >= 0).
+#
+# A grid point thus costs a dozen vector operations on broadcast operands and no gather:
+# XLA's CPU gathers are scalar loads with index arithmetic, an order of magnitude slower.
+# The cell and channel axes are innermost, contiguous in every operand (600 floats for
+# a_s = 36): the vector loops run over them.
+#
+# Work is split into blocks of B consecutive theta_v slabs of one theta_i that share the
+# elevation bracket b of theta_v (B = the longest such run): then every table a block reads
+# is a dynamic slice, and the block's tables (~1 MB) stay in cache between the fusion that
+# forms them and the one that consumes them. Runs shorter than B take the window
+# [s, s + B) with s = min(g0, G - B); the slots outside the run are computed and dropped.
+
+
+class _CellPrep(NamedTuple):
+    """Per-call cell-layout tables shared by all blocks."""
+
+    az: Float[Array, "E E T 2 J K"]  # hv: A0, A1-A0, D0, D1-D0; else the 8 per-subspace tables
+    mab: Float[Array, "E E 4 2 J K"] | None  # hv: per subspace min(A0, A1), A0, min(D0, D1), D0
+    hc: Float[Array, "E G 4 K"] | None  # hv: horizontal slices at theta_i = E[e] through the
+    # corners j of each cell, at theta_v = theta[g]
+    vc: Float[Array, "E G 4 K"] | None  # hv: vertical ones at theta_v = E[e], at theta_i = theta[g]
+    cc: Float[Array, "E E 4 K"] | None  # hv: corner samples of every subspace
+
+
+def _runs(rg: ReconGeometry):
+    """Static block structure: B, per run (b, g0, g1, s) and the block of each (gi, gv)."""
+    G = rg.theta.shape[0]
+    B = max(g1 - g0 for _, g0, g1 in rg.groups)
+    runs = [(b, g0, g1, min(g0, G - B)) for b, g0, g1 in rg.groups]
+    return B, runs
+
+
+def _merge(a):
+    """Merge the (cell, channel) axes: every cell-path array ends in one contiguous axis of
+    K = 3 Cn floats. XLA's CPU loops vectorise the innermost axis only; a channel axis of 3
+    there runs them on 3 of 4 lanes with masked loads."""
+    return a.reshape(a.shape[:-2] + (a.shape[-2] * a.shape[-1],))
+
+
+def _cell_prep(rg: ReconGeometry, tabs: SliceTables) -> _CellPrep:
+    E = rg.e_n
+    # Gathers inside a loop: XLA would otherwise fuse the slice interpolation into them and
+    # evaluate every table entry twice over with scalar code.
+    per_sub = lambda tab, idx: lax.map(lambda t: t[idx], tab)  # noqa: E731
+    azc = per_sub(tabs.az.reshape((E * E,) + tabs.az.shape[2:]), rg.cl_idx)
+    azc = azc.reshape((E, E) + azc.shape[1:])  # (E, E, 4, 2, J, Cn, 3): A0, A1, D0, D1
+    A0, A1, D0, D1 = (azc[:, :, i] for i in range(4))
+    if not rg.hv:
+        c = tabs.corner[:, :, rg.cl_corner][:, :, :, None, None]  # (E, E, 4, 1, 1, Cn, 3)
+        c00, c01, c10, c11 = (c[:, :, i] for i in range(4))
+        x = rg.cl_x.astype(azc.dtype)[:, :, None, None]  # (2, J, 1, 1)
+        az = jnp.stack([
+            A0 - c00,
+            (A1 - A0) - (c01 - c00) - x * (c11 - c10 - c01 + c00),
+            jnp.minimum(A0, A1),
+            D0,
+            (D1 - D0) - (c10 - c00),
+            jnp.minimum(D0, D1),
+            A0,  # the bound on the y = 0 row (A1 has weight 0 there)
+            D0,  # ... on the x = 0 column
+        ], 2)
+        return _CellPrep(_merge(az), None, None, None, None)
+    az = jnp.stack([A0, A1 - A0, D0, D1 - D0], 2)
+    # per-subspace minima: all, and without the weight-0 slice on the y = 0 row / x = 0 column
+    mn = jnp.stack([jnp.minimum(A0, A1), A0, jnp.minimum(D0, D1), D0], 2)  # (E, E, 4, 2, J, Cn, 3)
+    h = jnp.swapaxes(tabs.h, 1, 2)  # (E, G, C, 3)
+    hc = lax.map(lambda t: t[:, rg.cl_corner], h)  # (E, G, 4, Cn, 3)
+    vc = lax.map(lambda t: t[:, rg.swap[rg.cl_corner]], h)  # reciprocal images: vertical slices
+    return _CellPrep(*map(_merge, (az, mn, hc, vc, tabs.corner[:, :, rg.cl_corner])))
+
+
+def _block_corners(rg: ReconGeometry, cp: _CellPrep, gi, b, s, B: int):
+    """hv: the corner factors of a block: kc = h + v - 3 c at the four corners (00, 01, 10,
+    11) of every cell (B, 4, K), and the minimum of the h/v values of weight > 0 at each."""
+    dt = cp.az.dtype
+    a = rg.th_a[gi]
+    z = rg.th_z[gi].astype(dt)
+    ix = lambda arr, *i: arr[i]  # noqa: E731  (scalar indices: dynamic slices)
+    wc = lax.dynamic_slice_in_dim(rg.th_z, s, B).astype(dt).reshape(B, 1, 1)
+    h0 = lax.dynamic_slice_in_dim(ix(cp.hc, a), s, B)  # (B, 4, K)
+    h1 = lax.dynamic_slice_in_dim(ix(cp.hc, a + 1), s, B)
+    v0, v1 = ix(cp.vc, b, gi), ix(cp.vc, b + 1, gi)  # (4, K)
+    c0 = (1 - z) * ix(cp.cc, a, b) + z * ix(cp.cc, a + 1, b)
+    c1 = (1 - z) * ix(cp.cc, a, b + 1) + z * ix(cp.cc, a + 1, b + 1)
+    kc = (1 - z) * h0 + z * h1 + (1 - wc) * v0 + wc * v1 - 3.0 * (c0 + wc * (c1 - c0))
+    inf = jnp.asarray(jnp.inf, dt)
+    km = jnp.minimum(
+        jnp.minimum(jnp.where(z < 1, h0, inf), jnp.where(z > 0, h1, inf)),
+        jnp.minimum(jnp.where(wc < 1, v0, inf), jnp.where(wc > 0, v1, inf)),
+    )
+    return kc, km
+
+
+def _block_tables(rg: ReconGeometry, cp: _CellPrep, gi, b, s, B: int, kcell=None):
+    """Per-point factors of the block of slabs (gi, s..s+B-1) whose theta_v bracket is b.
+
+    Returns (F, H, MA, G, J, MD, MAy, MDx): (nt, n, 2, J, K), F, H, MA over (p, jx) and G,
+    J, MD over (p, jy); MAy (nt, n, J(jx), K) replaces MA on the row y = 0 (p = 0, jy = 0)
+    and MDx (nt, n, J(jy), K) replaces MD on the column x = 0 (p = 0, jx = 0), where the
+    slices and corners of weight 0 drop out of the bound; n = B, or 1 where a factor is the
+    same for all slots; nt = 1 (hv) or 4 (one per subspace, hv=False; see
+    :func:`_block_weights`). hv needs the block's corner factors (:func:`_block_corners`).
+    """
+    dt = cp.az.dtype
+    a = rg.th_a[gi]
+    z = rg.th_z[gi].astype(dt)
+    ix = lambda arr, *i: arr[i]  # noqa: E731  (scalar indices: dynamic slices)
+    if not rg.hv:
+        terms = [ix(cp.az, a + da, b + db) for da in (0, 1) for db in (0, 1)]  # (8, 2, J, K)
+        tb = [jnp.stack([t[k] for t in terms])[:, None] for k in range(8)]
+        return (*tb[:6], tb[6][:, :, 0], tb[7][:, :, 0])
+    w = lax.dynamic_slice_in_dim(rg.th_z, s, B).astype(dt)
+    wb = w.reshape(B, 1, 1, 1, 1)
+    Z0 = (1 - z) * ix(cp.az, a, b) + z * ix(cp.az, a + 1, b)  # (4, 2, J, K) at E[b]
+    Z1 = (1 - z) * ix(cp.az, a, b + 1) + z * ix(cp.az, a + 1, b + 1)
+    T = Z0 + wb * (Z1 - Z0)  # (B, 4, 2, J, K)
+    # minima over the subspaces of weight > 0 only
+    inf = jnp.asarray(jnp.inf, dt)
+    M = None
+    for da, ta in ((0, z < 1), (1, z > 0)):
+        for db, tw in ((0, w < 1), (1, w > 0)):
+            m = jnp.where((ta & tw).reshape(B, 1, 1, 1, 1), ix(cp.mab, a + da, b + db), inf)
+            M = m if M is None else jnp.minimum(M, m)  # (B, 4, 2, J, K)
+    kc, km = kcell
+    k00, k01, k10, k11 = (kc[:, i, None, None] for i in range(4))  # (B, 1, 1, K)
+    m00, m01, m10, m11 = (km[:, i] for i in range(4))  # (B, K)
+    x = rg.cl_x.astype(dt)[None, :, :, None]  # (1, 2, J, 1)
+    F = T[:, 0] + k00
+    H = T[:, 1] + (k01 - k00) + x * (k11 - k10 - k01 + k00)
+    Jt = T[:, 3] + (k10 - k00)
+    # corner bound: all four corners; without c10, c11 on x = 0, without c01, c11 on y = 0
+    k_all = jnp.minimum(jnp.minimum(m00, m01), jnp.minimum(m10, m11))[:, None, None]
+    x0 = jnp.zeros((1, 2, M.shape[3], 1), bool).at[0, 0, 0].set(True)  # (p, jx) = (0, 0)
+    MA = jnp.minimum(M[:, 0], jnp.where(x0, jnp.minimum(m00, m01)[:, None, None], k_all))
+    k_y0 = jnp.minimum(m00, m10)[:, None]  # (B, 1, K)
+    MAy = jnp.minimum(M[:, 1, 0], jnp.where(x0[:, 0], m00[:, None], k_y0))  # (B, J, K)
+    return (F[None], H[None], MA[None], T[:, 2][None], Jt[None], M[:, 2][None],
+            MAy[None], M[:, 3, 0][None])
+
+
+def _block_weights(rg: ReconGeometry, gi, s, B: int, dt):
+    """hv=False: the elevation weight (4, B) of each subspace term of each slot; else None."""
+    if rg.hv:
+        return None
+    z = rg.th_z[gi].astype(dt)
+    w = lax.dynamic_slice_in_dim(rg.th_z, s, B).astype(dt)
+    return jnp.stack([(1 - z) * (1 - w), (1 - z) * w, z * (1 - w), z * w])
+
+
+def _cell_values(tb, wt, y, x, k):
+    """Reconstruction at the points with jx = k of a block: (B, 2, J(jy), K)."""
+    F, H, MA, G, Jt, MD, MAy, MDx = tb
+    yy = y[None, :, :, None]
+    xx = x[:, k][None, :, None, None]
+    J = y.shape[1]
+    row0 = jnp.zeros((1, 2, J, 1), bool).at[0, 0, 0].set(True)  # y = 0: (p, jy) = (0, 0)
+    p0 = jnp.zeros((1, 2, 1, 1), bool).at[0, 0].set(True)
+    out = None
+    for t in range(F.shape[0]):
+        r = F[t][:, :, k, None] + G[t] + yy * H[t][:, :, k, None] + xx * Jt[t]
+        ma = jnp.where(row0, MAy[t][:, k, None, None], MA[t][:, :, k, None])
+        md = jnp.where(p0, MDx[t][:, None], MD[t]) if k == 0 else MD[t]  # x = 0: (p, jx) = (0, 0)
+        v = jnp.maximum(r, jnp.minimum(ma, md))
+        if wt is not None:
+            v = wt[t].reshape(-1, 1, 1, 1) * v
+        out = v if out is None else out + v
+    return out
+
+
+def _block_values(rg, tb, wt):
+    """Dense reconstruction of a block from its factors, cell layout (B, 2, J, J, K)."""
+    dt = tb[0].dtype
+    y, x = rg.cl_y.astype(dt), rg.cl_x.astype(dt)
+    return jnp.stack([_cell_values(tb, wt, y, x, k) for k in range(y.shape[1])], 3)
+
+
+def _block_err(rg, tb, wt, inv):
+    """Per slot of a block, the sum of |rec * inv - 1| (B,); inv (B, 2, J, J, K)."""
+    dt = tb[0].dtype
+    y, x = rg.cl_y.astype(dt), rg.cl_x.astype(dt)
+    acc = None
+    # The jx axis is summed here, term by term, so that the whole per-point computation is
+    # one XLA loop fusion (vectorised over the contiguous cell and channel axes) writing a
+    # J-times smaller array; a reduction fused with it would run XLA's scalar reduction
+    # loop instead, several times slower.
+    for k in range(y.shape[1]):
+        e = jnp.abs(_cell_values(tb, wt, y, x, k) * inv[:, :, :, k].astype(dt) - 1)
+        acc = e if acc is None else acc + e
+    # An identity (a select) that YNNPACK cannot take keeps the fusion above with XLA;
+    # YNNPACK then does only the final reduction, at memory speed.
+    acc = jnp.where(jnp.isnan(acc), jnp.nan, acc)
+    return acc.sum(axis=(1, 2, 3))
+
+
+def _scan_blocks(rg: ReconGeometry, cp: _CellPrep, body, init):
+    """Run ``body(tb, wt, block, acc) -> (acc, y)`` over all blocks (see :func:`_blocks`);
+    returns (acc, ys).
+
+    A software pipeline: block i is consumed while the factors of block i + 1 are formed and
+    the corner factors of block i + 2 computed, each travelling to the next step in the scan
+    carry. That keeps them materialised: XLA would otherwise fuse each stage into the
+    next and redo it for every element there (18 to 160 times over), and the independent
+    stages can run side by side.
+    """
+    B, _, blocks, _, _ = _blocks(rg)
+    nb = blocks[0].shape[0]
+    dt = cp.az.dtype
+    blk = lambda i: tuple(v[jnp.minimum(i, nb - 1)] for v in blocks)  # noqa: E731
+
+    def corners(i):
+        return _block_corners(rg, cp, *blk(i)[:3], B) if rg.hv else None
+
+    def tables(i, kcell):
+        return _block_tables(rg, cp, *blk(i)[:3], B, kcell)
+
+    def step(carry, i):
+        tb, kcell, acc = carry
+        nxt = tables(i + 1, kcell), corners(i + 2)
+        bl = blk(i)
+        acc, y = body(tb, _block_weights(rg, bl[0], bl[2], B, dt), bl, acc)
+        return (*nxt, acc), y
+
+    init = (tables(0, corners(0)), corners(1), init)
+    (_, _, acc), ys = lax.scan(step, init, jnp.arange(nb))
+    return acc, ys
+
+
+def _blocks(rg: ReconGeometry):
+    """Blocks (gi, b, s, g0, g1) of the slabs with theta_i, theta_v > 0 as int32 arrays
+    (slots s + i, valid where g0 <= s + i < g1), and for each such slab (gi, gv) its
+    (block, slot)."""
+    G = rg.theta.shape[0]
+    B, runs = _runs(rg)
+    gi = np.repeat(np.arange(1, G), len(runs))
+    b, g0, g1, s = (np.tile([r[i] for r in runs], G - 1) for i in range(4))
+    blk = np.zeros((G - 1, G - 1), np.int64)
+    slot = np.zeros((G - 1, G - 1), np.int64)
+    for r, (_, r0, r1, s0) in enumerate(runs):
+        blk[:, r0 - 1 : r1 - 1] = (np.arange(G - 1) * len(runs) + r)[:, None]
+        slot[:, r0 - 1 : r1 - 1] = np.arange(r0, r1) - s0
+    as32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
+    return B, runs, tuple(as32(v) for v in (gi, b, s, g0, g1)), blk, slot
+
+
+def _special_values(rg: ReconGeometry, tabs: SliceTables):
+    """Values of the slabs with theta_i = 0 or theta_v = 0, where the phi plane collapses
+    (see :func:`_collapse`) to one line: theta_i = 0 gives r(phi_i, phi_v) = R(phi_v), theta_v
+    = 0 gives R(phi_i). Returns (row (G, N, 3): slabs (0, g) over phi_v; col (G-1, N, 3):
+    slabs (g, 0), g > 0, over phi_i). The column is the row by reciprocity (exact)."""
+    N = rg.n_phi
+    # the gather path at the N points (phi_i = 0, phi_v) of the theta_i = 0 slab only
+    line = dataclasses.replace(
+        rg, ax_idx=rg.ax_idx[..., :N], dg_idx=rg.dg_idx[..., :N], y=rg.y[:, :N],
+        x=rg.x[:, :N], corners=rg.corners[..., :N],
+    )
+    row = reconstruct_slab(line, tabs, jnp.zeros((), jnp.int32))  # (G, N, 3)
+    return row, row[1:]
+
+
+# --------------------------------------------------------------------------- grid evaluation
+
+
+class PreparedReference(eqx.Module):
+    """A reference on the grid prepared for :func:`grid_mre` (:func:`prepare_reference`).
+
+    In the cell layout, ``inv`` holds 1 / ref (0 where ref <= 0 or NaN: left out) of the
+    slabs with theta_i, theta_v > 0 as [g_i - 1, g_v - 1, p, jy, jx, (cell, channel)];
+    ``inv_row`` the same of the slabs (0, g) as [g, phi_i, (phi_v, channel)] followed by
+    the slabs (g > 0, 0) as [g, phi_v, (phi_i, channel)] (``inv_col`` is unused). Otherwise
+    ``inv`` is the reference itself [G, G, P, 3].
+    ``n_ok``/``n_out`` (G, G) count the points used / left out of every slab.
+    """
+
+    inv: Array
+    inv_row: Array | None
+    inv_col: Array | None
+    n_ok: Int[Array, "G G"]
+    n_out: Int[Array, "G G"]
+    cell: bool = eqx.field(static=True)
+
+
+def prepare_reference(rg: ReconGeometry, ref) -> PreparedReference:
+    """Reorder a reference [theta_i, theta_v, phi_i, phi_v, channel] once for
+    :func:`grid_mre` against this geometry (the layout depends on the placement's a_s and
+    the grid). Costs about one pass of a gather over the reference."""
+    return _prepare_reference_jit(rg, jnp.asarray(ref))
+
+
+def _prepare_reference(rg: ReconGeometry, ref) -> PreparedReference:
+    G, N = rg.theta.shape[0], rg.n_phi
+    ref = ref.reshape(G, G, N, N, 3)
+    ok = ref > 0
+    n_ok = ok.sum(axis=(2, 3, 4), dtype=jnp.int32)
+    n_out = N * N * 3 - n_ok
+    if not rg.fast:
+        return PreparedReference(ref.reshape(G, G, N * N, 3), None, None, n_ok, n_out, False)
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, ref, 1.0), 0.0).astype(ref.dtype)
+    J, Cn = rg.cl_y.shape[1], rg.cl_corner.shape[1]
+    reg = inv[1:, 1:].reshape(G - 1, G - 1, N * N, 3)[:, :, rg.cl_nat]
+    reg = reg.reshape(G - 1, G - 1, 2, J, J, Cn * 3)
+    # theta_i = 0 slabs as [g, phi_i, (phi_v, channel)], theta_v = 0 ones transposed to
+    # [g, phi_v, (phi_i, channel)]: the collapsed value then broadcasts along axis 1
+    sp = jnp.concatenate([inv[0], jnp.swapaxes(inv[1:, 0], 1, 2)]).reshape(2 * G - 1, N, N * 3)
+    return PreparedReference(reg, sp, None, n_ok, n_out, True)
+
+
+_prepare_reference_jit = jax.jit(_prepare_reference)
+
+
 def reconstruct_grid(
     rg: ReconGeometry, measured, values, interp: str = "linear"
 ) -> Float[Array, "G G N N 3"]:
     """The dense BRDF on the grid, [theta_i, theta_v, phi_i, phi_v, channel]."""
     tabs = slice_tables(rg, measured, values, interp)
-    G = rg.theta.shape[0]
-    n_phi = int(round(np.sqrt(rg.y.shape[1])))
-    out = lax.map(lambda gi: reconstruct_slab(rg, tabs, gi), jnp.arange(G))
-    return out.reshape(G, G, n_phi, n_phi, 3)
+    G, N = rg.theta.shape[0], rg.n_phi
+    if not rg.fast:
+        out = lax.map(lambda gi: reconstruct_slab(rg, tabs, gi), jnp.arange(G))
+        return out.reshape(G, G, N, N, 3)
+    cp = _cell_prep(rg, tabs)
+    row, col = _special_values(rg, tabs)
+    B, runs, _, _, _ = _blocks(rg)
+    Q = N * N
+    # theta_i = 0: R(phi_v) along phi_i; theta_v = 0: R(phi_i) along phi_v
+    out = jnp.zeros((G, G, Q, 3), row.dtype)
+    out = out.at[0].set(jnp.broadcast_to(row[:, None], (G, N, N, 3)).reshape(G, Q, 3))
+    out = out.at[1:, 0].set(jnp.broadcast_to(col[:, :, None], (G - 1, N, N, 3)).reshape(G - 1, Q, 3))
+
+    def body(tb, wt, blk, out):
+        gi, _, s, g0, g1 = blk
+        v = _block_values(rg, tb, wt).reshape(B, Q, 3)[:, rg.cl_pos]  # natural order
+        g = s + jnp.arange(B)[:, None, None]
+        at = (gi, s, jnp.zeros_like(s), jnp.zeros_like(s))
+        old = lax.dynamic_slice(out, at, (1, B, Q, 3))[0]
+        v = jnp.where((g >= g0) & (g < g1), v, old)
+        return lax.dynamic_update_slice(out, v[None], at), None
+
+    out, _ = _scan_blocks(rg, cp, body, out)
+    return out.reshape(G, G, N, N, 3)
 
 
 def grid_mre(rg: ReconGeometry, measured, values, ref, interp: str = "linear"):
-    """MRE terms of the reconstruction against a reference on the grid ``ref``
-    [theta_i, theta_v, phi_i, phi_v, 3], one theta_i slab at a time so the reconstruction is
-    never held whole.
+    """MRE terms of the reconstruction against a reference on the grid, a block of slabs at
+    a time so the reconstruction is never held whole.
 
-    Returns per-slab arrays (G,): sum of relative errors, points used, points left out
-    (reference <= 0). Sum them on the host in float64: one float32 accumulator over 163 M
-    terms would lose digits.
+    Args:
+        rg: the geometry.
+        measured, values: the sampler state's mask and values.
+        ref: the reference [theta_i, theta_v, phi_i, phi_v, 3], or better, the same prepared
+            once by :func:`prepare_reference` (else it is prepared on every call).
+        interp: "linear" or "pchip".
+
+    Returns:
+        Per-slab arrays (G, G): sum of relative errors, points used, points left out
+        (reference <= 0). Sum them on the host in float64 (:func:`mre_from_terms`): one
+        float32 accumulator over 163 M terms would lose digits.
     """
+    if not isinstance(ref, PreparedReference):
+        ref = _prepare_reference(rg, ref)
     tabs = slice_tables(rg, measured, values, interp)
     G = rg.theta.shape[0]
-    ref = ref.reshape(G, G, -1, 3)
-    return lax.map(
-        lambda gi: mre_terms(ref[gi], reconstruct_slab(rg, tabs, gi).astype(ref.dtype)),
-        jnp.arange(G),
-    )
+    if not ref.cell:
+        def slab(gi):
+            r = ref.inv[gi]  # (G, P, 3): here the reference itself
+            rec = reconstruct_slab(rg, tabs, gi).astype(r.dtype)
+            ok = r > 0
+            return jnp.where(ok, jnp.abs(r - rec) / jnp.where(ok, r, 1.0), 0.0).sum(axis=(1, 2))
+
+        return lax.map(slab, jnp.arange(G)), ref.n_ok, ref.n_out
+    cp = _cell_prep(rg, tabs)
+    row, col = _special_values(rg, tabs)
+    dt = cp.az.dtype
+    # theta_i = 0 / theta_v = 0 slabs: the collapsed value is constant along phi_i / phi_v
+    N = rg.n_phi
+    sp = jnp.concatenate([row, col]).reshape(2 * G - 1, 1, N * 3)
+    inv_sp = ref.inv_row.astype(dt)
+    f = next(f for f in (18, 15, 12, 10, 9, 6, 5, 4, 3, 2, 1) if N % f == 0)
+    inv_sp = inv_sp.reshape(2 * G - 1, N // f, f, N * 3)
+    acc = sum(jnp.abs(sp * inv_sp[:, :, k] - 1) for k in range(f))  # as in _block_err
+    s_sp = jnp.where(jnp.isnan(acc), jnp.nan, acc).sum(axis=(1, 2))
+    s_row, s_col = s_sp[:G], s_sp[G:]
+    B, _, _, blk, slot = _blocks(rg)
+
+    def body(tb, wt, bl, acc):
+        gi, _, s, _, _ = bl
+        inv = lax.dynamic_slice_in_dim(lax.dynamic_index_in_dim(ref.inv, gi - 1, 0, False), s - 1, B)
+        return acc, _block_err(rg, tb, wt, inv)
+
+    _, s_blk = _scan_blocks(rg, cp, body, ())  # (blocks, B)
+    s_reg = s_blk[blk, slot]  # (G-1, G-1)
+    s = jnp.concatenate([s_col[:, None], s_reg], 1)
+    s = jnp.concatenate([s_row[None], s], 0)
+    # a left-out point has inv = 0 and so added exactly 1 above
+    return s - ref.n_out.astype(s.dtype), ref.n_ok, ref.n_out
 
 
 def mre_from_terms(terms) -> tuple[float, int]:
