@@ -75,7 +75,8 @@ def test_eval_csv_and_json(capsys, tmp_path):
 def test_simulate_then_reconstruct_roundtrip(capsys, tmp_path):
     run = tmp_path / "run.h5"
     rc, out, err = run_cli(capsys, "simulate", "--material", "kurt-red-velvet", "--n", "700",
-                           "--table", str(PAPER_TABLE), "--out", str(run), "--theta-step", "10", "--phi-step", "30", "--json")
+                           "--table", str(PAPER_TABLE), "--out", str(run), "--theta-step", "10",
+                           "--phi-step", "30", "--json")
     assert rc == 0, err
     d = json.loads(out)
     assert d["n"] == 700 and (d["e_s"], d["a_s"]) == (20, 180)  # paper Table 1: n <= 932
