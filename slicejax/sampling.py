@@ -37,6 +37,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
+from slicejax.interp1d import _take
 from slicejax.slices import SliceStructure
 
 __all__ = [
@@ -200,13 +201,6 @@ def _neighbours(m, block: int, periodic: bool):
         prev = jnp.concatenate([prev, block_last[:, -1:]], axis=1)
         nxt = jnp.concatenate([nxt, jnp.full((R, 1), M)], axis=1)
     return prev, nxt
-
-
-def _take(x, i):
-    """x[r, i[r, j]] for (R, M) indices; x is (R, M) or (R, M, C)."""
-    if x.ndim == 3:
-        return jnp.take_along_axis(x, i[..., None], axis=1)
-    return jnp.take_along_axis(x, i, axis=1)
 
 
 def _group_weights(u_rows, t, periodic: bool, block: int, min_step: float, measured, values):
