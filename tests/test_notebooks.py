@@ -4,24 +4,18 @@ notebook's parameter cell) and fail the test if a cell raises."""
 import time
 from pathlib import Path
 
+import nbclient  # test extras: a missing package fails the suite, it does not skip it
+import nbformat
 import pytest
 
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
-
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
-# Even at reduced sizes each notebook takes from half a minute (the tour, on an idle 2-core
-# machine) to a few minutes (kernel start, several compilations each), so all are marked slow:
-# CI runs them with `-m slow` (make test-all).
-DEFAULT: set[str] = set()
+# At reduced sizes each notebook takes half a minute to a minute on this 2-core machine
+# (kernel start, several compilations each), about two minutes for all four: they belong to
+# the default suite, so `make test` (and CI) executes every notebook.
 
 
 def _params():
-    out = []
-    for p in sorted(NOTEBOOKS.glob("*.ipynb")):
-        marks = [] if p.name in DEFAULT else [pytest.mark.slow]
-        out.append(pytest.param(p, id=p.stem, marks=marks))
-    return out
+    return [pytest.param(p, id=p.stem) for p in sorted(NOTEBOOKS.glob("*.ipynb"))]
 
 
 @pytest.mark.parametrize("path", _params())

@@ -164,3 +164,13 @@ def test_study_figures():
     _png(pl.placement_map_figure(b, rows, title="t"))
     with pytest.raises(ValueError, match="one placement per budget"):
         pl.placement_map_figure(b, {"x": ["28/180"]})
+    fig = pl.mre_curves_figure([(f"m{i}", b, curves) for i in range(5)], ncols=2)
+    assert len([ax for ax in fig.axes if ax.axison]) == 5 and len(fig.axes) == 6
+    assert sum(ax.get_legend() is not None for ax in fig.axes) == 1  # several rows: first panel only
+    _png(fig)
+    bars = pl.mre_bars_figure([("8,911 samples", ["m1", "m2"], {"slices": np.array([3.0, np.nan]),
+                                                                  "rbf": np.array([1.0, 2.0])})])
+    assert len(bars.axes[0].patches) == 4
+    _png(bars)
+    with pytest.raises(ValueError, match="expected"):
+        pl.mre_bars_figure([("x", ["m1", "m2"], {"slices": np.array([3.0])})])

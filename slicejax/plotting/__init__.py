@@ -13,7 +13,11 @@ the figure functions draw them.
 * :func:`allocation_figure`: where the adaptive samples went.
 * :func:`render_figure`: rendered images side by side with a caption.
 * :func:`mre_curves_figure`, :func:`placement_map_figure`: the placement study's Figs. 6
-  and 17 (MRE against the budget; optimal placement per budget and its stability).
+  and 17 (MRE against the budget; optimal placement per budget and its stability), and the
+  comparison study's Fig. 8 (MRE against n per material and method).
+* :func:`mre_bars_figure`: grouped MRE bars (the comparison study's Fig. 9).
+
+The studies' figures (:mod:`slicejax.study.figures`) are all drawn by these functions.
 """
 
 from .data import SLICE_KINDS as SLICE_KINDS
@@ -31,6 +35,7 @@ from .data import subspace_samples as subspace_samples
 from .renders import render_figure as render_figure
 from .slices import allocation_figure as allocation_figure
 from .slices import slice_figure as slice_figure
+from .study import mre_bars_figure as mre_bars_figure
 from .study import mre_curves_figure as mre_curves_figure
 from .study import placement_label as placement_label
 from .study import placement_map_figure as placement_map_figure

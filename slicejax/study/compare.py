@@ -459,8 +459,6 @@ def _n_of(k: int) -> int:
 
 def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str) -> dict:
     """results.csv, table2.md/.csv, fig8.png, fig9.png, summary.json."""
-    from matplotlib.figure import Figure
-
     cols = ["material", "kind", "method", "scheme", "n", "mre_percent", "left_out", "seconds", "e_s", "a_s", "n0"]
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, cols, extrasaction="ignore")
@@ -485,42 +483,12 @@ def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str
         f"Grid: theta step {cfg.theta_step:g} deg, phi step {cfg.phi_step:g} deg, theta <= 80 deg.\n"
         f"Command: `{command}`\n")
 
-    # Fig. 8: MRE vs n per material
-    nm = len(mats)
-    ncol = min(4, nm)
-    nrow = math.ceil(nm / ncol)
-    fig = Figure(figsize=(3.2 * ncol, 2.6 * nrow), dpi=100)
-    for i, m in enumerate(mats):
-        ax = fig.add_subplot(nrow, ncol, i + 1)
-        for meth in order:
-            n, e = _curve(cells, m, meth)
-            if len(n):
-                ax.loglog(n, e, "o-", ms=3, label=LABELS[meth])
-        ax.set_title(m, fontsize=8)
-        ax.set_xlabel("samples n", fontsize=7)
-        ax.set_ylabel("MRE %", fontsize=7)
-        ax.tick_params(labelsize=6)
-        if i == 0:
-            ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(out / "fig8.png")
+    # Figs. 8 and 9, drawn by slicejax.plotting
+    from slicejax.study import figures
 
-    # Fig. 9: bars at the table budgets
-    fig = Figure(figsize=(max(6.0, 0.5 * nm * len(order) / 2), 3.0 * len(cfg.table_schemes)), dpi=100)
-    x = np.arange(nm)
-    wdt = 0.8 / len(order)
-    for r, k in enumerate(cfg.table_schemes):
-        ax = fig.add_subplot(len(cfg.table_schemes), 1, r + 1)
-        for j, meth in enumerate(order):
-            ax.bar(x + j * wdt, [mre.get((m, meth, k), math.nan) for m in mats], wdt, label=LABELS[meth])
-        ax.set_yscale("log")
-        ax.set_title(f"{_n_of(k):,} samples (scheme {k})", fontsize=9)
-        ax.set_ylabel("MRE %", fontsize=8)
-        ax.set_xticks(x + 0.4 - wdt / 2, mats, rotation=60, ha="right", fontsize=6)
-        if r == 0:
-            ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "fig9.png")
+    curve_n = sorted({_n_of(k) for k in cfg.schemes})
+    figures.fig8(cells, mats, order, LABELS, curve_n).savefig(out / "fig8.png")
+    figures.fig9(cells, mats, order, LABELS, [_n_of(k) for k in cfg.table_schemes]).savefig(out / "fig9.png")
 
     summary = {"study": cfg.name, "command": command, "commit": _git_commit(),
                "slicejax_version": slicejax.__version__, "config": asdict(cfg), **summarize(cfg, cells)}

@@ -1,20 +1,22 @@
-"""Figures of the placement study (matplotlib, Agg backend): Fig. 6 (MRE vs budget) and
-Fig. 17 (optimal placement per budget, leave-one-out). Functions return Figures; callers
-save them."""
+"""The studies' figures: the numbers each figure shows, drawn by :mod:`slicejax.plotting`
+(every figure a study checks in comes from those functions).
+
+* :func:`fig6`: placement study, mean MRE against n per a_s (a) or per e_s (b);
+* :func:`fig17`: placement study, the optimal e_s/a_s per budget and its leave-one-out rows;
+* :func:`fig8`, :func:`fig9`: comparison study, MRE against n per material and per method,
+  and bars at the table budgets.
+"""
 
 from __future__ import annotations
 
-import matplotlib
+import math
 
-matplotlib.use("Agg")
+import numpy as np
+from matplotlib.figure import Figure
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.colors import ListedColormap  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
+from slicejax import plotting
 
-__all__ = ["fig6", "fig17"]
+__all__ = ["fig6", "fig17", "fig8", "fig9"]
 
 
 def _nearest(values, x) -> tuple[int, bool]:
@@ -32,61 +34,35 @@ def fig6(results, which: str = "a") -> Figure:
             e_s at a_s = config fig6_a_s, paper 20°). When the fixed value is not in the
             study's grid the nearest one is used and the title says so.
 
-    A point is drawn where every material has a value; the band is +-1 standard error of the
-    material mean from the subset evaluation (it does not include the spread between
-    materials).
+    A point is drawn where every material has a value; the band is +-2 standard errors of
+    the material mean from the subset evaluation (it does not include the spread between
+    materials; zero with the full grid).
     """
     cfg = results.config
-    err, se = results.err, results.se
-    n = np.asarray(cfg.budgets, float)
+    err, se = np.asarray(results.err, float), np.asarray(results.se, float)
     M = err.shape[0]
-    fig, ax = plt.subplots(figsize=(6.4, 4.6), dpi=110)
+    complete = np.isfinite(err).all(axis=0)
+    mean = np.where(complete, err.mean(axis=0), np.nan)                    # (A, E, B)
+    band = np.where(complete, np.sqrt(np.nansum(se ** 2, axis=0)) / M, np.nan)
     if which == "a":
         fixed, ok = _nearest(cfg.e_s, cfg.fig6_e_s)
-        series = [(f"a_s = {a:g}°", err[:, i, fixed], se[:, i, fixed]) for i, a in enumerate(cfg.a_s)]
+        keys = [(f"a_s = {a:g}°", (i, fixed)) for i, a in enumerate(cfg.a_s)]
         title = f"(a) e_s = {cfg.e_s[fixed]:g}°" + ("" if ok else f" (nearest to {cfg.fig6_e_s:g}°)")
     elif which == "b":
         fixed, ok = _nearest(cfg.a_s, cfg.fig6_a_s)
-        series = [(f"e_s = {e:g}°", err[:, fixed, j], se[:, fixed, j]) for j, e in enumerate(cfg.e_s)]
+        keys = [(f"e_s = {e:g}°", (fixed, j)) for j, e in enumerate(cfg.e_s)]
         title = f"(b) a_s = {cfg.a_s[fixed]:g}°" + ("" if ok else f" (nearest to {cfg.fig6_a_s:g}°)")
     else:
         raise ValueError(f"which = {which!r}: use 'a' or 'b'")
-    colors = plt.cm.viridis(np.linspace(0, 0.92, max(len(series), 2)))
-    for (label, e, s), c in zip(series, colors):
-        good = np.isfinite(e).all(axis=0)
-        if not good.any():
-            continue
-        mean = e[:, good].mean(axis=0)
-        band = np.sqrt(np.nansum(s[:, good] ** 2, axis=0)) / M
-        ax.plot(n[good], mean, "o-", ms=3, lw=1.4, color=c, label=label)
-        ax.fill_between(n[good], np.maximum(mean - band, 1e-9), mean + band, color=c, alpha=0.2, lw=0)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("number of samples n")
-    ax.set_ylabel(f"MRE (%), mean of {M} materials")
-    ax.set_title(f"Fig. 6{title}", fontsize=10)
-    ax.grid(True, which="both", alpha=0.25)
-    if ax.lines:
-        ax.legend(fontsize=8, frameon=False)
-    else:
-        ax.text(0.5, 0.5, "no placement of this series has values", transform=ax.transAxes,
-                ha="center", va="center", fontsize=9)
-    fig.tight_layout()
-    return fig
-
-
-def _edges(n: np.ndarray) -> np.ndarray:
-    """Cell edges at geometric midpoints between budgets (the x axis is logarithmic)."""
-    n = np.asarray(n, float)
-    if len(n) == 1:
-        return np.array([n[0] / 1.2, n[0] * 1.2])
-    mid = np.sqrt(n[1:] * n[:-1])
-    return np.concatenate([[n[0] ** 2 / mid[0]], mid, [n[-1] ** 2 / mid[-1]]])
+    curves = {label: mean[ix] for label, ix in keys}
+    bands = {label: band[ix] for label, ix in keys}
+    return plotting.mre_curves_figure([(f"Fig. 6{title}", np.asarray(cfg.budgets), curves)], se=[bands],
+                                      title=f"mean MRE over {M} materials", width=6.4)
 
 
 def fig17(results, opt, loo) -> Figure:
-    """Fig. 17: colour strips of the optimal e_s/a_s per budget; the top row from all
-    materials, each other row with one material left out.
+    """Fig. 17: the optimal e_s/a_s per budget; the top row from all materials, each other
+    row with one material left out.
 
     Args:
         results: the study's results.
@@ -94,34 +70,37 @@ def fig17(results, opt, loo) -> Figure:
         loo: :func:`slicejax.study.tables.leave_one_out`.
     """
     cfg = results.config
-    rows = [("all materials", opt)] + [(f"without {m}", o) for m, o in zip(cfg.materials, loo)]
-    # one colour per placement that is optimal somewhere, ordered dense -> sparse
-    used = sorted({(int(o.ia[b]), int(o.ie[b])) for _, o in rows for b in range(len(o.ia)) if o.ia[b] >= 0},
-                  key=lambda k: (cfg.a_s[k[0]], cfg.e_s[k[1]]))
-    code = {k: i for i, k in enumerate(used)}
-    grid = np.full((len(rows), len(cfg.budgets)), np.nan)
-    for r, (_, o) in enumerate(rows):
-        for b in range(len(o.ia)):
-            if o.ia[b] >= 0:
-                grid[r, b] = code[(int(o.ia[b]), int(o.ie[b]))]
-    base = plt.cm.tab20(np.linspace(0, 1, 20))
-    cmap = ListedColormap(base[[(2 * i) % 20 + (2 * i) // 20 for i in range(max(len(used), 1))]])
-    fig, ax = plt.subplots(figsize=(8.0, 0.8 + 0.32 * len(rows)), dpi=110)
-    x = _edges(np.asarray(cfg.budgets))
-    y = np.arange(len(rows) + 1)
-    ax.pcolormesh(x, y, np.ma.masked_invalid(grid), cmap=cmap, vmin=-0.5,
-                  vmax=max(len(used), 1) - 0.5, edgecolors="white", linewidth=0.3)
-    ax.axhline(1, color="black", lw=1.2)
-    ax.set_xscale("log")
-    ax.set_xlim(x[0], x[-1])
-    ax.set_ylim(len(rows), 0)
-    ax.set_yticks(np.arange(len(rows)) + 0.5)
-    ax.set_yticklabels([r[0] for r in rows], fontsize=7)
-    ax.set_xlabel("number of samples n")
-    ax.set_title("Fig. 17: optimal e_s/a_s per budget (Eq. (3)); rows below the line leave one "
-                 "material out", fontsize=9)
-    handles = [Patch(color=cmap(code[k]), label=f"{cfg.e_s[k[1]]:g}/{cfg.a_s[k[0]]:g}") for k in used]
-    ax.legend(handles=handles, title="e_s/a_s", fontsize=7, title_fontsize=7, frameon=False,
-              loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    fig.tight_layout()
-    return fig
+
+    def labels(o):
+        return [plotting.placement_label(cfg.e_s[o.ie[b]], cfg.a_s[o.ia[b]]) if o.ia[b] >= 0 else ""
+                for b in range(len(o.ia))]
+
+    rows = {"all materials": labels(opt)}
+    rows.update({f"without {m}": labels(o) for m, o in zip(cfg.materials, loo)})
+    return plotting.placement_map_figure(
+        np.asarray(cfg.budgets), rows, width=10.0,
+        title="Fig. 17: optimal e_s/a_s per budget (Eq. (3)); rows after the first leave one material out")
+
+
+def _mre(cells, material, method, n):
+    return next((c["mre_percent"] for c in cells if c["material"] == material and c["method"] == method
+                 and c["n"] == n), math.nan)
+
+
+def fig8(cells, materials, methods, labels, budgets) -> Figure:
+    """Fig. 8: MRE against the number of samples, one panel per material, one curve per
+    method. ``cells``: the comparison study's cells (dicts with material, method, n,
+    mre_percent); ``labels``: method -> legend label; ``budgets``: the curve's n."""
+    budgets = np.asarray(sorted(budgets), float)
+    panels = [(m, budgets, {labels[meth]: np.array([_mre(cells, m, meth, n) for n in budgets])
+                            for meth in methods}) for m in materials]
+    return plotting.mre_curves_figure(panels, ncols=4, width=13.0,
+                                      title="Fig. 8: MRE against the number of samples")
+
+
+def fig9(cells, materials, methods, labels, budgets) -> Figure:
+    """Fig. 9: MRE per material and method as bars, one panel per budget."""
+    groups = [(f"{int(n):,} samples", list(materials),
+               {labels[meth]: np.array([_mre(cells, m, meth, n) for m in materials]) for meth in methods})
+              for n in budgets]
+    return plotting.mre_bars_figure(groups, title="Fig. 9: MRE at the table budgets")

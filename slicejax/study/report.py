@@ -24,7 +24,10 @@ def _command(args) -> str:
 
 
 def _commit(res) -> str:
-    return str(res.attrs.get("git_commit") or pl.git_commit())
+    """The commit that computed the results, and the one drawing the reports when different."""
+    now = pl.git_commit()
+    produced = str(res.attrs.get("git_commit") or now)
+    return produced if produced == now else f"{produced}` (results), reports written at `{now}"
 
 
 # --------------------------------------------------------------------------- cost
