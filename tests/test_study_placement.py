@@ -198,10 +198,13 @@ def test_tiny_study_end_to_end(tiny_cfg, baseline, tmp_path, capsys):
     np.testing.assert_array_equal(res.n_used[:, ~res.skipped], want[:, ~res.skipped])
     assert res.attrs["slicejax_version"] and res.attrs["git_commit"]
 
-    # the CLI on the finished folder: resumes (nothing to compute) and writes the reports
+    # the CLI on the finished folder: resumes (nothing to compute) and writes the reports,
+    # leaving results.h5 (and the commit that computed it) untouched
+    before = (out / pl.RESULTS).read_bytes()
     rc = main(["placement", "--config", str(tiny_cfg), "--out", str(out), "--quiet", "--json",
                "--extrapolate", "none"])
     assert rc == 0
+    assert (out / pl.RESULTS).read_bytes() == before
     s = json.loads(capsys.readouterr().out)
     assert s["tasks_run"] == 0
     for name in ("table1.md", "table1.csv", "paper_comparison.md", "paper_comparison.csv",

@@ -1064,14 +1064,20 @@ def run_study(cfg: StudyConfig, out, scheduler=None, restart: bool = False, quie
                   f"this is {slicejax.__version__}", file=sys.stderr)
     else:
         res = Results.empty(cfg, n0)
-    res.attrs.update(_runtime_attrs())
-    res.attrs.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S"))
-    write_results(path, res)
-
     tasks = plan_tasks(cfg, n0)
     todo = [t for t in tasks if not _task_done(res, t)]
     if stop_after is not None:
         todo = todo[:stop_after]
+    if todo or "git_commit" not in res.attrs:
+        # the file says which code computed its cells: a resume that computes nothing leaves
+        # it as it is; one that adds cells appends its commit to ``git_commits``
+        rt = _runtime_attrs()
+        prev = res.attrs.get("git_commits") or res.attrs.get("git_commit")
+        if prev and rt["git_commit"] not in str(prev).split():
+            rt["git_commits"] = f"{prev} {rt['git_commit']}"
+        res.attrs.update(rt)
+        res.attrs.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S"))
+        write_results(path, res)
     M = len(cfg.materials)
     total = M * int((~res.skipped).sum())
     wt = {t: _task_weight(cfg, t, n0) for t in tasks}

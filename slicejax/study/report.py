@@ -26,7 +26,7 @@ def _command(args) -> str:
 def _commit(res) -> str:
     """The commit that computed the results, and the one drawing the reports when different."""
     now = pl.git_commit()
-    produced = str(res.attrs.get("git_commit") or now)
+    produced = str(res.attrs.get("git_commits") or res.attrs.get("git_commit") or now).replace(" ", ", ")
     return produced if produced == now else f"{produced}` (results), reports written at `{now}"
 
 
