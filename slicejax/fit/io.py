@@ -39,7 +39,7 @@ import numpy as np
 
 import slicejax
 from slicejax.brdf import BRDF
-from slicejax.io.runs import decode_attrs
+from slicejax.io.runs import decode_attrs, open_format
 
 __all__ = [
     "FIT_FORMAT",
@@ -199,21 +199,8 @@ def read_fit(path) -> FitFile:
     Raises:
         FitFormatError: missing file, not HDF5, wrong format or version, missing data.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise FitFormatError(f"{path}: no such file")
-    try:
-        f = h5py.File(p, "r")
-    except OSError as e:
-        raise FitFormatError(f"{path}: not an HDF5 file ({e.__class__.__name__})") from None
-    with f:
+    with open_format(path, FIT_FORMAT, FORMAT_VERSION, FitFormatError) as f:
         attrs = decode_attrs(f.attrs)
-        if attrs.get("format") != FIT_FORMAT:
-            raise FitFormatError(f"{path}: format attribute is {attrs.get('format')!r}, expected {FIT_FORMAT!r}")
-        if attrs.get("format_version") != FORMAT_VERSION:
-            raise FitFormatError(
-                f"{path}: format_version {attrs.get('format_version')}, this slicejax reads {FORMAT_VERSION}"
-            )
         try:
             names = tuple(n.decode() if isinstance(n, bytes) else str(n) for n in f["parameters/names"][...])
             value = f["parameters/value"][...]

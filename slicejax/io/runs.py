@@ -32,7 +32,7 @@ import numpy as np
 import slicejax
 from slicejax.grid import Grid
 
-__all__ = ["RunFormatError", "Run", "write_run", "read_run", "write_brdf", "read_brdf", "decode_attrs"]
+__all__ = ["RunFormatError", "Run", "write_run", "read_run", "write_brdf", "read_brdf", "decode_attrs", "open_format"]
 
 RUN_FORMAT = "slicejax-run"
 BRDF_FORMAT = "slicejax-brdf"
@@ -98,28 +98,31 @@ def write_run(path, directions, values, step, attrs: dict) -> Path:
     return path
 
 
-def _open(path, fmt: str):
+def open_format(path, fmt: str, version: int = FORMAT_VERSION, error: type[Exception] = RunFormatError):
+    """Open a slicejax HDF5 file for reading after checking its ``format`` and
+    ``format_version`` attributes; ``error`` (one line naming the file) when it is missing,
+    not HDF5, or another format or version."""
     p = Path(path)
     if not p.is_file():
-        raise RunFormatError(f"{path}: no such file")
+        raise error(f"{path}: no such file")
     try:
         f = h5py.File(p, "r")
     except OSError as e:
-        raise RunFormatError(f"{path}: not an HDF5 file ({e.__class__.__name__})") from None
+        raise error(f"{path}: not an HDF5 file ({e.__class__.__name__})") from None
     got = f.attrs.get("format")
     got = got.decode() if isinstance(got, bytes) else got
     if got != fmt:
         f.close()
-        raise RunFormatError(f"{path}: format attribute is {got!r}, expected {fmt!r}")
+        raise error(f"{path}: format attribute is {got!r}, expected {fmt!r}")
     ver = int(f.attrs.get("format_version", -1))
-    if ver != FORMAT_VERSION:
+    if ver != version:
         f.close()
-        raise RunFormatError(f"{path}: format_version {ver}, this slicejax reads {FORMAT_VERSION}")
+        raise error(f"{path}: format_version {ver}, this slicejax reads {version}")
     return f
 
 
 def read_run(path) -> Run:
-    with _open(path, RUN_FORMAT) as f:
+    with open_format(path, RUN_FORMAT) as f:
         try:
             g = f["samples"]
             d, v, s = g["directions"][...], g["values"][...], g["step"][...]
@@ -156,7 +159,7 @@ def write_brdf(path, brdf: np.ndarray, grid: Grid, attrs: dict) -> Path:
 
 
 def read_brdf(path) -> tuple[np.ndarray, Grid, dict]:
-    with _open(path, BRDF_FORMAT) as f:
+    with open_format(path, BRDF_FORMAT) as f:
         data = f["brdf"][...]
         attrs = decode_attrs(f.attrs)
     g = attrs.get("grid", {})
