@@ -31,6 +31,7 @@ from typing import Any
 
 import slicejax
 from slicejax.brdf import BRDF
+from slicejax.errors import OneLineError
 from slicejax.models import MODELS, make_model, normalize_params, param_bounds
 
 ENV_VAR = "SLICEJAX_MATERIALS"
@@ -44,13 +45,8 @@ _REQUIRED_TEXT = {
 _ALLOWED = (*_REQUIRED_TEXT, "gamma_deg", "params")
 
 
-class MaterialError(ValueError):
+class MaterialError(OneLineError):
     """A material file is unreadable or invalid; the message is one line."""
-
-    def __init__(self, message: str):
-        # One line, whatever a wrapped parser message looked like: callers (the CLI)
-        # print it as a single error line.
-        super().__init__(" ".join(str(message).split()))
 
 
 @dataclass(frozen=True)

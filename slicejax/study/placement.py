@@ -46,6 +46,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 import slicejax
+from slicejax.errors import OneLineError
 
 __all__ = [
     "StudyConfigError",
@@ -73,11 +74,8 @@ DEFAULT_OUT = ROOT / "studies" / "placement"
 RESULTS = "results.h5"
 
 
-class StudyConfigError(ValueError):
+class StudyConfigError(OneLineError):
     """A study configuration or results file is invalid; the message is one line."""
-
-    def __init__(self, message: str):
-        super().__init__(" ".join(str(message).split()))
 
 
 # --------------------------------------------------------------------------- configuration
