@@ -3,8 +3,11 @@ of their adaptive acquisitions at n = 8911, scored like the other methods: MRE a
 measured BRDF on seeded random nodes of the paper's evaluation grid (θ ≤ 80° in 2° steps,
 φ in 2° steps), with its standard error.
 
-    .venv/bin/python studies/fit/run_fits.py [--files a,b,...] [--recon a,b,...] [--out DIR]
+    .venv/bin/python studies/fit/run_fits.py [--files all|a,b,...] [--recon a,b,...] [--out DIR]
         [--holdout N] [--mcmc FILE] [--steps N]
+
+Resumable: every finished fit is journaled to DIR/rows.jsonl with its command and commit, and
+a rerun at the same (clean) commit reuses it.
 
 Every fit is `slicejax fit --model M (--bsdf FILE | RUN.h5 | BRDF.h5) --points 4096 ...`
 run in-process (one compile per model configuration). For the `--recon` files the study
@@ -38,8 +41,6 @@ CONFIGS = [
     ("kurt L=1", ["--model", "kurt", "--lobes", "1"]),
     ("kurt L=2", ["--model", "kurt", "--lobes", "2"]),
 ]
-DEFAULT_FILES = ["paper_blue", "satin_purple", "ilm_l3_37_matte", "cc_ibiza_sunset", "colodur_azure_4e",
-                 "vch_dragon_eye_red"]
 
 
 def _run(argv: list[str]) -> dict:
@@ -55,7 +56,7 @@ def _run(argv: list[str]) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--files", default=",".join(DEFAULT_FILES))
+    ap.add_argument("--files", default="all", help="comma-separated file stems, or 'all' (every RGL file)")
     ap.add_argument("--out", default="/tmp/slicejax-fit-study")
     ap.add_argument("--holdout", type=int, default=20000)
     ap.add_argument("--mcmc", default="paper_blue", help="file whose Ward fit also gets a posterior ('' for none)")
@@ -68,21 +69,44 @@ def main() -> int:
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     dirty = bool(subprocess.run(["git", "status", "--porcelain", "slicejax"], cwd=ROOT, capture_output=True,
                                 text=True).stdout.strip())
+    # rows already computed at this commit (out/rows.jsonl) are reused: the study resumes
+    journal = out / "rows.jsonl"
+    done = {}
+    if journal.is_file():
+        for line in journal.read_text().splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                r = json.loads(line)
+                if r.get("commit") == commit and not dirty:
+                    done[r["command"]] = r
+
+    def once(cmd, compute):
+        """The row of ``cmd``: from the journal, else ``compute()`` (timed, journaled)."""
+        if cmd in done:
+            return done[cmd]
+        t = time.perf_counter()
+        row = {**compute(), "seconds": time.perf_counter() - t, "command": cmd, "commit": commit}
+        with open(journal, "a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        print(json.dumps(row), file=sys.stderr, flush=True)
+        return row
+
     rows = []
-    for name in args.files.split(","):
+    files = args.files.split(",") if args.files != "all" else sorted(p.name[:-9] for p in RGL.glob("*_rgb.bsdf"))
+    for name in files:
         bsdf = RGL / f"{name}_rgb.bsdf"
         for label, margs in CONFIGS:
             fit_path = out / f"{name}.{label.replace(' ', '').replace('=', '')}.h5"
             argv = ["fit", *margs, "--bsdf", str(bsdf), "--points", "4096", "--holdout", str(args.holdout),
                     "--seed", "0", "--out", str(fit_path), "--json"]
-            t = time.perf_counter()
-            o = _run(argv)
-            rows.append({"file": name, "model": label, "mre_fit_percent": o["mre_percent"],
-                         "mre_grid_percent": o["mre_holdout_percent"], "mre_grid_stderr": o["mre_holdout_stderr"],
-                         "rms_log": o["rms"], "iterations": o["iterations"], "converged": o["converged"],
-                         "seconds": time.perf_counter() - t, "command": "slicejax " + " ".join(argv)})
-            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    recon_rows = [r for name in filter(None, args.recon.split(",")) for r in _recon(name, out, args.holdout)]
+            def compute(argv=argv, name=name, label=label):
+                o = _run(argv)
+                return {"file": name, "model": label, "mre_fit_percent": o["mre_percent"],
+                        "mre_grid_percent": o["mre_holdout_percent"], "mre_grid_stderr": o["mre_holdout_stderr"],
+                        "rms_log": o["rms"], "iterations": o["iterations"], "converged": o["converged"]}
+
+            rows.append(once("slicejax " + " ".join(argv), compute))
+        _write(rows, [], None, commit, dirty, args)  # partial tables while the study runs
+    recon_rows = [r for name in filter(None, args.recon.split(",")) for r in _recon(name, out, args.holdout, once)]
     post = None
     if args.mcmc:
         bsdf = RGL / f"{args.mcmc}_rgb.bsdf"
@@ -120,9 +144,9 @@ def _mre(ref, rec):
         100.0 * float(per_pair.std(ddof=1) / np.sqrt(len(per_pair)))
 
 
-def _recon(name: str, out: Path, holdout: int) -> list[dict]:
+def _recon(name: str, out: Path, holdout: int, once) -> list[dict]:
     """Adaptive acquisition at n = 8911, reconstruction, and fits of both; scored against
-    the measured file on the held-out grid nodes."""
+    the measured file on the held-out grid nodes. ``once(cmd, compute)``: the journal."""
     import numpy as np
 
     from slicejax.brdf import evaluate
@@ -131,32 +155,32 @@ def _recon(name: str, out: Path, holdout: int) -> list[dict]:
 
     bsdf = RGL / f"{name}_rgb.bsdf"
     run, dense = out / f"{name}.n8911.run.h5", out / f"{name}.n8911.brdf.h5"
-    t = time.perf_counter()
-    sim = _run(["simulate", "--bsdf", str(bsdf), "--n", "8911", "--no-mre", "--out", str(run), "--json"])
-    rec = _run(["reconstruct", str(run), "--out", str(dense), "--json"])
-    t_acq = time.perf_counter() - t
     idx, dirs = _holdout_nodes(holdout)
     ref = evaluate(load_bsdf(bsdf), dirs).astype(np.float64)
-    mre, se = _mre(ref, fio.read_grid_points(dense, idx))
-    rows = [{"file": name, "model": "reconstruction (slices, linear)", "fitted_to": f"RUN n={sim['n']}",
-             "mre_grid_percent": mre, "mre_grid_stderr": se, "mre_fit_percent": None, "converged": None,
-             "seconds": t_acq,
-             "command": f"slicejax simulate --bsdf {bsdf} --n 8911 --out RUN.h5; slicejax reconstruct RUN.h5 "
-                        f"--out BRDF.h5 (e_s={sim['e_s']:g}, a_s={sim['a_s']:g}, {rec['seconds']:.0f} s)"}]
-    print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+
+    def acquire():
+        sim = _run(["simulate", "--bsdf", str(bsdf), "--n", "8911", "--no-mre", "--out", str(run), "--json"])
+        rec = _run(["reconstruct", str(run), "--out", str(dense), "--json"])
+        mre, se = _mre(ref, fio.read_grid_points(dense, idx))
+        return {"file": name, "model": "reconstruction (slices, linear)", "fitted_to": f"RUN n={sim['n']}",
+                "mre_grid_percent": mre, "mre_grid_stderr": se, "mre_fit_percent": None, "converged": None,
+                "placement": f"e_s={sim['e_s']:g}, a_s={sim['a_s']:g}", "reconstruct_seconds": rec["seconds"]}
+
+    rows = [once(f"slicejax simulate --bsdf {bsdf} --n 8911 --out {run}; slicejax reconstruct {run} --out {dense}",
+                 acquire)]
     for label, margs in CONFIGS:
         for kind, src in (("RUN", run), ("BRDF", dense)):
             fit_path = out / f"{name}.n8911.{kind}.{label.replace(' ', '').replace('=', '')}.h5"
             argv = ["fit", *margs, str(src), "--points", "4096", "--holdout", "0", "--seed", "0",
                     "--out", str(fit_path), "--json"]
-            t = time.perf_counter()
-            o = _run(argv)
-            mre, se = _mre(ref, evaluate(fio.load_fit(fit_path), dirs).astype(np.float64))
-            rows.append({"file": name, "model": label, "fitted_to": f"{kind} n=8911", "mre_grid_percent": mre,
-                         "mre_grid_stderr": se, "mre_fit_percent": o["mre_percent"], "converged": o["converged"],
-                         "seconds": time.perf_counter() - t,
-                         "command": "slicejax " + " ".join(argv)})
-            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+
+            def compute(argv=argv, fit_path=fit_path, label=label, kind=kind):
+                o = _run(argv)
+                mre, se = _mre(ref, evaluate(fio.load_fit(fit_path), dirs).astype(np.float64))
+                return {"file": name, "model": label, "fitted_to": f"{kind} n=8911", "mre_grid_percent": mre,
+                        "mre_grid_stderr": se, "mre_fit_percent": o["mre_percent"], "converged": o["converged"]}
+
+            rows.append(once("slicejax " + " ".join(argv), compute))
     return rows
 
 
