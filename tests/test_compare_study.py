@@ -87,6 +87,18 @@ def test_summary_ratios_and_samples_to_match(tmp_path):
     assert s["samples_ratio"]["all"]["rbf"]["median"] == pytest.approx(math.sqrt(1.2), rel=1e-9)
 
 
+def test_cell_fingerprints_per_method(tmp_path):
+    """A cell is recomputed only when what it depends on changes."""
+    a = compare.load_config(_write(tmp_path, TWO))
+    one = TWO.replace('names = ["kurt-red-velvet", "kurt-fabric-beige-linen"]', 'names = ["kurt-red-velvet"]')
+    b = compare.load_config(_write(tmp_path, one + "[slices]\ninterp = 'pchip'\n", "b.toml"))
+    c = compare.load_config(_write(tmp_path, TWO.replace("phi_step = 30.0", "phi_step = 15.0"), "c2.toml"))
+    same = {m for m in compare.METHODS if a.fingerprint(m) == b.fingerprint(m)}
+    assert same == {"barycentric", "rbf"}  # materials differ (irrelevant), interp differs (slices, ref2)
+    assert all(a.fingerprint(m) != c.fingerprint(m) for m in compare.METHODS)  # the grid: every method
+    assert len({a.fingerprint(m) for m in compare.METHODS}) == 4
+
+
 @pytest.mark.slow
 def test_compare_end_to_end_two_materials(tmp_path, monkeypatch, capsys):
     """The whole study on two Kurt materials, a coarse grid and three small budgets (~3 min:
@@ -111,3 +123,8 @@ def test_compare_end_to_end_two_materials(tmp_path, monkeypatch, capsys):
     # a rerun reuses every cell
     assert main(argv) == 0
     assert len((out / "cells.jsonl").read_text().splitlines()) == len(cells)
+    # another interpolation along slices recomputes the slices and Ref. [2] cells only
+    argv[2] = str(_write(tmp_path, TWO + "[slices]\ninterp = 'pchip'\n", "pchip.toml"))
+    assert main(argv) == 0
+    new = [json.loads(x) for x in (out / "cells.jsonl").read_text().splitlines()][len(cells):]
+    assert len(new) == 2 * 3 * 2 and {c["method"] for c in new} == {"slices", "ref2"}

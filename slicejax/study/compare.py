@@ -102,11 +102,21 @@ class CompareConfig:
     def schemes(self) -> tuple[int, ...]:
         return tuple(sorted(set(self.curve_schemes) | set(self.table_schemes)))
 
-    def fingerprint(self) -> str:
-        """Hash of what the cells depend on (not the render settings)."""
-        d = asdict(self)
-        for k in ("name", "render_materials", "render_scheme", "render_size"):
-            d.pop(k)
+    def fingerprint(self, method: str) -> str:
+        """Hash of what one method's cells depend on: the evaluation grid, and for slices /
+        Ref. [2] the interpolation, Algorithm 1's parameters and the placement table's
+        content (with its paper fallback), for RBF its kernel settings. Adding materials or
+        budgets, or changing another method's settings, recomputes nothing."""
+        from slicejax.io.tables import PAPER_TABLE, default_table_path
+
+        d: dict = {"method": method, "grid": [self.theta_step, self.phi_step]}
+        if method in ("slices", "ref2"):
+            tables = [Path(self.placement_table) if self.placement_table else default_table_path(), PAPER_TABLE]
+            d.update(interp=self.interp, algorithm=self.algorithm,
+                     tables=[hashlib.sha256(t.read_bytes()).hexdigest()[:16] if t.is_file() else str(t)
+                             for t in tables])
+        elif method == "rbf":
+            d["rbf"] = self.rbf
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -275,7 +285,7 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> list[di
 
     out.mkdir(parents=True, exist_ok=True)
     grid = Grid(cfg.theta_step, cfg.phi_step, 80.0)
-    fp = cfg.fingerprint()
+    fp = {m: cfg.fingerprint(m) for m in cfg.methods}
     path = out / "cells.jsonl"
     cells = []
     if path.is_file():
@@ -284,12 +294,14 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> list[di
                 c = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line cut by a kill: recomputed
-            if c.get("config") == fp:
+            if c.get("config") == fp.get(c.get("method")):
                 cells.append(c)
     done = {(c["material"], c["method"], c["scheme"]) for c in cells}
     renders = {}
+    names = set()
     with open(path, "a") as fh:
         for kind, src in _sources(cfg):
+            names.add(src.name)
             todo = [(m, k) for m in cfg.methods for k in cfg.schemes if (src.name, m, k) not in done]
             want_render = src.name in cfg.render_materials
             if not todo and not want_render:
@@ -308,7 +320,7 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> list[di
                         mre, left, extra, _ = r
                 else:
                     mre, left = _baseline_model(cfg, method, src, k).grid_mre(ref, grid)
-                cell = {"config": fp, "material": src.name, "kind": kind, "method": method, "scheme": k, "n": n,
+                cell = {"config": fp[method], "material": src.name, "kind": kind, "method": method, "scheme": k, "n": n,
                         "mre_percent": float(mre), "left_out": int(left), "seconds": time.perf_counter() - t0,
                         **extra}
                 fh.write(json.dumps(cell) + "\n")
@@ -319,6 +331,8 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> list[di
             if want_render:
                 renders[src.name] = _render(cfg, src)
             del ref
+    # the journal may hold cells of materials, schemes or methods this config no longer has
+    cells = [c for c in cells if c["material"] in names and c["scheme"] in cfg.schemes and c["method"] in cfg.methods]
     for name, (fig, scores) in renders.items():
         fig.savefig(out / f"fig10_{name}.png", dpi=fig.dpi)
         (out / f"fig10_{name}.json").write_text(json.dumps(scores, indent=1))
