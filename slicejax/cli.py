@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import slicejax
+from slicejax.defaults import DEFAULT_INTERP, INTERPOLATIONS
 
 __all__ = ["main"]
 
@@ -272,7 +273,7 @@ def cmd_reconstruct(args) -> int:
         measured, values = pipeline.state_from_samples(st, run.directions, run.values)
     except ValueError as e:
         raise UserError(f"{args.run}: {e}") from None
-    interp = args.interp or run.attrs.get("interp", "linear")
+    interp = args.interp or run.attrs.get("interp", DEFAULT_INTERP)
     _log(f"reconstruct {args.run}: {len(run.directions)} samples, interp {interp}")
     grid = _grid(args, placement.theta_max)
     brdf = pipeline.reconstruct_grid(placement, measured, values, grid, interp)
@@ -352,8 +353,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_source(p)
     p.add_argument("--n", type=int, required=True, help="sample budget")
     _add_placement(p, table=True)
-    p.add_argument("--interp", choices=("linear", "pchip"), default="linear",
-                   help="interpolation along slices (default linear)")
+    p.add_argument("--interp", choices=INTERPOLATIONS, default=DEFAULT_INTERP,
+                   help=f"interpolation along slices (default {DEFAULT_INTERP}, chosen by measurement: "
+                        "studies/acquisition/)")
     p.add_argument("--ref2", action="store_true",
                    help="the paper's Ref. [2] variant: axial and diagonal slices only")
     p.add_argument("--k", type=float, default=0.9, help="Algorithm 1's k (default 0.9)")
@@ -368,8 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reconstruct", help="dense BRDF (BRDF.h5) from a measurement table")
     p.add_argument("run", metavar="RUN.h5")
     p.add_argument("--out", required=True, metavar="BRDF.h5")
-    p.add_argument("--interp", choices=("linear", "pchip"),
-                   help="interpolation along slices (default: the run's, else linear)")
+    p.add_argument("--interp", choices=INTERPOLATIONS,
+                   help=f"interpolation along slices (default: the run's, else {DEFAULT_INTERP})")
     _add_grid(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reconstruct)

@@ -15,9 +15,10 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
+from slicejax.defaults import DEFAULT_INTERP, INTERPOLATIONS
+
 __all__ = ["RowPrep", "prepare_rows", "eval_rows", "INTERPOLATIONS"]
 
-INTERPOLATIONS = ("linear", "pchip")
 PERIOD = 360.0
 
 
@@ -62,7 +63,7 @@ def prepare_rows(
     periodic: bool,
     measured: Bool[Array, " U"],
     values: Float[Array, "U 3"],
-    interp: str = "linear",
+    interp: str = DEFAULT_INTERP,
 ) -> RowPrep:
     """Gather each row's samples and precompute what evaluation needs."""
     if interp not in INTERPOLATIONS:

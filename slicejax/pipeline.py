@@ -12,6 +12,7 @@ import numpy as np
 from slicejax import reconstruct as rec
 from slicejax import sampling
 from slicejax.brdf import BRDF, evaluate
+from slicejax.defaults import DEFAULT_INTERP
 from slicejax.grid import FULL_GRID, Grid
 from slicejax.slices import Placement, SliceStructure, build_structure
 
@@ -97,14 +98,14 @@ def state_from_samples(structure: SliceStructure, directions, values):
 
 
 def reconstruct_grid(placement: Placement, measured, values, grid: Grid = FULL_GRID,
-                     interp: str = "linear") -> np.ndarray:
+                     interp: str = DEFAULT_INTERP) -> np.ndarray:
     """Dense reconstruction on the grid, float32 [theta_i, theta_v, phi_i, phi_v, 3]."""
     rg = recon_geometry(placement, grid)
     return np.asarray(rec.reconstruct_grid_jit(rg, measured, values, interp), np.float32)
 
 
 def grid_mre(placement: Placement, measured, values, ref, grid: Grid = FULL_GRID,
-             interp: str = "linear") -> tuple[float, int]:
+             interp: str = DEFAULT_INTERP) -> tuple[float, int]:
     """(MRE in percent, points left out) of the reconstruction against ``ref``."""
     rg = recon_geometry(placement, grid)
     terms = rec.grid_mre_jit(rg, measured, values, rec.prepare_reference(rg, ref), interp)

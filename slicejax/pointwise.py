@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from slicejax.defaults import DEFAULT_INTERP
 from slicejax.interp1d import eval_rows, prepare_rows
 from slicejax.slices import SliceStructure
 
@@ -102,7 +103,7 @@ def _masked_min(vals, weights):
 
 
 def reconstruct_at(
-    pg: PointGeometry, measured: Bool[Array, " U"], values: Float[Array, "U 3"], interp: str = "linear"
+    pg: PointGeometry, measured: Bool[Array, " U"], values: Float[Array, "U 3"], interp: str = DEFAULT_INTERP
 ) -> Float[Array, "Q 3"]:
     """Reconstructed values (Q, 3) at the geometry's query points."""
     az = prepare_rows(pg.az_u, pg.az_t, True, measured, values, interp)

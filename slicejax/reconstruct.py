@@ -37,6 +37,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
+from slicejax.defaults import DEFAULT_INTERP
 from slicejax.grid import Grid
 from slicejax.interp1d import eval_rows, prepare_rows
 from slicejax.slices import SliceStructure
@@ -753,7 +754,7 @@ _prepare_reference_jit = jax.jit(_prepare_reference)
 
 
 def reconstruct_grid(
-    rg: ReconGeometry, measured, values, interp: str = "linear"
+    rg: ReconGeometry, measured, values, interp: str = DEFAULT_INTERP
 ) -> Float[Array, "G G N N 3"]:
     """The dense BRDF on the grid, [theta_i, theta_v, phi_i, phi_v, channel]."""
     tabs = slice_tables(rg, measured, values, interp)
@@ -783,7 +784,7 @@ def reconstruct_grid(
     return out.reshape(G, G, N, N, 3)
 
 
-def grid_mre(rg: ReconGeometry, measured, values, ref, interp: str = "linear"):
+def grid_mre(rg: ReconGeometry, measured, values, ref, interp: str = DEFAULT_INTERP):
     """MRE terms of the reconstruction against a reference on the grid, a block of slabs at
     a time so the reconstruction is never held whole.
 
@@ -848,7 +849,7 @@ def mre_from_terms(terms) -> tuple[float, int]:
 
 
 def reconstruct_points(
-    structure: SliceStructure, measured, values, dirs_deg, interp: str = "linear"
+    structure: SliceStructure, measured, values, dirs_deg, interp: str = DEFAULT_INTERP
 ) -> np.ndarray:
     """Reconstruction at arbitrary direction pairs (N, 4) in degrees (the term-by-term
     reference of :mod:`slicejax.pointwise`). Returns (N, 3)."""

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from slicejax.brdf import evaluate
+from slicejax.defaults import DEFAULT_INTERP
 from slicejax.grid import Grid
 from slicejax.interp1d import eval_rows, prepare_rows
 from slicejax.pointwise import point_geometry, reconstruct_at_jit
@@ -66,7 +67,7 @@ def evaluate_dirs(brdf, dirs_deg, chunk: int = 1 << 18) -> np.ndarray:
     return evaluate(brdf, np.concatenate([d, np.zeros((pad, 4))]), chunk=size)[: len(d)]
 
 
-def reconstruct_dirs(structure: SliceStructure, measured, values, dirs_deg, interp: str = "linear",
+def reconstruct_dirs(structure: SliceStructure, measured, values, dirs_deg, interp: str = DEFAULT_INTERP,
                      chunk: int = 1 << 18) -> np.ndarray:
     """Reconstruction (N, 3) at direction pairs (N, 4) in degrees, in chunks of a bucket
     size (padded, so every chunk reuses one compilation)."""
@@ -108,7 +109,7 @@ def _subspace_dirs(theta_i, theta_v, phi):
 
 
 def subspace_images(theta_i: float, theta_v: float, *, brdf=None, structure=None, measured=None,
-                    values=None, phi_step: float = 2.0, interp: str = "linear") -> SubspaceImages:
+                    values=None, phi_step: float = 2.0, interp: str = DEFAULT_INTERP) -> SubspaceImages:
     """Reference (from ``brdf``) and reconstruction (from a sample set on ``structure``) of
     one subspace, on a phi grid of ``phi_step`` degrees. Either may be left out."""
     phi = Grid(phi_step=phi_step).phi
@@ -238,7 +239,7 @@ def _interp_row(u_row, t_row, measured, values, tq, periodic: bool, interp: str)
 
 def slice_curve(structure: SliceStructure, measured, values, kind: str, *, theta_i: float | None = None,
                 theta_v: float | None = None, k: int = 0, point=(0.0, 0.0), step_of=None, brdf=None,
-                interp: str = "linear", n_dense: int = 721) -> SliceCurve:
+                interp: str = DEFAULT_INTERP, n_dense: int = 721) -> SliceCurve:
     """Reference, measured samples and interpolant along one slice.
 
     Args:

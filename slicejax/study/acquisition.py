@@ -10,7 +10,6 @@ to ``--out`` (default ``studies/acquisition/``).
 from __future__ import annotations
 
 import csv
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -23,16 +22,9 @@ from slicejax.io.reference import reference_grid
 from slicejax.io.sources import resolve
 from slicejax.io.tables import PAPER_TABLE, placement_for
 from slicejax.slices import Placement
+from slicejax.study.placement import git_commit
 
 __all__ = ["register", "run"]
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent).stdout.strip() or "unknown"
-    except OSError:
-        return "unknown"
 
 
 def default_materials() -> list[str]:
@@ -42,6 +34,7 @@ def default_materials() -> list[str]:
 def run(args) -> int:
     mats = args.materials or default_materials()
     table = args.table or str(PAPER_TABLE)
+    commit = git_commit()  # the code that computes the rows
     rows = []
     t0 = time.perf_counter()
     for mi, name in enumerate(mats):
@@ -68,7 +61,7 @@ def run(args) -> int:
     lines = [
         "# Adaptive acquisition: MRE on the full grid",
         "",
-        f"Produced by `{cmd.strip()}` at commit `{_commit()}`; placement from `{Path(table).name}`.",
+        f"Produced by `{cmd.strip()}` at commit `{commit}`; placement from `{Path(table).name}`.",
         "MRE in percent over 41 x 41 x 180 x 180 x 3 values; `slices` = this method (axial, diagonal,",
         "horizontal, vertical slices), `ref2` = the paper's Ref. [2] variant (axial and diagonal only).",
         "",

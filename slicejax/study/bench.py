@@ -167,7 +167,8 @@ def run_bench(args) -> int:
     st = pipeline.structure_for(pl)
     log(f"bench: {src.name}, n={n}, e_s={e_s:g}, a_s={a_s:g}, n0={st.n0}, {jax.devices()[0]}")
     res: dict = {"material": src.name, "n": n, "e_s": e_s, "a_s": a_s,
-                 "device": str(jax.devices()[0]), "cpu_count": os.cpu_count()}
+                 "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
+                 "load_average_1min_start": os.getloadavg()[0]}  # other work on the machine skews timings
 
     g = pipeline._geometry(pl)
     targets = jnp.asarray(sampling.schedule(n, st.n0))
@@ -188,6 +189,15 @@ def run_bench(args) -> int:
         lambda: mre_c(rg, state.measured, state.values, ref), args.repeat)
     res["mre_percent"] = rec.mre_from_terms(terms)[0]
     log(f"  (b) reconstruction + MRE {res['b_reconstruction_mre_s']:.3f} s, MRE {res['mre_percent']:.3f} %")
+    # the same with PCHIP along slices (the default interpolation; the NumPy baseline is linear)
+    t = time.perf_counter()
+    mre_p = rec.grid_mre_jit.lower(rg, state.measured, state.values, ref, "pchip").compile()
+    res["d_compile_reconstruction_pchip_s"] = time.perf_counter() - t
+    res["b_reconstruction_mre_pchip_s"], terms = _best(
+        lambda: mre_p(rg, state.measured, state.values, ref), args.repeat)
+    res["mre_pchip_percent"] = rec.mre_from_terms(terms)[0]
+    log(f"  (b) with PCHIP {res['b_reconstruction_mre_pchip_s']:.3f} s (compile "
+        f"{res['d_compile_reconstruction_pchip_s']:.2f} s), MRE {res['mre_pchip_percent']:.3f} %")
 
     if not args.skip_numpy:
         t = time.perf_counter()
@@ -209,9 +219,11 @@ def run_bench(args) -> int:
         res["e_simulate_process_s"], _ = _subprocess_seconds(cmd, env)
         log(f"  (e) whole `slicejax simulate` process: {res['e_simulate_process_s']:.2f} s")
 
-    targets_ = {"a_acquisition_s": 0.5, "b_reconstruction_mre_s": 0.3,
+    targets_ = {"a_acquisition_s": 0.5, "b_reconstruction_mre_s": 0.3, "b_reconstruction_mre_pchip_s": 0.3,
                 "d_compile_acquisition_s": 2.0, "d_compile_reconstruction_s": 2.0,
+                "d_compile_reconstruction_pchip_s": 2.0,
                 "e_simulate_process_s": 3.0}
+    res["load_average_1min_end"] = os.getloadavg()[0]
     res["targets"] = {k: {"target_s": v, "measured_s": res.get(k), "met": res.get(k, 1e9) <= v}
                       for k, v in targets_.items() if k in res}
     if "ratio_numpy_over_jax" in res:

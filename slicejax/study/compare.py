@@ -31,7 +31,6 @@ import hashlib
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 import tomllib
@@ -42,6 +41,7 @@ import numpy as np
 
 import slicejax
 from slicejax.cli import UserError
+from slicejax.defaults import DEFAULT_INTERP
 
 __all__ = ["CompareConfig", "CompareConfigError", "load_config", "run_compare", "summarize", "cmd_compare",
            "DEFAULT_CONFIG", "DEFAULT_OUT", "METHODS"]
@@ -89,7 +89,7 @@ class CompareConfig:
     reference_n: int = 8911
     methods: tuple[str, ...] = METHODS
     placement_table: str | None = None
-    interp: str = "linear"
+    interp: str = DEFAULT_INTERP
     algorithm: dict = field(default_factory=lambda: {"k": 0.9, "p1": 5, "p2": 5})
     rbf: dict = field(default_factory=dict)
     theta_step: float = 2.0
@@ -198,7 +198,7 @@ def load_config(path: str | os.PathLike) -> CompareConfig:
     if "slices" not in methods:
         bad("[methods] names must include 'slices' (the ratios are relative to it)")
     s = raw.get("slices", {})
-    interp = s.get("interp", "linear")
+    interp = s.get("interp", DEFAULT_INTERP)
     if interp not in ("linear", "pchip"):
         bad(f"[slices] interp = {interp!r}; allowed: linear, pchip")
     r = dict(raw.get("rbf", {}))
@@ -285,7 +285,10 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> list[di
 
     out.mkdir(parents=True, exist_ok=True)
     grid = Grid(cfg.theta_step, cfg.phi_step, 80.0)
+    from slicejax.study.placement import git_commit
+
     fp = {m: cfg.fingerprint(m) for m in cfg.methods}
+    commit = git_commit()  # the code computing this run's cells (each cell says which)
     path = out / "cells.jsonl"
     cells = []
     if path.is_file():
@@ -322,7 +325,7 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> list[di
                     mre, left = _baseline_model(cfg, method, src, k).grid_mre(ref, grid)
                 cell = {"config": fp[method], "material": src.name, "kind": kind, "method": method, "scheme": k, "n": n,
                         "mre_percent": float(mre), "left_out": int(left), "seconds": time.perf_counter() - t0,
-                        **extra}
+                        "commit": commit, **extra}
                 fh.write(json.dumps(cell) + "\n")
                 fh.flush()
                 cells.append(cell)
@@ -473,7 +476,9 @@ def _n_of(k: int) -> int:
 
 def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str) -> dict:
     """results.csv, table2.md/.csv, fig8.png, fig9.png, summary.json."""
-    cols = ["material", "kind", "method", "scheme", "n", "mre_percent", "left_out", "seconds", "e_s", "a_s", "n0"]
+    cols = ["material", "kind", "method", "scheme", "n", "mre_percent", "left_out", "seconds", "e_s", "a_s", "n0",
+            "commit"]
+    commits = sorted({c.get("commit", "unknown") for c in cells})
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, cols, extrasaction="ignore")
         w.writeheader()
@@ -495,7 +500,8 @@ def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str
     (out / "table2.md").write_text(
         f"# Table 2: MRE of the compared methods (study `{cfg.name}`)\n\n" + "\n".join(md) + "\n\n"
         f"Grid: theta step {cfg.theta_step:g} deg, phi step {cfg.phi_step:g} deg, theta <= 80 deg.\n"
-        f"Command: `{command}`\n")
+        f"Slices and Ref. [2]: interpolation along slices `{cfg.interp}`.\n"
+        f"Command: `{command}` at commit `{', '.join(commits)}` (each cell's commit: `results.csv`).\n")
 
     # Figs. 8 and 9, drawn by slicejax.plotting
     from slicejax.study import figures
@@ -504,20 +510,10 @@ def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str
     figures.fig8(cells, mats, order, LABELS, curve_n).savefig(out / "fig8.png")
     figures.fig9(cells, mats, order, LABELS, [_n_of(k) for k in cfg.table_schemes]).savefig(out / "fig9.png")
 
-    summary = {"study": cfg.name, "command": command, "commit": _git_commit(),
+    summary = {"study": cfg.name, "command": command, "commit": ", ".join(commits),
                "slicejax_version": slicejax.__version__, "config": asdict(cfg), **summarize(cfg, cells)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
-
-
-def _git_commit() -> str:
-    try:
-        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10)
-        d = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                           capture_output=True, text=True, timeout=10)
-        return r.stdout.strip() + ("-dirty" if d.stdout.strip() else "") if r.returncode == 0 else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def cmd_compare(args) -> int:

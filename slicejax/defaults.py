@@ -1,0 +1,11 @@
+"""Defaults shared by the core and the command line (no JAX import: the CLI reads them
+before it loads anything heavy)."""
+
+__all__ = ["INTERPOLATIONS", "DEFAULT_INTERP"]
+
+# Interpolation along slices. The default is chosen by measurement (`python -m slicejax.study
+# acquisition`, studies/acquisition/results.md): on all ten Kurt library materials, at
+# n = 8911 and 18,721, PCHIP gives a lower full-grid MRE than linear interpolation, for this
+# method and for the Ref. [2] variant (mean over materials at 8911: 12.1 % against 17.9 %).
+INTERPOLATIONS = ("linear", "pchip")
+DEFAULT_INTERP = "pchip"
