@@ -53,6 +53,9 @@ __all__ = [
     "mre_from_terms",
     "PreparedReference",
     "prepare_reference",
+    "prepare_reference_jit",
+    "grid_mre_jit",
+    "reconstruct_grid_jit",
 ]
 
 
@@ -729,7 +732,7 @@ def prepare_reference(rg: ReconGeometry, ref) -> PreparedReference:
     """Reorder a reference [theta_i, theta_v, phi_i, phi_v, channel] once for
     :func:`grid_mre` against this geometry (the layout depends on the placement's a_s and
     the grid). Costs about one pass of a gather over the reference."""
-    return _prepare_reference_jit(rg, jnp.asarray(ref))
+    return prepare_reference_jit(rg, jnp.asarray(ref))
 
 
 def _prepare_reference(rg: ReconGeometry, ref) -> PreparedReference:
@@ -750,7 +753,7 @@ def _prepare_reference(rg: ReconGeometry, ref) -> PreparedReference:
     return PreparedReference(reg, sp, None, n_ok, n_out, True)
 
 
-_prepare_reference_jit = jax.jit(_prepare_reference)
+prepare_reference_jit = jax.jit(_prepare_reference)
 
 
 def reconstruct_grid(

@@ -152,9 +152,14 @@ tab = jnp.zeros((st.n_samples, 3), jnp.float32)
 t = time.perf_counter(); sampling.simulate_jit.lower(g, tg, n, tab).compile(); ca = time.perf_counter() - t
 rg = pipeline.recon_geometry(pl, FULL_GRID)
 ref = jax.ShapeDtypeStruct(FULL_GRID.shape, jnp.float32)
+refp = jax.eval_shape(rec.prepare_reference_jit, rg, ref)
 m = jax.ShapeDtypeStruct((st.n_samples,), bool)
-t = time.perf_counter(); rec.grid_mre_jit.lower(rg, m, tab, ref, "linear").compile(); cb = time.perf_counter() - t
-print(json.dumps({"compile_acquisition": ca, "compile_reconstruction": cb}))
+t = time.perf_counter(); rec.prepare_reference_jit.lower(rg, ref).compile(); cp = time.perf_counter() - t
+out = {"compile_acquisition": ca, "compile_prepare_reference": cp}
+for interp in ("linear", "pchip"):
+    t = time.perf_counter(); rec.grid_mre_jit.lower(rg, m, tab, refp, interp).compile()
+    out["compile_reconstruction_" + interp] = time.perf_counter() - t
+print(json.dumps(out))
 """
 
 
@@ -182,22 +187,25 @@ def run_bench(args) -> int:
     ref_np = reference_grid(src)
     ref = jnp.asarray(ref_np)
     rg = pipeline.recon_geometry(pl, FULL_GRID)
+    # the reference reordered once into the placement's cell layout (reused by every
+    # acquisition scored against it with this placement), then reconstruction + MRE
     t = time.perf_counter()
-    mre_c = rec.grid_mre_jit.lower(rg, state.measured, state.values, ref, "linear").compile()
-    res["d_compile_reconstruction_s"] = time.perf_counter() - t
-    res["b_reconstruction_mre_s"], terms = _best(
-        lambda: mre_c(rg, state.measured, state.values, ref), args.repeat)
-    res["mre_percent"] = rec.mre_from_terms(terms)[0]
-    log(f"  (b) reconstruction + MRE {res['b_reconstruction_mre_s']:.3f} s, MRE {res['mre_percent']:.3f} %")
-    # the same with PCHIP along slices (the default interpolation; the NumPy baseline is linear)
-    t = time.perf_counter()
-    mre_p = rec.grid_mre_jit.lower(rg, state.measured, state.values, ref, "pchip").compile()
-    res["d_compile_reconstruction_pchip_s"] = time.perf_counter() - t
-    res["b_reconstruction_mre_pchip_s"], terms = _best(
-        lambda: mre_p(rg, state.measured, state.values, ref), args.repeat)
-    res["mre_pchip_percent"] = rec.mre_from_terms(terms)[0]
-    log(f"  (b) with PCHIP {res['b_reconstruction_mre_pchip_s']:.3f} s (compile "
-        f"{res['d_compile_reconstruction_pchip_s']:.2f} s), MRE {res['mre_pchip_percent']:.3f} %")
+    prep_c = rec.prepare_reference_jit.lower(rg, ref).compile()
+    res["d_compile_prepare_reference_s"] = time.perf_counter() - t
+    res["b_prepare_reference_s"], refp = _best(lambda: prep_c(rg, ref), args.repeat)
+    log(f"  (b) reference to cell layout {res['b_prepare_reference_s']:.3f} s (once per reference and placement)")
+    for interp, sfx in (("linear", ""), ("pchip", "_pchip")):
+        # linear: the NumPy baseline's interpolation; PCHIP: the default
+        t = time.perf_counter()
+        mre_c = rec.grid_mre_jit.lower(rg, state.measured, state.values, refp, interp).compile()
+        res[f"d_compile_reconstruction{sfx}_s"] = time.perf_counter() - t
+        res[f"b_reconstruction_mre{sfx}_s"], terms = _best(
+            lambda mre_c=mre_c: mre_c(rg, state.measured, state.values, refp), args.repeat)
+        res[f"mre{sfx}_percent"] = rec.mre_from_terms(terms)[0]
+        res[f"b_total{sfx}_s"] = res[f"b_reconstruction_mre{sfx}_s"] + res["b_prepare_reference_s"]
+        log(f"  (b) {interp}: reconstruction + MRE {res[f'b_reconstruction_mre{sfx}_s']:.3f} s (with the "
+            f"reordering {res[f'b_total{sfx}_s']:.3f} s; compile {res[f'd_compile_reconstruction{sfx}_s']:.2f} s), "
+            f"MRE {res[f'mre{sfx}_percent']:.3f} %")
 
     if not args.skip_numpy:
         t = time.perf_counter()
@@ -205,8 +213,10 @@ def run_bench(args) -> int:
         res["c_numpy_reconstruction_mre_s"] = time.perf_counter() - t
         res["numpy_mre_percent"] = 100.0 * s_np / c_np
         res["ratio_numpy_over_jax"] = res["c_numpy_reconstruction_mre_s"] / res["b_reconstruction_mre_s"]
+        res["ratio_numpy_over_jax_with_reordering"] = res["c_numpy_reconstruction_mre_s"] / res["b_total_s"]
         log(f"  (c) NumPy baseline {res['c_numpy_reconstruction_mre_s']:.2f} s "
-            f"(MRE {res['numpy_mre_percent']:.3f} %): JAX is {res['ratio_numpy_over_jax']:.1f}x faster")
+            f"(MRE {res['numpy_mre_percent']:.3f} %): JAX is {res['ratio_numpy_over_jax']:.1f}x faster "
+            f"({res['ratio_numpy_over_jax_with_reordering']:.1f}x counting the reordering)")
 
     if not args.skip_process:
         env = dict(os.environ)
@@ -220,8 +230,8 @@ def run_bench(args) -> int:
         log(f"  (e) whole `slicejax simulate` process: {res['e_simulate_process_s']:.2f} s")
 
     targets_ = {"a_acquisition_s": 0.5, "b_reconstruction_mre_s": 0.3, "b_reconstruction_mre_pchip_s": 0.3,
-                "d_compile_acquisition_s": 2.0, "d_compile_reconstruction_s": 2.0,
-                "d_compile_reconstruction_pchip_s": 2.0,
+                "b_total_s": 0.3, "d_compile_acquisition_s": 2.0, "d_compile_reconstruction_s": 2.0,
+                "d_compile_reconstruction_pchip_s": 2.0, "d_compile_prepare_reference_s": 2.0,
                 "e_simulate_process_s": 3.0}
     res["load_average_1min_end"] = os.getloadavg()[0]
     res["targets"] = {k: {"target_s": v, "measured_s": res.get(k), "met": res.get(k, 1e9) <= v}
