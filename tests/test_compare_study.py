@@ -91,7 +91,7 @@ def test_cell_fingerprints_per_method(tmp_path):
     """A cell is recomputed only when what it depends on changes."""
     a = compare.load_config(_write(tmp_path, TWO))
     one = TWO.replace('names = ["kurt-red-velvet", "kurt-fabric-beige-linen"]', 'names = ["kurt-red-velvet"]')
-    b = compare.load_config(_write(tmp_path, one + "[slices]\ninterp = 'pchip'\n", "b.toml"))
+    b = compare.load_config(_write(tmp_path, one + "[slices]\ninterp = 'linear'\n", "b.toml"))
     c = compare.load_config(_write(tmp_path, TWO.replace("phi_step = 30.0", "phi_step = 15.0"), "c2.toml"))
     same = {m for m in compare.METHODS if a.fingerprint(m) == b.fingerprint(m)}
     assert same == {"barycentric", "rbf"}  # materials differ (irrelevant), interp differs (slices, ref2)
@@ -124,7 +124,7 @@ def test_compare_end_to_end_two_materials(tmp_path, monkeypatch, capsys):
     assert main(argv) == 0
     assert len((out / "cells.jsonl").read_text().splitlines()) == len(cells)
     # another interpolation along slices recomputes the slices and Ref. [2] cells only
-    argv[2] = str(_write(tmp_path, TWO + "[slices]\ninterp = 'pchip'\n", "pchip.toml"))
+    argv[2] = str(_write(tmp_path, TWO + "[slices]\ninterp = 'linear'\n", "linear.toml"))
     assert main(argv) == 0
     new = [json.loads(x) for x in (out / "cells.jsonl").read_text().splitlines()][len(cells):]
     assert len(new) == 2 * 3 * 2 and {c["method"] for c in new} == {"slices", "ref2"}

@@ -439,8 +439,13 @@ def summarize(cfg: CompareConfig, cells: list[dict]) -> dict:
             pairs = [(a, b) for a, b in pairs if math.isfinite(a) and math.isfinite(b) and b > 0]
             if pairs:
                 a, b = np.array(pairs).T
+                # the paper's figure is the ratio of mean MREs; a few files where one method's
+                # error explodes (dark reference values) dominate it, so robust ones come too
                 g[f"{meth}/slices"] = {"ratio_of_means": float(a.mean() / b.mean()),
-                                       "mean_of_ratios": float((a / b).mean()), "cases": len(pairs)}
+                                       "mean_of_ratios": float((a / b).mean()),
+                                       "median_of_ratios": float(np.median(a / b)),
+                                       "geometric_mean_of_ratios": float(np.exp(np.log(a / b).mean())),
+                                       "cases": len(pairs)}
         out["mean_mre_ratio"][group] = g
     ref_k = [k for k in cfg.schemes if _n_of(k) == cfg.reference_n][0]
     for m in mats:
@@ -535,6 +540,7 @@ def cmd_compare(args) -> int:
         for g, v in summary["mean_mre_ratio"].items():
             for k, r in v.items():
                 print(f"{g:9s} {k:18s} ratio of mean MRE {r['ratio_of_means']:.2f} "
-                      f"(mean of ratios {r['mean_of_ratios']:.2f}, {r['cases']} cases)")
+                      f"(mean of ratios {r['mean_of_ratios']:.2f}, median {r['median_of_ratios']:.2f}, "
+                      f"geometric mean {r['geometric_mean_of_ratios']:.2f}; {r['cases']} cases)")
         print(f"wrote {out}")
     return 0
