@@ -22,11 +22,12 @@ from slicejax.fit import FitInputError, fit, layout_for, prepare_data, residuals
 from slicejax.fit import _fit as F
 from slicejax.fit import io as fio
 from slicejax.fit._points import continuous_points, grid_directions, grid_points
-from slicejax.fit.mcmc import corner_figure, run_ensemble, sample_posterior, summarize
+from slicejax.fit.mcmc import run_ensemble, sample_posterior, summarize
 from slicejax.grid import Grid
 from slicejax.io.runs import write_brdf, write_run
 from slicejax.io.sources import resolve
 from slicejax.models import make_model
+from slicejax.plotting import corner_figure
 
 N_POINTS = 1500  # one size for every default Ward test, so they share a compiled solve
 NOISE = 0.01  # "1 % noise": values multiplied by (1 + 0.01 ε), ε ~ N(0, 1)

@@ -224,7 +224,7 @@ def cmd_fit(args) -> int:
 
         corner = str(fio.chains_path(args.out)).replace(".chains.h5", ".corner.png")
     if corner and post is not None:
-        from slicejax.fit.mcmc import corner_figure
+        from slicejax.plotting import corner_figure
 
         corner_figure(post.samples, post.names, truths=res.x).savefig(corner, dpi=80)
         out["corner"] = corner

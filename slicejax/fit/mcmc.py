@@ -26,7 +26,7 @@ honest uncertainty (treat it as a lower bound).
 The log-probability is one pure JAX function of one parameter vector, vmapped over the
 walkers and jitted; emcee calls it with `vectorize=True` (one call per ensemble half-step).
 This module imports neither h5py nor matplotlib at import time: chains are written by
-`slicejax.fit.io.write_chains`, and `corner_figure` imports matplotlib when called.
+`slicejax.fit.io.write_chains`; `slicejax.plotting.corner_figure` draws them.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ from ._fit import (
     to_unconstrained,
 )
 
-__all__ = ["Posterior", "corner_figure", "log_posterior", "run_ensemble", "sample_posterior", "summarize"]
+__all__ = ["Posterior", "log_posterior", "run_ensemble", "sample_posterior", "summarize"]
 
 
 def log_posterior(layout: Layout, z: Float[Array, " p"], data: FitData, gamma_center_deg=0.0) -> Float[Array, ""]:
@@ -242,60 +242,3 @@ def sample_posterior(
         acceptance=float(np.mean(sampler.acceptance_fraction)),
         autocorr=np.asarray(tau, np.float64),
     )
-
-
-def corner_figure(samples: np.ndarray, names, truths=None, max_params: int = 8, bins: int = 30):
-    """Corner-style plot of posterior samples: histograms on the diagonal, 2D histograms
-    of every pair below it (matplotlib, Agg canvas; no pyplot state is touched).
-
-    Args:
-        samples: (n, D) draws in physical units.
-        names: the D parameter names (axis labels).
-        truths: optional (D,) values drawn as lines (e.g. the least-squares optimum).
-        max_params: plot at most this many parameters (the first ones); a D = 30 corner
-            is unreadable.
-        bins: histogram bins per axis.
-
-    Returns:
-        A `matplotlib.figure.Figure`; save it with `fig.savefig(path)`.
-    """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    samples = np.asarray(samples, np.float64)
-    d = min(samples.shape[1], int(max_params))
-    names = list(names)[:d]
-    fig = Figure(figsize=(1.9 * d + 0.6, 1.9 * d + 0.6))
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(d, d, squeeze=False)
-    ranges = [np.percentile(samples[:, j], [0.5, 99.5]) for j in range(d)]
-    ranges = [(a, b) if b > a else (a - 1e-12, b + 1e-12) for a, b in ranges]
-    for i in range(d):
-        for j in range(d):
-            ax = axes[i, j]
-            if j > i:
-                ax.set_axis_off()
-                continue
-            if i == j:
-                ax.hist(samples[:, j], bins=bins, range=ranges[j], histtype="step", color="k")
-                q = np.percentile(samples[:, j], [16, 50, 84])
-                for v, ls in zip(q, (":", "-", ":")):
-                    ax.axvline(v, color="tab:blue", ls=ls, lw=0.8)
-                ax.set_yticks([])
-            else:
-                ax.hist2d(samples[:, j], samples[:, i], bins=bins, range=[ranges[j], ranges[i]], cmap="Greys")
-                if truths is not None:
-                    ax.axhline(truths[i], color="tab:red", lw=0.6)
-            if truths is not None:
-                ax.axvline(truths[j], color="tab:red", lw=0.6)
-            if i == d - 1:
-                ax.set_xlabel(names[j], fontsize=7)
-            else:
-                ax.set_xticklabels([])
-            if j == 0 and i > 0:
-                ax.set_ylabel(names[i], fontsize=7)
-            elif j > 0:
-                ax.set_yticklabels([])
-            ax.tick_params(labelsize=6)
-    fig.subplots_adjust(wspace=0.05, hspace=0.05)
-    return fig

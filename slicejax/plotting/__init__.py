@@ -16,6 +16,7 @@ the figure functions draw them.
   and 17 (MRE against the budget; optimal placement per budget and its stability), and the
   comparison study's Fig. 8 (MRE against n per material and method).
 * :func:`mre_bars_figure`: grouped MRE bars (the comparison study's Fig. 9).
+* :func:`corner_figure`: posterior samples of a fit (histograms and pairwise 2D histograms).
 
 The studies' figures (:mod:`slicejax.study.figures`) are all drawn by these functions.
 """
@@ -32,6 +33,7 @@ from .data import reconstruct_dirs as reconstruct_dirs
 from .data import slice_curve as slice_curve
 from .data import subspace_images as subspace_images
 from .data import subspace_samples as subspace_samples
+from .posterior import corner_figure as corner_figure
 from .renders import render_figure as render_figure
 from .slices import allocation_figure as allocation_figure
 from .slices import slice_figure as slice_figure
