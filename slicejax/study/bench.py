@@ -5,7 +5,8 @@ Measures, in one run and on this machine:
 (a) jitted acquisition of n samples after compilation;
 (b) full-grid reconstruction + MRE (3 x 41 x 41 x 180 x 180 values) after compilation;
 (c) the same reconstruction + MRE vectorised in plain NumPy (the baseline for (b));
-(d) compile times of (a) and (b), and in a second process with the persistent cache;
+(d) compile times of (a) and (b), cold (the run starts a fresh persistent compilation cache),
+    and in a second process that reads that cache;
 (e) a whole ``slicejax simulate`` process with the reference grid cached;
 
 and prints the ratios. Timings are best-of-``--repeat`` wall-clock seconds.
@@ -163,8 +164,22 @@ print(json.dumps(out))
 """
 
 
+def _fresh_compilation_cache() -> str:
+    """Point JAX's persistent compilation cache at a new empty folder, so this process's
+    compile times are cold and the second process measures what the cache saves."""
+    import tempfile
+
+    from jax._src import compilation_cache
+
+    d = tempfile.mkdtemp(prefix="slicejax-bench-jax-")
+    jax.config.update("jax_compilation_cache_dir", d)
+    compilation_cache.reset_cache()  # re-initialised at the next compile, with the new folder
+    return d
+
+
 def run_bench(args) -> int:
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    jax_cache = _fresh_compilation_cache()
     src = resolve(args.material)
     n = args.n
     e_s, a_s, _ = placement_for(n, PAPER_TABLE)
@@ -219,7 +234,7 @@ def run_bench(args) -> int:
             f"({res['ratio_numpy_over_jax_with_reordering']:.1f}x counting the reordering)")
 
     if not args.skip_process:
-        env = dict(os.environ)
+        env = dict(os.environ, SLICEJAX_JAX_CACHE=jax_cache)  # the cache this process filled
         probe = [sys.executable, "-c", _COMPILE_PROBE, str(e_s), str(a_s), str(n)]
         _, out = _subprocess_seconds(probe, env)
         res["d_second_process_compile"] = json.loads(out)
