@@ -30,7 +30,7 @@ from slicejax.brdf import evaluate
 from slicejax.grid import FULL_GRID
 from slicejax.io.reference import reference_grid
 from slicejax.io.sources import resolve
-from slicejax.io.tables import PAPER_TABLE, placement_for
+from slicejax.io.tables import placement_for
 from slicejax.slices import Placement
 
 __all__ = ["run_bench", "numpy_reconstruct_mre"]
@@ -182,10 +182,10 @@ def run_bench(args) -> int:
     jax_cache = _fresh_compilation_cache()
     src = resolve(args.material)
     n = args.n
-    e_s, a_s, _ = placement_for(n, PAPER_TABLE)
+    e_s, a_s, table = placement_for(n)  # the placement `slicejax simulate` picks, so (e) runs the same
     pl = Placement(e_s, a_s)
     st = pipeline.structure_for(pl)
-    log(f"bench: {src.name}, n={n}, e_s={e_s:g}, a_s={a_s:g}, n0={st.n0}, {jax.devices()[0]}")
+    log(f"bench: {src.name}, n={n}, e_s={e_s:g}, a_s={a_s:g} ({table}), n0={st.n0}, {jax.devices()[0]}")
     res: dict = {"material": src.name, "n": n, "e_s": e_s, "a_s": a_s,
                  "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
                  "load_average_1min_start": os.getloadavg()[0]}  # other work on the machine skews timings
@@ -241,8 +241,12 @@ def run_bench(args) -> int:
         log(f"  (d) second process compile: {res['d_second_process_compile']}")
         cmd = [sys.executable, "-m", "slicejax", "simulate", "--material", src.name,
                "--n", str(n), "--json"]
+        # first run: compiles what the probe did not (the evaluation of the material at the
+        # samples, ...); the second: everything from the persistent cache, as a user's rerun
+        res["e_simulate_process_first_s"], _ = _subprocess_seconds(cmd, env)
         res["e_simulate_process_s"], _ = _subprocess_seconds(cmd, env)
-        log(f"  (e) whole `slicejax simulate` process: {res['e_simulate_process_s']:.2f} s")
+        log(f"  (e) whole `slicejax simulate` process: {res['e_simulate_process_s']:.2f} s "
+            f"(first run {res['e_simulate_process_first_s']:.2f} s)")
 
     targets_ = {"a_acquisition_s": 0.5, "b_reconstruction_mre_s": 0.3, "b_reconstruction_mre_pchip_s": 0.3,
                 "b_total_s": 0.3, "d_compile_acquisition_s": 2.0, "d_compile_reconstruction_s": 2.0,
