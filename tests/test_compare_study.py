@@ -1,5 +1,5 @@
-"""``python -m slicejax.study compare``: configuration, headline arithmetic, and (slow) an end to
-end run on a two-material configuration."""
+"""``python -m slicejax.study compare``: configuration, headline arithmetic, and an end to end
+run on a two-material configuration."""
 
 import json
 import math
@@ -99,10 +99,10 @@ def test_cell_fingerprints_per_method(tmp_path):
     assert len({a.fingerprint(m) for m in compare.METHODS}) == 4
 
 
-@pytest.mark.slow
 def test_compare_end_to_end_two_materials(tmp_path, monkeypatch, capsys):
-    """The whole study on two Kurt materials, a coarse grid and three small budgets (~3 min:
-    the adaptive sampler compiles once per budget and placement)."""
+    """The whole study on two Kurt materials, a coarse grid and three small budgets (about 45 s
+    on an idle 2-core machine, most of it compiling the sampler once per budget and placement):
+    in the default suite."""
     monkeypatch.setenv("SLICEJAX_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "out"
     argv = ["compare", "--config", str(_write(tmp_path, TWO)), "--out", str(out), "--json"]
