@@ -271,9 +271,6 @@ def test_dask_worker_processes_match_in_process(tiny_cfg, baseline, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="measured 2026-12: on this 20/30-degree grid the full-grid "
-                   "path (reconstruct.grid_mre, being reworked) gives up to 0.19% relative more than "
-                   "the pointwise reconstruction at the same points and samples")
 def test_subset_of_the_whole_grid_equals_full_mode(tmp_path):
     """Subset mode with every point of a coarse grid scores exactly what full mode scores:
     the pointwise and the grid reconstructions agree, and so do the two MRE sums."""
@@ -285,6 +282,9 @@ def test_subset_of_the_whole_grid_equals_full_mode(tmp_path):
     rs = pl.read_results(pl.run_study(pl.load_config(sub), tmp_path / "s", quiet=True)["results"])
     rf = pl.read_results(pl.run_study(pl.load_config(full), tmp_path / "f", quiet=True)["results"])
     np.testing.assert_array_equal(rs.n_used, rf.n_used)
-    # float64 sums of 10,800 terms in different orders: agree to ~1e-12 relative
-    np.testing.assert_allclose(rs.err, rf.err, rtol=1e-9)
+    # Full mode scores in float32 (|rec * (1/ref) - 1| per value, the grid kernel's layout),
+    # subset mode in float64 (|ref - rec| / ref): the same reconstruction agrees to float32
+    # rounding, a few 1e-8 relative here (measured 3.8e-8); a wrong reconstruction at even
+    # one of the 10,800 points would differ by far more.
+    np.testing.assert_allclose(rs.err, rf.err, rtol=1e-6)
     assert (rf.se[np.isfinite(rf.se)] == 0).all()
