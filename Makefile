@@ -27,7 +27,7 @@ test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ''
 
 lint: $(STAMP)
-	$(BIN)/ruff check slicejax tests
+	$(BIN)/ruff check slicejax tests notebooks studies
 
 bench: $(STAMP)
 	$(BIN)/python -m slicejax.study bench
