@@ -29,15 +29,15 @@ class UserError(Exception):
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
+    from slicejax.errors import OneLineError  # MaterialError, StudyConfigError, ...
     from slicejax.io.bsdf import BSDFFormatError
-    from slicejax.io.materials import MaterialError
     from slicejax.io.runs import RunFormatError
     from slicejax.io.sources import SourceError
     from slicejax.io.tables import TableError
     from slicejax.sampling import BudgetError
     from slicejax.slices import PlacementError
 
-    return (UserError, BSDFFormatError, MaterialError, RunFormatError, SourceError, TableError,
+    return (UserError, OneLineError, BSDFFormatError, RunFormatError, SourceError, TableError,
             BudgetError, PlacementError)
 
 

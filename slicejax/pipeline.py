@@ -23,6 +23,7 @@ __all__ = [
     "samples",
     "state_from_samples",
     "reconstruct_grid",
+    "prepare_reference",
     "grid_mre",
 ]
 
@@ -104,9 +105,16 @@ def reconstruct_grid(placement: Placement, measured, values, grid: Grid = FULL_G
     return np.asarray(rec.reconstruct_grid_jit(rg, measured, values, interp), np.float32)
 
 
+def prepare_reference(placement: Placement, ref, grid: Grid = FULL_GRID) -> rec.PreparedReference:
+    """The reference reordered once for :func:`grid_mre` with this placement and grid."""
+    return rec.prepare_reference(recon_geometry(placement, grid), ref)
+
+
 def grid_mre(placement: Placement, measured, values, ref, grid: Grid = FULL_GRID,
              interp: str = DEFAULT_INTERP) -> tuple[float, int]:
-    """(MRE in percent, points left out) of the reconstruction against ``ref``."""
+    """(MRE in percent, points left out) of the reconstruction against ``ref``: the reference
+    grid, or the same from :func:`prepare_reference` for this placement and grid (to score
+    several acquisitions against one reference without reordering it each time)."""
     rg = recon_geometry(placement, grid)
     terms = rec.grid_mre_jit(rg, measured, values, rec.prepare_reference(rg, ref), interp)
     return rec.mre_from_terms(terms)

@@ -731,7 +731,10 @@ class PreparedReference(eqx.Module):
 def prepare_reference(rg: ReconGeometry, ref) -> PreparedReference:
     """Reorder a reference [theta_i, theta_v, phi_i, phi_v, channel] once for
     :func:`grid_mre` against this geometry (the layout depends on the placement's a_s and
-    the grid). Costs about one pass of a gather over the reference."""
+    the grid). Costs about one pass of a gather over the reference; a reference already
+    prepared is returned as it is."""
+    if isinstance(ref, PreparedReference):
+        return ref
     return prepare_reference_jit(rg, jnp.asarray(ref))
 
 

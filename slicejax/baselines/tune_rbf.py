@@ -29,7 +29,7 @@ from slicejax.io.materials import library
 from slicejax.io.reference import reference_grid
 from slicejax.io.sources import resolve
 
-SHAPES = (0.5, 0.7, 1.0, 1.5, 2.0)
+SHAPES = (0.1, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0)  # the rbf.py table includes 0.1 and 0.3 (the default)
 
 
 def _mres(model, refs: np.ndarray, grid: Grid) -> np.ndarray:

@@ -14,25 +14,23 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-from slicejax import pipeline
-from slicejax.io.materials import library
-from slicejax.io.reference import reference_grid
-from slicejax.io.sources import resolve
-from slicejax.io.tables import PAPER_TABLE, placement_for
-from slicejax.slices import Placement
-from slicejax.study.placement import git_commit
+from slicejax.defaults import INTERPOLATIONS
 
 __all__ = ["register", "run"]
 
 
-def default_materials() -> list[str]:
-    return [n for n in library() if n.startswith("kurt-") and "-rot" not in n]
-
-
 def run(args) -> int:
-    mats = args.materials or default_materials()
+    import numpy as np
+
+    from slicejax import pipeline
+    from slicejax.io.reference import reference_grid
+    from slicejax.io.sources import resolve
+    from slicejax.io.tables import PAPER_TABLE, placement_for
+    from slicejax.slices import Placement
+    from slicejax.study.placement import default_materials, git_commit
+    from slicejax.study.report import command_line
+
+    mats = args.materials or list(default_materials())
     table = args.table or str(PAPER_TABLE)
     commit = git_commit()  # the code that computes the rows
     rows = []
@@ -45,8 +43,9 @@ def run(args) -> int:
             for method in args.methods:
                 pl = Placement(e_s, a_s, hv=(method == "slices"))
                 state = pipeline.simulate(src.brdf, n, pl)
+                refp = pipeline.prepare_reference(pl, ref)  # once for all interpolations
                 for interp in args.interp:
-                    mre, left = pipeline.grid_mre(pl, state.measured, state.values, ref, interp=interp)
+                    mre, left = pipeline.grid_mre(pl, state.measured, state.values, refp, interp=interp)
                     rows.append({"material": name, "n": n, "e_s": e_s, "a_s": a_s, "method": method,
                                  "interp": interp, "mre_percent": round(mre, 4), "left_out": left})
                     print(f"  [{mi + 1}/{len(mats)}] {name} n={n} {method} {interp}: {mre:.3f} % "
@@ -57,7 +56,7 @@ def run(args) -> int:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    cmd = "python -m slicejax.study acquisition " + " ".join(sys.argv[2:])
+    cmd = command_line(args)
     lines = [
         "# Adaptive acquisition: MRE on the full grid",
         "",
@@ -93,7 +92,7 @@ def register(sub) -> None:
     p.add_argument("--materials", nargs="*", help="library names (default: the ten Kurt materials)")
     p.add_argument("--n", type=int, nargs="+", default=[8911, 18721])
     p.add_argument("--methods", nargs="+", choices=("slices", "ref2"), default=["slices", "ref2"])
-    p.add_argument("--interp", nargs="+", choices=("linear", "pchip"), default=["linear", "pchip"])
+    p.add_argument("--interp", nargs="+", choices=INTERPOLATIONS, default=list(INTERPOLATIONS))
     p.add_argument("--table", help="placement table (default: the paper's Table 1)")
     p.add_argument("--out", default="studies/acquisition")
     p.set_defaults(func=run)

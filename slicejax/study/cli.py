@@ -96,11 +96,10 @@ def main(argv: list[str] | None = None) -> int:
         ap.print_help(sys.stderr)
         return 2
     from slicejax.cli import _setup_jax, _user_errors
-    from slicejax.study.placement import StudyConfigError
 
     _setup_jax()
     try:
         return int(args.func(args) or 0)
-    except (*_user_errors(), StudyConfigError) as e:
+    except _user_errors() as e:  # StudyConfigError is a OneLineError
         print(f"slicejax.study {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2

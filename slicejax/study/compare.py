@@ -250,7 +250,7 @@ def _sources(cfg: CompareConfig):
 
 
 def _slices_cell(cfg, src, n, hv, ref, grid):
-    """(MRE, left out, placement dict, state) of adaptive slices, or None when n < n0."""
+    """(MRE, left out, placement dict) of adaptive slices, or None when n < n0."""
     from slicejax import pipeline
     from slicejax.io.tables import placement_for
     from slicejax.slices import Placement
@@ -262,7 +262,7 @@ def _slices_cell(cfg, src, n, hv, ref, grid):
         return None
     state = pipeline.simulate(src.brdf, n, pl, pipeline.AlgorithmParams(**cfg.algorithm))
     mre, left = pipeline.grid_mre(pl, state.measured, state.values, ref, grid, interp=cfg.interp)
-    return mre, left, {"e_s": e_s, "a_s": a_s, "n0": st.n0, "exhausted": bool(state.exhausted)}, (pl, st, state)
+    return mre, left, {"e_s": e_s, "a_s": a_s, "n0": st.n0, "exhausted": bool(state.exhausted)}
 
 
 def _baseline_model(cfg, method, src, k):
@@ -320,7 +320,7 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> list[di
                         mre, left = math.nan, 0
                         extra = {"note": "n < n0 of the placement"}
                     else:
-                        mre, left, extra, _ = r
+                        mre, left, extra = r
                 else:
                     mre, left = _baseline_model(cfg, method, src, k).grid_mre(ref, grid)
                 cell = {"config": fp[method], "material": src.name, "kind": kind, "method": method, "scheme": k, "n": n,

@@ -15,10 +15,10 @@ import numpy as np
 from slicejax.study import placement as pl
 from slicejax.study import tables as tb
 
-__all__ = ["cmd_placement", "cmd_stability", "write_reports", "write_stability", "cost_model"]
+__all__ = ["cmd_placement", "cmd_stability", "write_reports", "write_stability", "cost_model", "command_line"]
 
 
-def _command(args) -> str:
+def command_line(args) -> str:
     argv = getattr(args, "argv", None)
     return "python -m slicejax.study " + " ".join(shlex.quote(a) for a in (argv or [args.command]))
 
@@ -263,7 +263,7 @@ def cmd_placement(args) -> int:
         raise pl.StudyConfigError("give --quick or --config, not both")
     cfg = pl.load_config(path)
     out = Path(args.out or pl.DEFAULT_OUT)
-    command = _command(args)
+    command = command_line(args)
     if not args.quiet:
         print(f"placement: study {cfg.name!r} from {path}: {len(cfg.materials)} materials x "
               f"{len(cfg.a_s)} a_s x {len(cfg.e_s)} e_s x {len(cfg.budgets)} budgets "
@@ -312,7 +312,7 @@ def cmd_stability(args) -> int:
         raise pl.StudyConfigError(f"{src / pl.RESULTS}: the study is incomplete; finish it first "
                                   "(rerun the placement command to resume)")
     out = Path(args.out or src)
-    summ = write_stability(res, out, _command(args))
+    summ = write_stability(res, out, command_line(args))
     if args.json:
         print(json.dumps(summ, default=float))
     else:

@@ -44,9 +44,6 @@ class Optimum:
     ie: np.ndarray
     score: np.ndarray
 
-    def valid(self) -> np.ndarray:
-        return self.ia >= 0
-
 
 def optimum(err: np.ndarray, materials=None) -> Optimum:
     """Eq. (3): for each budget, the placement minimising the sum over materials of its error
@@ -269,7 +266,7 @@ def write_paper_comparison(out: Path, comp: list[dict], cfg, command: str, commi
 def _ratio_to_best(err, m, ia, ie):
     """Per budget, err of material m at placement (ia[b], ie[b]) over its own best (NaN where
     there is no placement or no value)."""
-    M, A, E, B = err.shape
+    _, A, E, B = err.shape
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         best = np.nanmin(err[m].reshape(A * E, B), axis=0)
