@@ -42,11 +42,6 @@ class BRDF(eqx.Module):
 
 
 @eqx.filter_jit
-def _eval_batch(brdf: BRDF, dirs_rad: Float[Array, "n 4"]) -> Float[Array, "n 3"]:
-    return jax.vmap(brdf)(dirs_rad)
-
-
-@eqx.filter_jit
 def _eval_batch_deg(brdf: BRDF, dirs_deg: Float[Array, "n 4"]) -> Float[Array, "n 3"]:
     # Batch axis last: the model's per-channel (3,) values then batch to (3, n) arrays, and
     # XLA's CPU loops vectorise over n rather than over 3 channels (~20 % faster).
