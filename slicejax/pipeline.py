@@ -19,6 +19,7 @@ from slicejax.slices import Placement, SliceStructure, build_structure
 __all__ = [
     "AlgorithmParams",
     "structure_for",
+    "sampler_inputs",
     "simulate",
     "samples",
     "state_from_samples",
@@ -55,17 +56,23 @@ def recon_geometry(placement: Placement, grid: Grid) -> rec.ReconGeometry:
     return rec.recon_geometry(structure_for(placement), grid)
 
 
+def sampler_inputs(placement: Placement, n: int, algo: AlgorithmParams = AlgorithmParams()):
+    """(geometry, cumulative targets) of an acquisition of n samples, as :func:`simulate`
+    and the hardware runner give them to the sampler: the geometry's top-k bound covers
+    every scheduled batch. Raises BudgetError when n < n0."""
+    targets = sampling.schedule(n, structure_for(placement).n0, algo.k, algo.p1, algo.p2)
+    return _geometry(placement, sampling.batch_cap_for(targets)), jnp.asarray(targets)
+
+
 def simulate(brdf: BRDF, n: int, placement: Placement, algo: AlgorithmParams = AlgorithmParams()):
     """Adaptive acquisition on a simulated device (measurement = evaluating ``brdf``).
 
     Returns the final :class:`slicejax.sampling.SamplerState`.
     Raises BudgetError when n < n0.
     """
-    st = structure_for(placement)
-    targets = sampling.schedule(n, st.n0, algo.k, algo.p1, algo.p2)
-    table = jnp.asarray(evaluate(brdf, st.dirs))
-    geom = _geometry(placement, sampling.batch_cap_for(targets))
-    return sampling.simulate_jit(geom, jnp.asarray(targets), jnp.asarray(n), table)
+    geom, targets = sampler_inputs(placement, n, algo)
+    table = jnp.asarray(evaluate(brdf, structure_for(placement).dirs))
+    return sampling.simulate_jit(geom, targets, jnp.asarray(n), table)
 
 
 def samples(structure: SliceStructure, state) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

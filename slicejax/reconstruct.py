@@ -37,6 +37,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
+from slicejax._jit import backend_jit
 from slicejax.defaults import DEFAULT_INTERP
 from slicejax.grid import Grid
 from slicejax.interp1d import eval_rows, prepare_rows
@@ -645,11 +646,10 @@ def _scan_blocks(rg: ReconGeometry, cp: _CellPrep, body, init):
     """Run ``body(tb, wt, block, acc) -> (acc, y)`` over all blocks (see :func:`_blocks`);
     returns (acc, ys).
 
-    A software pipeline: block i is consumed while the factors of block i + 1 are formed and
+    A software pipeline: block i is consumed, then the factors of block i + 1 are formed and
     the corner factors of block i + 2 computed, each travelling to the next step in the scan
     carry. That keeps them materialised: XLA would otherwise fuse each stage into the
-    next and redo it for every element there (18 to 160 times over), and the independent
-    stages can run side by side.
+    next and redo it for every element there (18 to 160 times over).
     """
     B, _, blocks, _, _ = _blocks(rg)
     nb = blocks[0].shape[0]
@@ -664,9 +664,15 @@ def _scan_blocks(rg: ReconGeometry, cp: _CellPrep, body, init):
 
     def step(carry, i):
         tb, kcell, acc = carry
-        nxt = tables(i + 1, kcell), corners(i + 2)
         bl = blk(i)
         acc, y = body(tb, _block_weights(rg, bl[0], bl[2], B, dt), bl, acc)
+        # A zero that XLA cannot see through, computed from block i's result: forming the
+        # next factors then waits for block i to be consumed, so they overwrite the carry in
+        # place. Without it XLA copies every carried table twice per step (1.4 GB per call,
+        # 40 % of the loop's time, measured with jax.profiler).
+        d = jax.tree.leaves((y, acc))[0].ravel()[0] * 0
+        d = jnp.where(d == d, d, 0).astype(jnp.int32)
+        nxt = tables(i + 1 + d, kcell), corners(i + 2 + d)
         return (*nxt, acc), y
 
     init = (tables(0, corners(0)), corners(1), init)
@@ -865,5 +871,5 @@ def reconstruct_points(
     return np.asarray(reconstruct_at_jit(pg, jnp.asarray(measured), jnp.asarray(values), interp))
 
 
-reconstruct_grid_jit = jax.jit(reconstruct_grid, static_argnames=("interp",))
-grid_mre_jit = jax.jit(grid_mre, static_argnames=("interp",))
+reconstruct_grid_jit = backend_jit(reconstruct_grid, static_argnames=("interp",))
+grid_mre_jit = backend_jit(grid_mre, static_argnames=("interp",))

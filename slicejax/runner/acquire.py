@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from slicejax import sampling
-from slicejax.pipeline import AlgorithmParams, _geometry, structure_for
+from slicejax.pipeline import AlgorithmParams, sampler_inputs, structure_for
 from slicejax.runner.devices import DeviceError, DeviceProtocolError, Reading
 from slicejax.runner.journal import (
     FLAG_INVALID,
@@ -71,14 +71,12 @@ class HostSampler:
 
     def __init__(self, placement: Placement, algo: AlgorithmParams, n: int):
         self.structure = structure_for(placement)
-        self.geom = _geometry(placement)
-        t = sampling.schedule(n, self.structure.n0, algo.k, algo.p1, algo.p2)
-        self.targets = jnp.asarray(t)
+        self.geom, self.targets = sampler_inputs(placement, n, algo)
         self.n = int(n)
         self._n = jnp.asarray(n)
         self.state = sampling.init(self.geom)
         # step() gives up after P + MAX_EXTRA_ITERATIONS batches; one more for the last absorb
-        self.max_batches = len(t) + sampling.MAX_EXTRA_ITERATIONS + 2
+        self.max_batches = len(self.targets) + sampling.MAX_EXTRA_ITERATIONS + 2
 
     @property
     def dtype(self) -> str:

@@ -147,8 +147,7 @@ from slicejax.grid import FULL_GRID
 e_s, a_s, n = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
 pl = Placement(e_s, a_s)
 st = pipeline.structure_for(pl)
-g = pipeline._geometry(pl)
-tg = jnp.asarray(sampling.schedule(n, st.n0))
+g, tg = pipeline.sampler_inputs(pl, n)
 tab = jnp.zeros((st.n_samples, 3), jnp.float32)
 t = time.perf_counter(); sampling.simulate_jit.lower(g, tg, n, tab).compile(); ca = time.perf_counter() - t
 rg = pipeline.recon_geometry(pl, FULL_GRID)
@@ -190,8 +189,7 @@ def run_bench(args) -> int:
                  "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
                  "load_average_1min_start": os.getloadavg()[0]}  # other work on the machine skews timings
 
-    g = pipeline._geometry(pl)
-    targets = jnp.asarray(sampling.schedule(n, st.n0))
+    g, targets = pipeline.sampler_inputs(pl, n)  # as `slicejax simulate` runs it
     table = jnp.asarray(evaluate(src.brdf, st.dirs))
     t = time.perf_counter()
     compiled = sampling.simulate_jit.lower(g, targets, n, table).compile()
