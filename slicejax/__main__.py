@@ -1,3 +1,3 @@
-from slicejax.cli import main
+from slicejax.cli import run
 
-raise SystemExit(main())
+run()

@@ -18,6 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from slicejax._jit import backend_jit
+
 
 def sph_to_vec(theta: Float[Array, ""], phi: Float[Array, ""]) -> Float[Array, "3"]:
     """Unit vector of a direction given in radians."""
@@ -41,12 +43,16 @@ class BRDF(eqx.Module):
         raise NotImplementedError
 
 
-@eqx.filter_jit
-def _eval_batch_deg(brdf: BRDF, dirs_deg: Float[Array, "n 4"]) -> Float[Array, "n 3"]:
+def _eval_batch(brdf: BRDF, dirs_deg: Float[Array, "n 4"]) -> Float[Array, "n 3"]:
     # Batch axis last: the model's per-channel (3,) values then batch to (3, n) arrays, and
     # XLA's CPU loops vectorise over n rather than over 3 channels (~20 % faster).
     rgb = jax.vmap(brdf, in_axes=1, out_axes=1)(jnp.deg2rad(dirs_deg.T))
     return rgb.T
+
+
+# models whose leaves are all arrays keep their trace on disk; others (static fields that
+# are not arrays) go through equinox's filtered jit
+_eval_batch_deg = backend_jit(_eval_batch, cpu_options={}, persist=True, fallback=eqx.filter_jit(_eval_batch))
 
 
 def evaluate(brdf: BRDF, dirs_deg, chunk: int = 1 << 20) -> np.ndarray:

@@ -205,7 +205,7 @@ def _check_n(n: int) -> int:
 
 def cmd_simulate(args) -> int:
     from slicejax import pipeline
-    from slicejax.io.reference import reference_grid
+    from slicejax.io.reference import prepared_reference
     from slicejax.io.runs import write_run
     from slicejax.io.sources import resolve
 
@@ -222,6 +222,7 @@ def cmd_simulate(args) -> int:
         )
     _log(f"simulate {src.name}: n={n}, e_s={placement.e_s:g}, a_s={placement.a_s:g}, "
          f"n0={st.n0}" + (f" (placement from {table})" if table else ""))
+    grid = None if args.no_mre else _grid(args, placement.theta_max)  # bad input fails first
     state = pipeline.simulate(src.brdf, n, placement, algo)
     dirs, vals, step = pipeline.samples(st, state)
     t_acq = time.perf_counter() - t0
@@ -240,9 +241,8 @@ def cmd_simulate(args) -> int:
         write_run(args.out, dirs, vals, step, attrs)
         out["run"] = str(args.out)
         _log(f"  wrote {args.out}")
-    if not args.no_mre:
-        grid = _grid(args, placement.theta_max)
-        ref = reference_grid(src, grid)
+    if grid is not None:
+        ref = prepared_reference(src, placement, grid)
         mre, left_out = pipeline.grid_mre(placement, state.measured, state.values, ref, grid,
                                           interp=args.interp)
         out["grid"] = grid.to_dict()
@@ -407,5 +407,25 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def run() -> None:
+    """The console entry point: :func:`main`, then exit.
+
+    Python's own teardown of JAX's modules takes 0.16 s, about 5 % of a `slicejax simulate`.
+    When no HDF5 file is left open this skips it: the atexit handlers run, the standard
+    streams are flushed and the process ends with ``os._exit``. Otherwise (and for code that
+    calls :func:`main`) the exit is the ordinary one.
+    """
+    rc = main()
+    h5py = sys.modules.get("h5py")
+    if h5py is not None and h5py.h5f.get_obj_ids():
+        raise SystemExit(rc)
+    import atexit
+
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
+    run()

@@ -1,7 +1,7 @@
 """Defaults shared by the core and the command line (no JAX import: the CLI reads them
 before it loads anything heavy)."""
 
-__all__ = ["INTERPOLATIONS", "DEFAULT_INTERP"]
+__all__ = ["INTERPOLATIONS", "DEFAULT_INTERP", "FIT_MODELS"]
 
 # Interpolation along slices. The default is chosen by measurement (`python -m slicejax.study
 # acquisition`, studies/acquisition/results.md): on all ten Kurt library materials, at
@@ -9,3 +9,6 @@ __all__ = ["INTERPOLATIONS", "DEFAULT_INTERP"]
 # method and for the Ref. [2] variant (mean over materials at 8911: 12.1 % against 17.9 %).
 INTERPOLATIONS = ("linear", "pchip")
 DEFAULT_INTERP = "pchip"
+
+# Models `slicejax.fit.fit` accepts (CLI `--model`).
+FIT_MODELS = ("kurt", "ward", "ward-duer", "ward-gmd")

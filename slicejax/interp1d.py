@@ -11,13 +11,15 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from slicejax.defaults import DEFAULT_INTERP, INTERPOLATIONS
 
-__all__ = ["RowPrep", "prepare_rows", "eval_rows", "INTERPOLATIONS"]
+__all__ = ["RowPrep", "prepare_rows", "eval_rows", "grid_interval", "INTERPOLATIONS"]
 
 PERIOD = 360.0
 
@@ -127,8 +129,20 @@ def prepare_rows(
     return RowPrep(t, v, last_incl, first_incl, d, periodic)
 
 
-def eval_rows(prep: RowPrep, rows: Int[Array, "..."], tq: Float[Array, "..."]) -> Float[Array, "... 3"]:
-    """Interpolated values of rows ``rows`` at parameters ``tq`` (degrees, same shape)."""
+def grid_interval(t, tq, periodic: bool):
+    """Index j of the grid interval [t[j], t[j+1]) holding each tq (host, NumPy): what
+    :func:`eval_rows` computes when not given it, for positions known in advance."""
+    dt = jax.dtypes.canonicalize_dtype(np.float64)  # the precision eval_rows works in
+    t = np.asarray(t, dt)
+    tq = np.asarray(tq, dt)
+    tq = np.mod(tq, dt.type(PERIOD)) if periodic else tq
+    return np.clip(np.searchsorted(t, tq, side="right") - 1, 0, len(t) - 1).astype(np.int32)
+
+
+def eval_rows(prep: RowPrep, rows: Int[Array, "..."], tq: Float[Array, "..."],
+              j: Int[Array, "..."] | None = None) -> Float[Array, "... 3"]:
+    """Interpolated values of rows ``rows`` at parameters ``tq`` (degrees, same shape);
+    ``j``: their grid intervals (:func:`grid_interval`), when known in advance."""
     t = prep.t
     M = t.shape[0]
     shape = jnp.broadcast_shapes(jnp.shape(rows), jnp.shape(tq))
@@ -136,7 +150,10 @@ def eval_rows(prep: RowPrep, rows: Int[Array, "..."], tq: Float[Array, "..."]) -
     tq = jnp.broadcast_to(tq, shape).ravel()
     if prep.periodic:
         tq = jnp.mod(tq, PERIOD)
-    j = jnp.clip(jnp.searchsorted(t, tq, side="right") - 1, 0, M - 1)
+    if j is None:
+        j = jnp.clip(jnp.searchsorted(t, tq, side="right") - 1, 0, M - 1)
+    else:
+        j = jnp.broadcast_to(j, shape).ravel()
     a = prep.last_incl[rows, j]
     b = jnp.where(j + 1 < M, prep.first_incl[rows, jnp.clip(j + 1, 0, M - 1)], M)
     if prep.periodic:

@@ -6,11 +6,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
-import jax.numpy as jnp
 import numpy as np
 
 from slicejax import reconstruct as rec
 from slicejax import sampling
+from slicejax._jit import device_array, persisted
 from slicejax.brdf import BRDF, evaluate
 from slicejax.defaults import DEFAULT_INTERP
 from slicejax.grid import FULL_GRID, Grid
@@ -43,7 +43,9 @@ class AlgorithmParams:
 
 @lru_cache(maxsize=8)
 def structure_for(placement: Placement) -> SliceStructure:
-    return build_structure(placement)
+    """The placement's slice structure (kept on disk beside the traces, :mod:`slicejax._jit`:
+    building one costs 0.3 s at the paper's placements)."""
+    return persisted("structure", repr(placement), lambda: build_structure(placement))
 
 
 @lru_cache(maxsize=8)
@@ -61,7 +63,7 @@ def sampler_inputs(placement: Placement, n: int, algo: AlgorithmParams = Algorit
     and the hardware runner give them to the sampler: the geometry's top-k bound covers
     every scheduled batch. Raises BudgetError when n < n0."""
     targets = sampling.schedule(n, structure_for(placement).n0, algo.k, algo.p1, algo.p2)
-    return _geometry(placement, sampling.batch_cap_for(targets)), jnp.asarray(targets)
+    return _geometry(placement, sampling.batch_cap_for(targets)), device_array(targets, np.int32)
 
 
 def simulate(brdf: BRDF, n: int, placement: Placement, algo: AlgorithmParams = AlgorithmParams()):
@@ -71,8 +73,8 @@ def simulate(brdf: BRDF, n: int, placement: Placement, algo: AlgorithmParams = A
     Raises BudgetError when n < n0.
     """
     geom, targets = sampler_inputs(placement, n, algo)
-    table = jnp.asarray(evaluate(brdf, structure_for(placement).dirs))
-    return sampling.simulate_jit(geom, targets, jnp.asarray(n), table)
+    table = device_array(evaluate(brdf, structure_for(placement).dirs))
+    return sampling.simulate_jit(geom, targets, device_array(n, np.int32), table)
 
 
 def samples(structure: SliceStructure, state) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -102,7 +104,7 @@ def state_from_samples(structure: SliceStructure, directions, values):
     measured[ids] = True
     vals = np.zeros((U, 3), np.float32)
     vals[ids] = np.asarray(values, np.float32)
-    return jnp.asarray(measured), jnp.asarray(vals)
+    return device_array(measured), device_array(vals)
 
 
 def reconstruct_grid(placement: Placement, measured, values, grid: Grid = FULL_GRID,

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from slicejax._jit import device_array
 from slicejax.defaults import DEFAULT_INTERP
 from slicejax.interp1d import eval_rows, prepare_rows
 from slicejax.slices import SliceStructure
@@ -74,24 +75,24 @@ def point_geometry(structure: SliceStructure, dirs_deg) -> PointGeometry:
     M_h = structure.h_u.shape[-1]
     hv = bool(p.hv and M_h)
     return PointGeometry(
-        az_u=jnp.asarray(structure.az_u.reshape(-1, M_az), jnp.int32),
-        az_t=jnp.asarray(structure.az_t),
-        h_u=jnp.asarray(structure.h_u.reshape(-1, M_h) if hv else np.zeros((1, 1)), jnp.int32),
-        h_t=jnp.asarray(structure.h_t if hv else np.zeros(1)),
-        w_sub=jnp.asarray(w_sub),
-        w_z=jnp.asarray(np.stack([1 - z, z])),
-        w_w=jnp.asarray(np.stack([1 - w, w])),
-        rows_ax=jnp.asarray(rows_ax, jnp.int32),
-        t_ax=jnp.asarray(t_ax),
-        rows_dg=jnp.asarray(rows_dg, jnp.int32),
-        t_dg=jnp.asarray(t_dg),
-        corner_u=jnp.asarray(corner_u, jnp.int32),
-        rows_h=jnp.asarray(rows_h, jnp.int32),
-        rows_v=jnp.asarray(rows_v, jnp.int32),
-        theta_i=jnp.asarray(d[:, 0]),
-        theta_v=jnp.asarray(d[:, 2]),
-        x=jnp.asarray(x),
-        y=jnp.asarray(y),
+        az_u=device_array(structure.az_u.reshape(-1, M_az), jnp.int32),
+        az_t=device_array(structure.az_t),
+        h_u=device_array(structure.h_u.reshape(-1, M_h) if hv else np.zeros((1, 1)), jnp.int32),
+        h_t=device_array(structure.h_t if hv else np.zeros(1)),
+        w_sub=device_array(w_sub),
+        w_z=device_array(np.stack([1 - z, z])),
+        w_w=device_array(np.stack([1 - w, w])),
+        rows_ax=device_array(rows_ax, jnp.int32),
+        t_ax=device_array(t_ax),
+        rows_dg=device_array(rows_dg, jnp.int32),
+        t_dg=device_array(t_dg),
+        corner_u=device_array(corner_u, jnp.int32),
+        rows_h=device_array(rows_h, jnp.int32),
+        rows_v=device_array(rows_v, jnp.int32),
+        theta_i=device_array(d[:, 0]),
+        theta_v=device_array(d[:, 2]),
+        x=device_array(x),
+        y=device_array(y),
         hv=hv,
     )
 

@@ -27,7 +27,7 @@ slice tables before the per-point gathers.
 
 from __future__ import annotations
 
-import dataclasses
+import hashlib
 from typing import NamedTuple
 
 import equinox as eqx
@@ -37,10 +37,10 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
-from slicejax._jit import backend_jit
+from slicejax._jit import backend_jit, device_array
 from slicejax.defaults import DEFAULT_INTERP
 from slicejax.grid import Grid
-from slicejax.interp1d import eval_rows, prepare_rows
+from slicejax.interp1d import eval_rows, grid_interval, prepare_rows
 from slicejax.slices import SliceStructure
 
 __all__ = [
@@ -55,6 +55,7 @@ __all__ = [
     "PreparedReference",
     "prepare_reference",
     "prepare_reference_jit",
+    "prepared_layout_key",
     "grid_mre_jit",
     "reconstruct_grid_jit",
 ]
@@ -141,8 +142,10 @@ class ReconGeometry(eqx.Module):
     az_u: Int[Array, "Raz Maz"]  # all axial/diagonal rows, (a, b, type, k) flattened
     az_t: Float[Array, " Maz"]
     az_targets: Float[Array, "Raz T"]  # phi_v of the T table entries of each row
+    az_j: Int[Array, "Raz T"]  # their grid intervals along the row
     h_u: Int[Array, "Rh Mh"]  # all horizontal rows, (a, c) flattened
     h_t: Float[Array, " Mh"]
+    h_j: Int[Array, " G"]  # grid interval of each theta of the grid along a horizontal row
     corner_u: Int[Array, "E E C"]
     swap: Int[Array, " C"]
     theta: Float[Array, " G"]
@@ -163,6 +166,7 @@ class ReconGeometry(eqx.Module):
     cl_x: Float[Array, "2 J"] | None  # x of (p, jx)
     cl_pos: Int[Array, " P"] | None  # flat cell-layout index (p, jy, jx, cell) of each phi point
     cl_nat: Int[Array, " P"] | None  # phi point of each flat cell-layout index (inverse)
+    cl_diag: Int[Array, " N"] | None  # (jx, cell) index of the diagonal point (phi, phi)
     e_n: int = eqx.field(static=True)
     a_n: int = eqx.field(static=True)
     n_targets: int = eqx.field(static=True)
@@ -223,8 +227,12 @@ def _cell_layout(L: float, P: int, ax_idx, dg_idx, y, x, corners):
         return None
     nat = np.empty(P, np.int64)
     nat[pos] = np.arange(P)
+    N = int(round(np.sqrt(P)))
+    diag = pos[np.arange(N) * (N + 1)]  # the points (phi, phi): u = 0, so p = jy = 0
+    if N * N != P or diag.max() >= J * Cn:
+        return None
     return dict(cl_idx=np.concatenate([ax, dg]), cl_corner=cc, cl_y=cy[0], cl_x=cx[0],
-                cl_pos=pos, cl_nat=nat)
+                cl_pos=pos, cl_nat=nat, cl_diag=diag)
 
 
 def recon_geometry(structure: SliceStructure, grid: Grid) -> ReconGeometry:
@@ -282,33 +290,36 @@ def recon_geometry(structure: SliceStructure, grid: Grid) -> ReconGeometry:
         )
     else:
         cl = None
-    cl = cl or dict.fromkeys(("cl_idx", "cl_corner", "cl_y", "cl_x", "cl_pos", "cl_nat"))
-    as_int = lambda v: None if v is None else jnp.asarray(v, jnp.int32)  # noqa: E731
-    as_float = lambda v: None if v is None else jnp.asarray(v)  # noqa: E731
+    cl = cl or dict.fromkeys(("cl_idx", "cl_corner", "cl_y", "cl_x", "cl_pos", "cl_nat", "cl_diag"))
+    as_int = lambda v: None if v is None else device_array(v, jnp.int32)  # noqa: E731
+    as_float = lambda v: None if v is None else device_array(v)  # noqa: E731
     return ReconGeometry(
-        elev=jnp.asarray(structure.elev),
-        az_u=jnp.asarray(structure.az_u.reshape(-1, M_az), jnp.int32),
-        az_t=jnp.asarray(structure.az_t),
-        az_targets=jnp.asarray(targets),
-        h_u=jnp.asarray(h_u, jnp.int32),
-        h_t=jnp.asarray(h_t),
-        corner_u=jnp.asarray(structure.corner_u, jnp.int32),
-        swap=jnp.asarray(structure.swap, jnp.int32),
-        theta=jnp.asarray(theta),
-        th_a=jnp.asarray(th_a),
-        th_z=jnp.asarray(th_z),
-        ax_idx=jnp.asarray(ax_idx, jnp.int32),
-        dg_idx=jnp.asarray(dg_idx, jnp.int32),
-        y=jnp.asarray(y),
-        x=jnp.asarray(x),
-        corners=jnp.asarray(corners, jnp.int32),
-        variant=jnp.asarray(variant, jnp.int32),
+        elev=device_array(structure.elev),
+        az_u=device_array(structure.az_u.reshape(-1, M_az), jnp.int32),
+        az_t=device_array(structure.az_t),
+        az_targets=device_array(targets),
+        az_j=device_array(grid_interval(structure.az_t, targets, True)),
+        h_u=device_array(h_u, jnp.int32),
+        h_t=device_array(h_t),
+        h_j=device_array(grid_interval(h_t, theta, False)),
+        corner_u=device_array(structure.corner_u, jnp.int32),
+        swap=device_array(structure.swap, jnp.int32),
+        theta=device_array(theta),
+        th_a=device_array(th_a),
+        th_z=device_array(th_z),
+        ax_idx=device_array(ax_idx, jnp.int32),
+        dg_idx=device_array(dg_idx, jnp.int32),
+        y=device_array(y),
+        x=device_array(x),
+        corners=device_array(corners, jnp.int32),
+        variant=device_array(variant, jnp.int32),
         cl_idx=as_int(cl["cl_idx"]),
         cl_corner=as_int(cl["cl_corner"]),
         cl_y=as_float(cl["cl_y"]),
         cl_x=as_float(cl["cl_x"]),
         cl_pos=as_int(cl["cl_pos"]),
         cl_nat=as_int(cl["cl_nat"]),
+        cl_diag=as_int(cl["cl_diag"]),
         e_n=e_n,
         a_n=a_n,
         n_targets=T,
@@ -339,11 +350,11 @@ def slice_tables(
     E, a_n, T = rg.e_n, rg.a_n, rg.n_targets
     prep = prepare_rows(rg.az_u, rg.az_t, True, measured, values, interp)
     R = rg.az_u.shape[0]
-    az = eval_rows(prep, jnp.arange(R)[:, None], rg.az_targets).reshape(E, E, 2 * a_n * T, 3)
+    az = eval_rows(prep, jnp.arange(R)[:, None], rg.az_targets, rg.az_j).reshape(E, E, 2 * a_n * T, 3)
     C = rg.swap.shape[0]
     if rg.hv:
         hp = prepare_rows(rg.h_u, rg.h_t, False, measured, values, interp)
-        h = eval_rows(hp, jnp.arange(rg.h_u.shape[0])[:, None], rg.theta[None, :])
+        h = eval_rows(hp, jnp.arange(rg.h_u.shape[0])[:, None], rg.theta[None, :], rg.h_j[None, :])
         h = h.reshape(E, C, -1, 3)
     else:
         h = jnp.zeros((E, C, rg.theta.shape[0], 3), values.dtype)
@@ -519,19 +530,27 @@ def _cell_prep(rg: ReconGeometry, tabs: SliceTables) -> _CellPrep:
     return _CellPrep(*map(_merge, (az, mn, hc, vc, tabs.corner[:, :, rg.cl_corner])))
 
 
+def _at(arr, *idx):
+    """``arr[idx]`` for scalar (traced) indices in range, as one dynamic slice: the same
+    value, and tracing it costs a tenth of NumPy-style indexing."""
+    k = len(idx)
+    starts = [lax.convert_element_type(i, np.int32) for i in idx] + [np.int32(0)] * (arr.ndim - k)
+    out = lax.dynamic_slice(arr, starts, (1,) * k + arr.shape[k:])
+    return out.reshape(arr.shape[k:])
+
+
 def _block_corners(rg: ReconGeometry, cp: _CellPrep, gi, b, s, B: int):
     """hv: the corner factors of a block: kc = h + v - 3 c at the four corners (00, 01, 10,
     11) of every cell (B, 4, K), and the minimum of the h/v values of weight > 0 at each."""
     dt = cp.az.dtype
-    a = rg.th_a[gi]
-    z = rg.th_z[gi].astype(dt)
-    ix = lambda arr, *i: arr[i]  # noqa: E731  (scalar indices: dynamic slices)
+    a = _at(rg.th_a, gi)
+    z = _at(rg.th_z, gi).astype(dt)
     wc = lax.dynamic_slice_in_dim(rg.th_z, s, B).astype(dt).reshape(B, 1, 1)
-    h0 = lax.dynamic_slice_in_dim(ix(cp.hc, a), s, B)  # (B, 4, K)
-    h1 = lax.dynamic_slice_in_dim(ix(cp.hc, a + 1), s, B)
-    v0, v1 = ix(cp.vc, b, gi), ix(cp.vc, b + 1, gi)  # (4, K)
-    c0 = (1 - z) * ix(cp.cc, a, b) + z * ix(cp.cc, a + 1, b)
-    c1 = (1 - z) * ix(cp.cc, a, b + 1) + z * ix(cp.cc, a + 1, b + 1)
+    h0 = lax.dynamic_slice_in_dim(_at(cp.hc, a), s, B)  # (B, 4, K)
+    h1 = lax.dynamic_slice_in_dim(_at(cp.hc, a + 1), s, B)
+    v0, v1 = _at(cp.vc, b, gi), _at(cp.vc, b + 1, gi)  # (4, K)
+    c0 = (1 - z) * _at(cp.cc, a, b) + z * _at(cp.cc, a + 1, b)
+    c1 = (1 - z) * _at(cp.cc, a, b + 1) + z * _at(cp.cc, a + 1, b + 1)
     kc = (1 - z) * h0 + z * h1 + (1 - wc) * v0 + wc * v1 - 3.0 * (c0 + wc * (c1 - c0))
     inf = jnp.asarray(jnp.inf, dt)
     km = jnp.minimum(
@@ -552,24 +571,23 @@ def _block_tables(rg: ReconGeometry, cp: _CellPrep, gi, b, s, B: int, kcell=None
     :func:`_block_weights`). hv needs the block's corner factors (:func:`_block_corners`).
     """
     dt = cp.az.dtype
-    a = rg.th_a[gi]
-    z = rg.th_z[gi].astype(dt)
-    ix = lambda arr, *i: arr[i]  # noqa: E731  (scalar indices: dynamic slices)
+    a = _at(rg.th_a, gi)
+    z = _at(rg.th_z, gi).astype(dt)
     if not rg.hv:
-        terms = [ix(cp.az, a + da, b + db) for da in (0, 1) for db in (0, 1)]  # (8, 2, J, K)
+        terms = [_at(cp.az, a + da, b + db) for da in (0, 1) for db in (0, 1)]  # (8, 2, J, K)
         tb = [jnp.stack([t[k] for t in terms])[:, None] for k in range(8)]
         return (*tb[:6], tb[6][:, :, 0], tb[7][:, :, 0])
     w = lax.dynamic_slice_in_dim(rg.th_z, s, B).astype(dt)
     wb = w.reshape(B, 1, 1, 1, 1)
-    Z0 = (1 - z) * ix(cp.az, a, b) + z * ix(cp.az, a + 1, b)  # (4, 2, J, K) at E[b]
-    Z1 = (1 - z) * ix(cp.az, a, b + 1) + z * ix(cp.az, a + 1, b + 1)
+    Z0 = (1 - z) * _at(cp.az, a, b) + z * _at(cp.az, a + 1, b)  # (4, 2, J, K) at E[b]
+    Z1 = (1 - z) * _at(cp.az, a, b + 1) + z * _at(cp.az, a + 1, b + 1)
     T = Z0 + wb * (Z1 - Z0)  # (B, 4, 2, J, K)
     # minima over the subspaces of weight > 0 only
     inf = jnp.asarray(jnp.inf, dt)
     M = None
     for da, ta in ((0, z < 1), (1, z > 0)):
         for db, tw in ((0, w < 1), (1, w > 0)):
-            m = jnp.where((ta & tw).reshape(B, 1, 1, 1, 1), ix(cp.mab, a + da, b + db), inf)
+            m = jnp.where((ta & tw).reshape(B, 1, 1, 1, 1), _at(cp.mab, a + da, b + db), inf)
             M = m if M is None else jnp.minimum(M, m)  # (B, 4, 2, J, K)
     kc, km = kcell
     k00, k01, k10, k11 = (kc[:, i, None, None] for i in range(4))  # (B, 1, 1, K)
@@ -592,7 +610,7 @@ def _block_weights(rg: ReconGeometry, gi, s, B: int, dt):
     """hv=False: the elevation weight (4, B) of each subspace term of each slot; else None."""
     if rg.hv:
         return None
-    z = rg.th_z[gi].astype(dt)
+    z = _at(rg.th_z, gi).astype(dt)
     w = lax.dynamic_slice_in_dim(rg.th_z, s, B).astype(dt)
     return jnp.stack([(1 - z) * (1 - w), (1 - z) * w, z * (1 - w), z * w])
 
@@ -654,7 +672,7 @@ def _scan_blocks(rg: ReconGeometry, cp: _CellPrep, body, init):
     B, _, blocks, _, _ = _blocks(rg)
     nb = blocks[0].shape[0]
     dt = cp.az.dtype
-    blk = lambda i: tuple(v[jnp.minimum(i, nb - 1)] for v in blocks)  # noqa: E731
+    blk = lambda i: tuple(_at(v, jnp.minimum(i, nb - 1)) for v in blocks)  # noqa: E731
 
     def corners(i):
         return _block_corners(rg, cp, *blk(i)[:3], B) if rg.hv else None
@@ -693,22 +711,55 @@ def _blocks(rg: ReconGeometry):
     for r, (_, r0, r1, s0) in enumerate(runs):
         blk[:, r0 - 1 : r1 - 1] = (np.arange(G - 1) * len(runs) + r)[:, None]
         slot[:, r0 - 1 : r1 - 1] = np.arange(r0, r1) - s0
-    as32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
+    as32 = lambda v: device_array(v, jnp.int32)  # noqa: E731
     return B, runs, tuple(as32(v) for v in (gi, b, s, g0, g1)), blk, slot
 
 
-def _special_values(rg: ReconGeometry, tabs: SliceTables):
+def _row0_values(rg: ReconGeometry, tb, wt):
+    """Reconstruction on the row y = 0 (p = 0, jy = 0) of a block: (B, J(jx), K); the same
+    as :func:`_cell_values` there (y = 0, so H drops out and the bound is MAy)."""
+    F, H, MA, G, Jt, MD, MAy, MDx = tb
+    x = rg.cl_x[0].astype(F.dtype)[None, :, None]  # x of (p = 0, jx)
+    jx0 = (jnp.arange(x.shape[1]) == 0)[None, :, None]
+    out = 0.0
+    for t in range(F.shape[0]):
+        r = F[t][:, 0] + G[t][:, 0, 0][:, None] + x * Jt[t][:, 0, 0][:, None]
+        md = jnp.where(jx0, MDx[t][:, 0][:, None], MD[t][:, 0, 0][:, None])  # x = 0 at jx = 0
+        v = jnp.maximum(r, jnp.minimum(MAy[t], md))
+        out = out + (v if wt is None else wt[t][:, None, None] * v)
+    return out
+
+
+def _special_values(rg: ReconGeometry, cp: _CellPrep):
     """Values of the slabs with theta_i = 0 or theta_v = 0, where the phi plane collapses
     (see :func:`_collapse`) to one line: theta_i = 0 gives r(phi_i, phi_v) = R(phi_v), theta_v
     = 0 gives R(phi_i). Returns (row (G, N, 3): slabs (0, g) over phi_v; col (G-1, N, 3):
-    slabs (g, 0), g > 0, over phi_i). The column is the row by reciprocity (exact)."""
-    N = rg.n_phi
-    # the gather path at the N points (phi_i = 0, phi_v) of the theta_i = 0 slab only
-    line = dataclasses.replace(
-        rg, ax_idx=rg.ax_idx[..., :N], dg_idx=rg.dg_idx[..., :N], y=rg.y[:, :N],
-        x=rg.x[:, :N], corners=rg.corners[..., :N],
-    )
-    row = reconstruct_slab(line, tabs, jnp.zeros((), jnp.int32))  # (G, N, 3)
+    slabs (g, 0), g > 0, over phi_i). The column is the row by reciprocity (exact).
+
+    R(phi) is the reconstruction at (0, phi, theta_v, phi): on the diagonal phi_i = phi_v,
+    the row y = 0 of the cell layout (``cl_diag``), so it comes from the blocks of
+    theta_i = 0, one per run of theta_v brackets, and for theta_v = 0 (the point (0, 0))
+    one more block starting at slot 0 in bracket 0.
+    """
+    B, runs = _runs(rg)
+    G, N = rg.theta.shape[0], rg.n_phi
+    blocks = [(b, s) for b, _, _, s in runs] + [(0, 0)]
+    dt = cp.az.dtype
+
+    def block(bs):
+        b, s = bs[0], bs[1]
+        gi = jnp.zeros((), jnp.int32)
+        kcell = _block_corners(rg, cp, gi, b, s, B) if rg.hv else None
+        tb = _block_tables(rg, cp, gi, b, s, B, kcell)
+        return _row0_values(rg, tb, _block_weights(rg, gi, s, B, dt))
+
+    vals = lax.map(block, jnp.asarray(np.array(blocks, np.int32)))  # (blocks, B, J, K)
+    vals = vals.reshape(len(blocks), B, -1, 3)[:, :, rg.cl_diag]  # (blocks, B, N, 3) over phi
+    blk, slot = np.zeros(G, np.int64), np.zeros(G, np.int64)
+    for r, (_, g0, g1, s) in enumerate(runs):
+        blk[g0:g1], slot[g0:g1] = r, np.arange(g0, g1) - s
+    row = vals[blk, slot]  # (G, N, 3); slab (0, 0) is the point (0, 0) for every phi:
+    row = row.at[0].set(jnp.broadcast_to(vals[-1, 0, :1], (N, 3)))
     return row, row[1:]
 
 
@@ -721,14 +772,13 @@ class PreparedReference(eqx.Module):
     In the cell layout, ``inv`` holds 1 / ref (0 where ref <= 0 or NaN: left out) of the
     slabs with theta_i, theta_v > 0 as [g_i - 1, g_v - 1, p, jy, jx, (cell, channel)];
     ``inv_row`` the same of the slabs (0, g) as [g, phi_i, (phi_v, channel)] followed by
-    the slabs (g > 0, 0) as [g, phi_v, (phi_i, channel)] (``inv_col`` is unused). Otherwise
-    ``inv`` is the reference itself [G, G, P, 3].
+    the slabs (g > 0, 0) as [g, phi_v, (phi_i, channel)]. Otherwise ``inv`` is the reference
+    itself [G, G, P, 3] and ``inv_row`` is None.
     ``n_ok``/``n_out`` (G, G) count the points used / left out of every slab.
     """
 
     inv: Array
     inv_row: Array | None
-    inv_col: Array | None
     n_ok: Int[Array, "G G"]
     n_out: Int[Array, "G G"]
     cell: bool = eqx.field(static=True)
@@ -741,7 +791,7 @@ def prepare_reference(rg: ReconGeometry, ref) -> PreparedReference:
     prepared is returned as it is."""
     if isinstance(ref, PreparedReference):
         return ref
-    return prepare_reference_jit(rg, jnp.asarray(ref))
+    return prepare_reference_jit(rg, device_array(ref))  # a NumPy map is aliased, not copied
 
 
 def _prepare_reference(rg: ReconGeometry, ref) -> PreparedReference:
@@ -751,7 +801,7 @@ def _prepare_reference(rg: ReconGeometry, ref) -> PreparedReference:
     n_ok = ok.sum(axis=(2, 3, 4), dtype=jnp.int32)
     n_out = N * N * 3 - n_ok
     if not rg.fast:
-        return PreparedReference(ref.reshape(G, G, N * N, 3), None, None, n_ok, n_out, False)
+        return PreparedReference(ref.reshape(G, G, N * N, 3), None, n_ok, n_out, False)
     inv = jnp.where(ok, 1.0 / jnp.where(ok, ref, 1.0), 0.0).astype(ref.dtype)
     J, Cn = rg.cl_y.shape[1], rg.cl_corner.shape[1]
     reg = inv[1:, 1:].reshape(G - 1, G - 1, N * N, 3)[:, :, rg.cl_nat]
@@ -759,10 +809,25 @@ def _prepare_reference(rg: ReconGeometry, ref) -> PreparedReference:
     # theta_i = 0 slabs as [g, phi_i, (phi_v, channel)], theta_v = 0 ones transposed to
     # [g, phi_v, (phi_i, channel)]: the collapsed value then broadcasts along axis 1
     sp = jnp.concatenate([inv[0], jnp.swapaxes(inv[1:, 0], 1, 2)]).reshape(2 * G - 1, N, N * 3)
-    return PreparedReference(reg, sp, None, n_ok, n_out, True)
+    return PreparedReference(reg, sp, n_ok, n_out, True)
 
 
 prepare_reference_jit = jax.jit(_prepare_reference)
+
+# Bump when _prepare_reference's output changes for the same geometry: prepared references
+# cached on disk (slicejax.io.reference.prepared_reference) are keyed by it.
+PREPARED_LAYOUT_VERSION = 1
+
+
+def prepared_layout_key(rg: ReconGeometry) -> str | None:
+    """A short key of the layout :func:`prepare_reference` gives on this geometry (it changes
+    with the cell layout and with PREPARED_LAYOUT_VERSION), or None when there is no cell
+    layout (the prepared reference is then the reference itself)."""
+    if not rg.fast:
+        return None
+    h = hashlib.sha1(f"v{PREPARED_LAYOUT_VERSION}-{rg.theta.shape[0]}-{rg.n_phi}-{rg.cl_y.shape}".encode())
+    h.update(np.asarray(rg.cl_nat, np.int32).tobytes())
+    return h.hexdigest()[:12]
 
 
 def reconstruct_grid(
@@ -775,7 +840,7 @@ def reconstruct_grid(
         out = lax.map(lambda gi: reconstruct_slab(rg, tabs, gi), jnp.arange(G))
         return out.reshape(G, G, N, N, 3)
     cp = _cell_prep(rg, tabs)
-    row, col = _special_values(rg, tabs)
+    row, col = _special_values(rg, cp)
     B, runs, _, _, _ = _blocks(rg)
     Q = N * N
     # theta_i = 0: R(phi_v) along phi_i; theta_v = 0: R(phi_i) along phi_v
@@ -825,7 +890,7 @@ def grid_mre(rg: ReconGeometry, measured, values, ref, interp: str = DEFAULT_INT
 
         return lax.map(slab, jnp.arange(G)), ref.n_ok, ref.n_out
     cp = _cell_prep(rg, tabs)
-    row, col = _special_values(rg, tabs)
+    row, col = _special_values(rg, cp)
     dt = cp.az.dtype
     # theta_i = 0 / theta_v = 0 slabs: the collapsed value is constant along phi_i / phi_v
     N = rg.n_phi
@@ -871,5 +936,5 @@ def reconstruct_points(
     return np.asarray(reconstruct_at_jit(pg, jnp.asarray(measured), jnp.asarray(values), interp))
 
 
-reconstruct_grid_jit = backend_jit(reconstruct_grid, static_argnames=("interp",))
-grid_mre_jit = backend_jit(grid_mre, static_argnames=("interp",))
+reconstruct_grid_jit = backend_jit(reconstruct_grid, static_argnames=("interp",), persist=True)
+grid_mre_jit = backend_jit(grid_mre, static_argnames=("interp",), persist=True)

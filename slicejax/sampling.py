@@ -31,12 +31,12 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
+from slicejax._jit import backend_jit, device_array
 from slicejax.interp1d import _take
 from slicejax.slices import SliceStructure
 
@@ -97,11 +97,11 @@ def geometry(structure: SliceStructure, batch_cap: int = 0) -> SamplerGeometry:
     u_h = structure.h_u.reshape(-1, M_h)[structure.rows_h] if M_h else np.zeros((0, 1), np.int32)
     t_h = structure.h_t if M_h else np.zeros(1)
     return SamplerGeometry(
-        u_az=jnp.asarray(u_az, jnp.int32),
-        t_az=jnp.asarray(structure.az_t),
-        u_h=jnp.asarray(u_h, jnp.int32),
-        t_h=jnp.asarray(t_h),
-        initial=jnp.asarray(structure.initial),
+        u_az=device_array(u_az, jnp.int32),
+        t_az=device_array(structure.az_t),
+        u_h=device_array(u_h, jnp.int32),
+        t_h=device_array(t_h),
+        initial=device_array(structure.initial),
         min_step=float(structure.placement.min_step),
         level_az=int(structure.az_level),
         level_h=int(structure.h_level) if M_h else 1,
@@ -201,6 +201,16 @@ def _neighbours(m, block: int, periodic: bool):
         prev = jnp.concatenate([prev, block_last[:, -1:]], axis=1)
         nxt = jnp.concatenate([nxt, jnp.full((R, 1), M)], axis=1)
     return prev, nxt
+
+
+def _max_channel(x):
+    """Maximum over the last (channel) axis as elementwise maxima: XLA's CPU backend hands a
+    reduction over 3 values to a library call that costs more than the whole fusion around
+    it (0.14 s of a 0.41 s acquisition, measured with jax.profiler)."""
+    out = x[..., 0]
+    for c in range(1, x.shape[-1]):
+        out = jnp.maximum(out, x[..., c])
+    return out
 
 
 def _group_weights(u_rows, t, periodic: bool, block: int, min_step: float, measured, values):
@@ -366,4 +376,5 @@ def simulate(
     )
 
 
-simulate_jit = jax.jit(simulate)
+# default compiler options (CPU_KERNEL_OPTIONS make this loop slower); the trace kept on disk
+simulate_jit = backend_jit(simulate, cpu_options={}, persist=True)

@@ -104,7 +104,7 @@ def test_cell_path_equals_points_on_the_full_grid(hv, interp):
             got.append(v[g - s0, q])
             dirs.append(np.stack([np.full(300, grid.theta[gi]), grid.phi[q // N],
                                   np.full(300, grid.theta[g]), grid.phi[q % N]], 1))
-    row, col = (np.asarray(a) for a in R._special_values(rg, R.slice_tables(rg, s.measured, s.values, interp)))
+    row, col = (np.asarray(a) for a in R._special_values(rg, cp))
     for g in (0, 1, 17, G - 1):  # theta_i = 0: r(phi_i, phi_v) = row[g, phi_v]
         q = rng.choice(N * N, 100, replace=False)
         got.append(row[g, q % N])

@@ -7,32 +7,36 @@ writes FIT.h5 files (a fitted model is usable as a material: `load_fit`); the CL
 in `mcmc`) is pure JAX; h5py and matplotlib are imported only by io and plotting functions.
 """
 
-from ._fit import FIT_MODELS as FIT_MODELS
-from ._fit import FitData as FitData
-from ._fit import FitInputError as FitInputError
-from ._fit import FitResult as FitResult
-from ._fit import Layout as Layout
-from ._fit import fit as fit
-from ._fit import fit_prepared as fit_prepared
-from ._fit import layout_for as layout_for
-from ._fit import linearised_covariance as linearised_covariance
-from ._fit import model_from_physical as model_from_physical
-from ._fit import prepare_data as prepare_data
-from ._fit import residuals as residuals
-from ._fit import residuals_physical as residuals_physical
+# Names resolve on first use (PEP 562), so the CLI can import this package's command module
+# without loading JAX-heavy submodules it does not run.
+import importlib as _importlib
 
-__all__ = [
-    "FIT_MODELS",
-    "FitData",
-    "FitInputError",
-    "FitResult",
-    "Layout",
-    "fit",
-    "fit_prepared",
-    "layout_for",
-    "linearised_covariance",
-    "model_from_physical",
-    "prepare_data",
-    "residuals",
-    "residuals_physical",
-]
+_EXPORTS = {
+    "FIT_MODELS": "_fit",
+    "FitData": "_fit",
+    "FitInputError": "_fit",
+    "FitResult": "_fit",
+    "Layout": "_fit",
+    "fit": "_fit",
+    "fit_prepared": "_fit",
+    "layout_for": "_fit",
+    "linearised_covariance": "_fit",
+    "model_from_physical": "_fit",
+    "prepare_data": "_fit",
+    "residuals": "_fit",
+    "residuals_physical": "_fit",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(_importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -72,6 +72,7 @@ import optimistix as optx
 from jaxtyping import Array, Float
 
 from slicejax.brdf import BRDF
+from slicejax.defaults import FIT_MODELS  # JAX-free: the CLI parser reads it
 from slicejax.models import Kurt, Ward, make_model, param_bounds
 
 __all__ = [
@@ -94,9 +95,6 @@ __all__ = [
     "to_physical",
     "to_unconstrained",
 ]
-
-FIT_MODELS = ("kurt", "ward", "ward-duer", "ward-gmd")
-"""Models `fit` accepts (CLI `--model`)."""
 
 EPS_FRACTION = 1e-3
 """ε_c as a fraction of the channel's mean value (see the module docstring)."""

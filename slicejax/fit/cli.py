@@ -29,7 +29,7 @@ def _log(msg: str) -> None:
 
 def register(subparsers) -> None:
     """Add the `fit` command to the CLI's subparsers."""
-    from slicejax.fit import FIT_MODELS
+    from slicejax.defaults import FIT_MODELS
 
     p = subparsers.add_parser(
         "fit", help="fit a Kurt / Ward model (Levenberg-Marquardt; optional emcee posterior)",

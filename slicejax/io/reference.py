@@ -1,9 +1,20 @@
 """Reference tabulation of a BRDF on the evaluation grid, cached on disk as HDF5.
 
-Cache files live in ``$SLICEJAX_CACHE`` (default ``~/.cache/slicejax``) under
-``reference/<name>-<fingerprint[:16]>-<grid>.h5``, dataset ``/brdf`` float32
-[theta_i, theta_v, phi_i, phi_v, channel]. They are written to a temporary file and renamed,
-so an interrupted tabulation never leaves a partial cache behind.
+Cache files live in ``$SLICEJAX_CACHE`` (default ``~/.cache/slicejax``) under ``reference/``:
+
+* ``<name>-<fingerprint[:16]>-<grid>.h5``: dataset ``/brdf`` float32
+  [theta_i, theta_v, phi_i, phi_v, channel], the source on the grid;
+* ``<name>-<fingerprint[:16]>-<grid>-cells<a_s>-<layout>.h5``: the same prepared for the
+  grid kernel of placements with azimuthal step a_s (:func:`prepared_reference`; datasets
+  ``inv``, ``inv_row``, ``n_ok``, ``n_out`` of :class:`slicejax.reconstruct.PreparedReference`;
+  ``layout`` is :func:`slicejax.reconstruct.prepared_layout_key`, so a code change that moves
+  values never meets an old file). Written by ``slicejax simulate`` only: 650 MB per
+  material and a_s on the full grid.
+
+Both are written to a temporary file and renamed, so an interruption never leaves a partial
+cache behind, and stored contiguously with 4 KiB-aligned datasets, so that reading one is a
+memory map (no copy until the values are used). Older chunked caches are read, then rewritten
+contiguously.
 """
 
 from __future__ import annotations
@@ -21,7 +32,7 @@ from slicejax.brdf import evaluate
 from slicejax.grid import FULL_GRID, Grid
 from slicejax.io.sources import Source
 
-__all__ = ["cache_dir", "tabulate", "reference_grid"]
+__all__ = ["cache_dir", "tabulate", "reference_grid", "prepared_reference"]
 
 
 def cache_dir() -> Path:
@@ -50,29 +61,94 @@ def _grid_tag(grid: Grid) -> str:
     return f"t{grid.theta_step:g}-p{grid.phi_step:g}-m{grid.theta_max:g}"
 
 
-def reference_grid(source: Source, grid: Grid = FULL_GRID, progress: bool = True) -> np.ndarray:
-    """The source tabulated on the grid, from the cache when it is there."""
-    path = cache_dir() / "reference" / f"{source.name}-{source.fingerprint[:16]}-{_grid_tag(grid)}.h5"
-    if path.is_file():
-        try:
-            with h5py.File(path, "r") as f:
-                data = f["brdf"][...]
-            if data.shape == grid.shape:
-                return data
-        except (OSError, KeyError):
-            pass  # unreadable cache: recompute and replace it
-    if progress:
-        print(f"reference grid for {source.name}: not cached, tabulating {grid.size:,} values",
-              file=sys.stderr)
-    data = tabulate(source.brdf, grid, progress=progress)
+def _cache_path(source: Source, grid: Grid, suffix: str = "") -> Path:
+    return cache_dir() / "reference" / f"{source.name}-{source.fingerprint[:16]}-{_grid_tag(grid)}{suffix}.h5"
+
+
+def _write_cache(path: Path, datasets: dict, attrs: dict) -> None:
+    """Write datasets contiguously (4 KiB-aligned, for :func:`_read_cache`'s memory map) to a
+    temporary file, then rename it over ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
-    with h5py.File(tmp, "w") as f:
-        f.create_dataset("brdf", data=data, chunks=(1, 1) + grid.shape[2:])
-        f.attrs["source"] = source.name
-        f.attrs["source_path"] = source.path
-        f.attrs["fingerprint"] = source.fingerprint
-        f.attrs["grid"] = str(grid.to_dict())
-        f.attrs["slicejax_version"] = slicejax.__version__
-    os.replace(tmp, path)
-    return data
+    try:
+        with h5py.File(tmp, "w", alignment_threshold=4096, alignment_interval=4096) as f:
+            for name, data in datasets.items():
+                f.create_dataset(name, data=np.asarray(data))
+            for k, v in {**attrs, "slicejax_version": slicejax.__version__}.items():
+                f.attrs[k] = v
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _read_cache(path: Path, names) -> tuple[dict, bool] | None:
+    """The datasets of a cache file, memory-mapped where stored contiguously (read-only
+    arrays), and whether all were; None when the file is missing or unreadable."""
+    if not path.is_file():
+        return None
+    try:
+        out, mapped = {}, True
+        with h5py.File(path, "r") as f:
+            for name in names:
+                ds = f[name]
+                off = ds.id.get_offset() if ds.chunks is None and ds.compression is None else None
+                if off is None or ds.size == 0:
+                    out[name] = ds[...]
+                    mapped &= ds.size == 0
+                else:
+                    out[name] = (ds.dtype, ds.shape, off)
+        for name, v in out.items():
+            if isinstance(v, tuple):
+                out[name] = np.memmap(path, dtype=v[0], mode="r", offset=v[2], shape=v[1])
+        return out, mapped
+    except (OSError, KeyError):
+        return None  # unreadable cache: recompute and replace it
+
+
+def reference_grid(source: Source, grid: Grid = FULL_GRID, progress: bool = True) -> np.ndarray:
+    """The source tabulated on the grid (read-only), from the cache when it is there."""
+    path = _cache_path(source, grid)
+    got = _read_cache(path, ["brdf"])
+    if got is not None and got[0]["brdf"].shape == grid.shape:
+        data, mapped = got[0]["brdf"], got[1]
+        if mapped:
+            return data
+    else:
+        if progress:
+            print(f"reference grid for {source.name}: not cached, tabulating {grid.size:,} values",
+                  file=sys.stderr)
+        data = tabulate(source.brdf, grid, progress=progress)
+    _write_cache(path, {"brdf": data}, {"source": source.name, "source_path": source.path,
+                                        "fingerprint": source.fingerprint, "grid": str(grid.to_dict())})
+    return _read_cache(path, ["brdf"])[0]["brdf"]
+
+
+_PREPARED = ("inv", "inv_row", "n_ok", "n_out")
+
+
+def prepared_reference(source: Source, placement, grid: Grid = FULL_GRID, progress: bool = True):
+    """The reference prepared for the grid kernel of this placement
+    (:func:`slicejax.pipeline.prepare_reference`), from its own cache when it is there; else
+    prepared from :func:`reference_grid` and cached. Saves reading and reordering the
+    reference on every ``slicejax simulate``."""
+    import jax
+
+    from slicejax import pipeline
+    from slicejax import reconstruct as rec
+
+    rg = pipeline.recon_geometry(placement, grid)
+    key = rec.prepared_layout_key(rg)
+    if key is None:  # no cell layout: the kernel reads the reference as it is
+        return pipeline.prepare_reference(placement, reference_grid(source, grid, progress), grid)
+    path = _cache_path(source, grid, f"-cells{placement.a_s:g}-{key}")
+    got = _read_cache(path, _PREPARED)
+    if got is None:
+        prep = pipeline.prepare_reference(placement, reference_grid(source, grid, progress), grid)
+        _write_cache(path, {k: getattr(prep, k) for k in _PREPARED},
+                     {"source": source.name, "fingerprint": source.fingerprint,
+                      "grid": str(grid.to_dict()), "a_s": placement.a_s, "layout": key})
+        return prep
+    d = got[0]
+    # device_put of an aligned read-only map on the CPU aliases it: no copy
+    return rec.PreparedReference(jax.device_put(d["inv"]), jax.device_put(d["inv_row"]),
+                                 jax.device_put(d["n_ok"]), jax.device_put(d["n_out"]), True)

@@ -16,8 +16,7 @@ import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
-import jax.numpy as jnp
-
+from slicejax._jit import device_array
 from slicejax.brdf import BRDF
 
 from .kurt import COS_EPS as COS_EPS
@@ -244,9 +243,9 @@ def make_model(name: str, params: Mapping[str, Any], gamma_deg: float = 0.0) -> 
     p = normalize_params(name, params)
     gamma = math.radians(check_range("gamma_deg", gamma_deg, _GAMMA_DEG))
     if name == "kurt":
-        lobes = {k: jnp.asarray([lobe[k] for lobe in p["lobes"]]) for k in _KURT_LOBE}
-        return Kurt(kd=jnp.asarray(p["kd"]), gamma=gamma, **lobes)
-    return MODELS[name](**{k: jnp.asarray(v) for k, v in p.items()}, gamma=gamma)
+        lobes = {k: device_array([lobe[k] for lobe in p["lobes"]]) for k in _KURT_LOBE}
+        return Kurt(kd=device_array(p["kd"]), gamma=gamma, **lobes)
+    return MODELS[name](**{k: device_array(v) for k, v in p.items()}, gamma=gamma)
 
 
 __all__ = [

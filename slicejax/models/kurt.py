@@ -12,8 +12,10 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from slicejax._jit import device_array
 from slicejax.brdf import BRDF, local_vectors
 
 COS_EPS = 1e-6
@@ -33,13 +35,17 @@ azimuths) reaches ~1e18 and its derivatives overflow float32; use float64 there.
 
 def _as_float(x) -> Array:
     """Converter for model fields: a floating jnp array (default float precision), so
-    every parameter is a differentiable PyTree leaf even when given as int or list."""
+    every parameter is a differentiable PyTree leaf even when given as int or list.
+
+    Fields have the same (strong) dtype whether built from floats or arrays, so models stack
+    and vmap consistently."""
+    if not isinstance(x, jax.core.Tracer):  # a host value: converted without a device kernel
+        a = np.asarray(x)
+        return device_array(a if np.issubdtype(a.dtype, np.inexact) else a.astype(np.float64))
     x = jnp.asarray(x)
     if not jnp.issubdtype(x.dtype, jnp.inexact):
         return x.astype(jax.dtypes.canonicalize_dtype(jnp.float64))
-    # An explicit dtype drops the weak type of Python scalars, so fields have the same
-    # (strong) dtype whether built from floats or arrays, and stack/vmap consistently.
-    return jnp.asarray(x, dtype=x.dtype)
+    return jnp.asarray(x, dtype=x.dtype)  # an explicit dtype drops a weak type
 
 
 class HalfVectorGeometry(NamedTuple):

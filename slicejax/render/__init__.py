@@ -8,52 +8,46 @@ The core (:mod:`~slicejax.render.scene`, :mod:`~slicejax.render.shading`,
 (:mod:`slicejax.render.cli`) writes them.
 """
 
-from .color import delta_e2000 as delta_e2000
-from .color import srgb_to_lab as srgb_to_lab
-from .compare import Comparison as Comparison
-from .compare import compare as compare
-from .compare import psnr as psnr
-from .lookup import GridBRDF as GridBRDF
-from .lookup import grid_brdf as grid_brdf
-from .scene import LIGHT_KINDS as LIGHT_KINDS
-from .scene import Lights as Lights
-from .scene import Surface as Surface
-from .scene import default_lights as default_lights
-from .scene import patch_surface as patch_surface
-from .scene import point_lights as point_lights
-from .scene import ring_lights as ring_lights
-from .scene import sphere_surface as sphere_surface
-from .shading import Rendering as Rendering
-from .shading import auto_exposure as auto_exposure
-from .shading import render_batch as render_batch
-from .shading import render_patch as render_patch
-from .shading import render_sphere as render_sphere
-from .shading import render_surface as render_surface
-from .shading import render_views as render_views
-from .shading import tonemap as tonemap
+# Names resolve on first use (PEP 562), so the CLI can import this package's command module
+# without loading JAX-heavy submodules it does not run.
+import importlib as _importlib
 
-__all__ = [
-    "Comparison",
-    "GridBRDF",
-    "LIGHT_KINDS",
-    "Lights",
-    "Rendering",
-    "Surface",
-    "auto_exposure",
-    "compare",
-    "default_lights",
-    "delta_e2000",
-    "grid_brdf",
-    "patch_surface",
-    "point_lights",
-    "psnr",
-    "render_batch",
-    "render_patch",
-    "render_sphere",
-    "render_surface",
-    "render_views",
-    "ring_lights",
-    "sphere_surface",
-    "srgb_to_lab",
-    "tonemap",
-]
+_EXPORTS = {
+    "delta_e2000": "color",
+    "srgb_to_lab": "color",
+    "Comparison": "compare",
+    "compare": "compare",
+    "psnr": "compare",
+    "GridBRDF": "lookup",
+    "grid_brdf": "lookup",
+    "LIGHT_KINDS": "scene",
+    "Lights": "scene",
+    "Surface": "scene",
+    "default_lights": "scene",
+    "patch_surface": "scene",
+    "point_lights": "scene",
+    "ring_lights": "scene",
+    "sphere_surface": "scene",
+    "Rendering": "shading",
+    "auto_exposure": "shading",
+    "render_batch": "shading",
+    "render_patch": "shading",
+    "render_sphere": "shading",
+    "render_surface": "shading",
+    "render_views": "shading",
+    "tonemap": "shading",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(_importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))
