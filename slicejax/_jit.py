@@ -208,5 +208,10 @@ class backend_jit:
             specs = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
             exp = export.export(jax.jit(flat), platforms=[jax.default_backend()])(*specs)
             out_tree = holder["out_tree"]
-            _write_atomic(path, pickle.dumps({"exported": exp.serialize(), "out_tree": out_tree}))
+            try:
+                blob = pickle.dumps({"exported": exp.serialize(), "out_tree": out_tree})
+            except ImportError:  # no flatbuffers: the trace stays in this process
+                blob = None
+            if blob is not None:
+                _write_atomic(path, blob)
         return jax.jit(exp.call, compiler_options=self._compiler_options()), out_tree
