@@ -296,8 +296,21 @@ def _select_bisect(w, k):
     lo, _ = lax.fori_loop(0, nbits, body, (jnp.zeros((), itype), hi0.astype(itype)))
     gt = valid & (bits > lo)
     eq = valid & (bits == lo)
-    take_eq = eq & (jnp.cumsum(eq) <= k - gt.sum())
-    return (gt | take_eq) & (k > 0)
+    # ties at the threshold: the first `need` of them in index order, below the smallest cut
+    # c with `need` of them before it (a second bisection: a cumulative sum over U entries
+    # compiles to several times more code)
+    need = k - gt.sum()
+    idx = jnp.arange(w.shape[0])
+
+    def cut_body(_, lohi):
+        lo_c, hi_c = lohi
+        mid = (lo_c + hi_c) // 2
+        enough = jnp.sum(eq & (idx < mid)) >= need
+        return jnp.where(enough, lo_c, mid + 1), jnp.where(enough, mid, hi_c)
+
+    steps = int(w.shape[0]).bit_length() + 1
+    cut, _ = lax.fori_loop(0, steps, cut_body, (jnp.zeros((), idx.dtype), jnp.asarray(w.shape[0], idx.dtype)))
+    return (gt | (eq & (idx < cut))) & (k > 0)
 
 
 def _select_topk(w, k, cap: int):
