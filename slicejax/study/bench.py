@@ -185,7 +185,9 @@ def run_bench(args) -> int:
     pl = Placement(e_s, a_s)
     st = pipeline.structure_for(pl)
     log(f"bench: {src.name}, n={n}, e_s={e_s:g}, a_s={a_s:g} ({table}), n0={st.n0}, {jax.devices()[0]}")
-    res: dict = {"material": src.name, "n": n, "e_s": e_s, "a_s": a_s,
+    from slicejax.study.placement import git_commit
+
+    res: dict = {"material": src.name, "n": n, "e_s": e_s, "a_s": a_s, "commit": git_commit(),
                  "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
                  "load_average_1min_start": os.getloadavg()[0]}  # other work on the machine skews timings
 
@@ -246,8 +248,10 @@ def run_bench(args) -> int:
         log(f"  (e) whole `slicejax simulate` process: {res['e_simulate_process_s']:.2f} s "
             f"(first run {res['e_simulate_process_first_s']:.2f} s)")
 
+    # b_total_s (with the reference's reordering, once per reference and placement; kept on
+    # disk by `slicejax simulate`) is reported without a target: (b) is reconstruction + MRE
     targets_ = {"a_acquisition_s": 0.5, "b_reconstruction_mre_s": 0.3, "b_reconstruction_mre_pchip_s": 0.3,
-                "b_total_s": 0.3, "d_compile_acquisition_s": 2.0, "d_compile_reconstruction_s": 2.0,
+                "d_compile_acquisition_s": 2.0, "d_compile_reconstruction_s": 2.0,
                 "d_compile_reconstruction_pchip_s": 2.0, "d_compile_prepare_reference_s": 2.0,
                 "e_simulate_process_s": 3.0}
     res["load_average_1min_end"] = os.getloadavg()[0]
