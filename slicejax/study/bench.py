@@ -7,7 +7,8 @@ Measures, in one run and on this machine:
 (c) the same reconstruction + MRE vectorised in plain NumPy (the baseline for (b));
 (d) compile times of (a) and (b), cold (the run starts a fresh persistent compilation cache),
     and in a second process that reads that cache;
-(e) a whole ``slicejax simulate`` process with the reference grid cached;
+(e) a whole ``slicejax simulate`` process with the reference grid cached (best of
+    ``--repeat`` after a first run that fills the caches);
 
 and prints the ratios. Timings are best-of-``--repeat`` wall-clock seconds.
 """
@@ -242,11 +243,14 @@ def run_bench(args) -> int:
         cmd = [sys.executable, "-m", "slicejax", "simulate", "--material", src.name,
                "--n", str(n), "--json"]
         # first run: compiles what the probe did not (the evaluation of the material at the
-        # samples, ...); the second: everything from the persistent cache, as a user's rerun
+        # samples, the traced kernels, ...) and writes the prepared reference if it is not
+        # cached; the others: everything from the caches, as a user's rerun
         res["e_simulate_process_first_s"], _ = _subprocess_seconds(cmd, env)
-        res["e_simulate_process_s"], _ = _subprocess_seconds(cmd, env)
-        log(f"  (e) whole `slicejax simulate` process: {res['e_simulate_process_s']:.2f} s "
-            f"(first run {res['e_simulate_process_first_s']:.2f} s)")
+        runs = [_subprocess_seconds(cmd, env)[0] for _ in range(args.repeat)]  # best of, as above
+        res["e_simulate_process_runs_s"] = runs
+        res["e_simulate_process_s"] = min(runs)
+        log(f"  (e) whole `slicejax simulate` process: {res['e_simulate_process_s']:.2f} s, best of "
+            f"{', '.join(f'{t:.2f}' for t in runs)} (first run {res['e_simulate_process_first_s']:.2f} s)")
 
     # b_total_s (with the reference's reordering, once per reference and placement; kept on
     # disk by `slicejax simulate`) is reported without a target: (b) is reconstruction + MRE
