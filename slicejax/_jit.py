@@ -3,7 +3,7 @@
 Compiler options: XLA's CPU backend compiles the grid kernels (:mod:`slicejax.reconstruct`)
 to faster *and* quicker-to-build code with LLVM's level-1 pipeline and the classic loop
 emitters than with its defaults (``python -m slicejax.study bench``,
-studies/bench/README.md: reconstruction + MRE 0.46 -> 0.27 s, compile 4.6 -> 2.4 s on this
+studies/bench/README.md: reconstruction + MRE 0.45 -> 0.30 s, compile 4.6 -> 2.4 s on this
 project's 2-core machine). The options are CPU-only, so they are applied only when the
 default backend is the CPU; on an accelerator the function is an ordinary ``jax.jit``.
 
@@ -170,14 +170,15 @@ class backend_jit:
 
     def _call_persisted(self, d: Path, args, kwargs):
         """The call through an exported trace; None where one does not apply (arguments
-        that are not all arrays)."""
+        that are not all concrete arrays)."""
         bound = self._sig.bind(*args, **kwargs)
         bound.apply_defaults()
         static = {k: v for k, v in bound.arguments.items() if k in self._static}
         dynamic = {k: v for k, v in bound.arguments.items() if k not in self._static}
         leaves, tree = jax.tree.flatten(dynamic)
-        if not all(isinstance(x, (jax.Array, np.ndarray)) for x in leaves):
-            return None
+        if not all(isinstance(x, (jax.Array, np.ndarray)) and not isinstance(x, jax.core.Tracer)
+                   for x in leaves):
+            return None  # inside another transformation, or not all arrays
         avals = [(tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))) for x in leaves]
         backend = jax.default_backend()
         sig = repr((self._fun.__module__, self._fun.__qualname__, sorted(static.items()), str(tree),

@@ -203,16 +203,6 @@ def _neighbours(m, block: int, periodic: bool):
     return prev, nxt
 
 
-def _max_channel(x):
-    """Maximum over the last (channel) axis as elementwise maxima: XLA's CPU backend hands a
-    reduction over 3 values to a library call that costs more than the whole fusion around
-    it (0.14 s of a 0.41 s acquisition, measured with jax.profiler)."""
-    out = x[..., 0]
-    for c in range(1, x.shape[-1]):
-        out = jnp.maximum(out, x[..., c])
-    return out
-
-
 def _group_weights(u_rows, t, periodic: bool, block: int, min_step: float, measured, values):
     """Candidate ids and weights of one group of slices (Algorithm 2, steps 1-2).
 
@@ -296,9 +286,9 @@ def _select_bisect(w, k):
     lo, _ = lax.fori_loop(0, nbits, body, (jnp.zeros((), itype), hi0.astype(itype)))
     gt = valid & (bits > lo)
     eq = valid & (bits == lo)
-    # ties at the threshold: the first `need` of them in index order, below the smallest cut
-    # c with `need` of them before it (a second bisection: a cumulative sum over U entries
-    # compiles to several times more code)
+    # ties at the threshold: the first `need` of them in index order, those below the
+    # smallest cut c with `need` of them before it (a second bisection; a cumulative sum over
+    # all U entries took 0.2 s longer to compile)
     need = k - gt.sum()
     idx = jnp.arange(w.shape[0])
 

@@ -7,9 +7,9 @@ writes FIT.h5 files (a fitted model is usable as a material: `load_fit`); the CL
 in `mcmc`) is pure JAX; h5py and matplotlib are imported only by io and plotting functions.
 """
 
-# Names resolve on first use (PEP 562), so the CLI can import this package's command module
-# without loading JAX-heavy submodules it does not run.
-import importlib as _importlib
+# Names resolve on first use, so the CLI can import this package's command module without
+# loading JAX-heavy submodules it does not run.
+from slicejax._lazy import lazy_exports
 
 _EXPORTS = {
     "FIT_MODELS": "_fit",
@@ -29,14 +29,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(_importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

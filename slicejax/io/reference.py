@@ -101,7 +101,7 @@ def _read_cache(path: Path, names) -> tuple[dict, bool] | None:
             if isinstance(v, tuple):
                 out[name] = np.memmap(path, dtype=v[0], mode="r", offset=v[2], shape=v[1])
         return out, mapped
-    except (OSError, KeyError):
+    except (OSError, KeyError, ValueError):  # ValueError: a map past the end of the file
         return None  # unreadable cache: recompute and replace it
 
 

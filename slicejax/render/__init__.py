@@ -8,9 +8,9 @@ The core (:mod:`~slicejax.render.scene`, :mod:`~slicejax.render.shading`,
 (:mod:`slicejax.render.cli`) writes them.
 """
 
-# Names resolve on first use (PEP 562), so the CLI can import this package's command module
-# without loading JAX-heavy submodules it does not run.
-import importlib as _importlib
+# Names resolve on first use, so the CLI can import this package's command module without
+# loading JAX-heavy submodules it does not run.
+from slicejax._lazy import lazy_exports
 
 _EXPORTS = {
     "delta_e2000": "color",
@@ -40,14 +40,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(_importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
