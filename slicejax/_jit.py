@@ -126,8 +126,8 @@ class backend_jit:
     jitted function).
 
     The jitted function is created at first use, once per default backend, so importing a
-    module that defines one initialises no backend. ``lower`` and ``eval_shape`` work as on
-    a jitted function (and always trace).
+    module that defines one initialises no backend. ``lower`` works as on a jitted function
+    (and always traces).
     """
 
     def __init__(self, fun, cpu_options=CPU_KERNEL_OPTIONS, static_argnames=(), persist=False,
@@ -164,9 +164,6 @@ class backend_jit:
 
     def lower(self, *args, **kwargs):
         return self._jitted().lower(*args, **kwargs)
-
-    def eval_shape(self, *args, **kwargs):
-        return self._jitted().eval_shape(*args, **kwargs)
 
     def _call_persisted(self, d: Path, args, kwargs):
         """The call through an exported trace; None where one does not apply (arguments

@@ -30,6 +30,7 @@ import numpy as np
 import slicejax
 from slicejax.brdf import evaluate
 from slicejax.grid import FULL_GRID, Grid
+from slicejax.io.runs import _atomic
 from slicejax.io.sources import Source
 
 __all__ = ["cache_dir", "tabulate", "reference_grid", "prepared_reference"]
@@ -68,8 +69,7 @@ def _cache_path(source: Source, grid: Grid, suffix: str = "") -> Path:
 def _write_cache(path: Path, datasets: dict, attrs: dict) -> None:
     """Write datasets contiguously (4 KiB-aligned, for :func:`_read_cache`'s memory map) to a
     temporary file, then rename it over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    path, tmp = _atomic(path)
     try:
         with h5py.File(tmp, "w", alignment_threshold=4096, alignment_interval=4096) as f:
             for name, data in datasets.items():
@@ -131,10 +131,9 @@ def prepared_reference(source: Source, placement, grid: Grid = FULL_GRID, progre
     (:func:`slicejax.pipeline.prepare_reference`), from its own cache when it is there; else
     prepared from :func:`reference_grid` and cached. Saves reading and reordering the
     reference on every ``slicejax simulate``."""
-    import jax
-
     from slicejax import pipeline
     from slicejax import reconstruct as rec
+    from slicejax._jit import device_array
 
     rg = pipeline.recon_geometry(placement, grid)
     key = rec.prepared_layout_key(rg)
@@ -148,7 +147,5 @@ def prepared_reference(source: Source, placement, grid: Grid = FULL_GRID, progre
                      {"source": source.name, "fingerprint": source.fingerprint,
                       "grid": str(grid.to_dict()), "a_s": placement.a_s, "layout": key})
         return prep
-    d = got[0]
-    # device_put of an aligned read-only map on the CPU aliases it: no copy
-    return rec.PreparedReference(jax.device_put(d["inv"]), jax.device_put(d["inv_row"]),
-                                 jax.device_put(d["n_ok"]), jax.device_put(d["n_out"]), True)
+    # an aligned read-only map goes to the CPU device without a copy
+    return rec.PreparedReference(*(device_array(got[0][k]) for k in _PREPARED), True)
