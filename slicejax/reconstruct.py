@@ -535,8 +535,16 @@ def _at(arr, *idx):
     value, and tracing it costs a tenth of NumPy-style indexing."""
     k = len(idx)
     starts = [lax.convert_element_type(i, np.int32) for i in idx] + [np.int32(0)] * (arr.ndim - k)
-    out = lax.dynamic_slice(arr, starts, (1,) * k + arr.shape[k:])
+    out = lax.dynamic_slice(arr, starts, (1,) * k + arr.shape[k:], allow_negative_indices=False)
     return out.reshape(arr.shape[k:])
+
+
+def _window(arr, start, size):
+    """``arr[start : start + size]`` for a traced start in range (like :func:`_at`), or
+    with tuples, the same along the first axes."""
+    start, size = (start, size) if isinstance(size, tuple) else ((start,), (size,))
+    starts = [lax.convert_element_type(i, np.int32) for i in start] + [np.int32(0)] * (arr.ndim - len(start))
+    return lax.dynamic_slice(arr, starts, size + arr.shape[len(size):], allow_negative_indices=False)
 
 
 def _block_corners(rg: ReconGeometry, cp: _CellPrep, gi, b, s, B: int):
@@ -545,9 +553,9 @@ def _block_corners(rg: ReconGeometry, cp: _CellPrep, gi, b, s, B: int):
     dt = cp.az.dtype
     a = _at(rg.th_a, gi)
     z = _at(rg.th_z, gi).astype(dt)
-    wc = lax.dynamic_slice_in_dim(rg.th_z, s, B).astype(dt).reshape(B, 1, 1)
-    h0 = lax.dynamic_slice_in_dim(_at(cp.hc, a), s, B)  # (B, 4, K)
-    h1 = lax.dynamic_slice_in_dim(_at(cp.hc, a + 1), s, B)
+    wc = _window(rg.th_z, s, B).astype(dt).reshape(B, 1, 1)
+    h0 = _window(_at(cp.hc, a), s, B)  # (B, 4, K)
+    h1 = _window(_at(cp.hc, a + 1), s, B)
     v0, v1 = _at(cp.vc, b, gi), _at(cp.vc, b + 1, gi)  # (4, K)
     c0 = (1 - z) * _at(cp.cc, a, b) + z * _at(cp.cc, a + 1, b)
     c1 = (1 - z) * _at(cp.cc, a, b + 1) + z * _at(cp.cc, a + 1, b + 1)
@@ -577,7 +585,7 @@ def _block_tables(rg: ReconGeometry, cp: _CellPrep, gi, b, s, B: int, kcell=None
         terms = [_at(cp.az, a + da, b + db) for da in (0, 1) for db in (0, 1)]  # (8, 2, J, K)
         tb = [jnp.stack([t[k] for t in terms])[:, None] for k in range(8)]
         return (*tb[:6], tb[6][:, :, 0], tb[7][:, :, 0])
-    w = lax.dynamic_slice_in_dim(rg.th_z, s, B).astype(dt)
+    w = _window(rg.th_z, s, B).astype(dt)
     wb = w.reshape(B, 1, 1, 1, 1)
     Z0 = (1 - z) * _at(cp.az, a, b) + z * _at(cp.az, a + 1, b)  # (4, 2, J, K) at E[b]
     Z1 = (1 - z) * _at(cp.az, a, b + 1) + z * _at(cp.az, a + 1, b + 1)
@@ -611,7 +619,7 @@ def _block_weights(rg: ReconGeometry, gi, s, B: int, dt):
     if rg.hv:
         return None
     z = _at(rg.th_z, gi).astype(dt)
-    w = lax.dynamic_slice_in_dim(rg.th_z, s, B).astype(dt)
+    w = _window(rg.th_z, s, B).astype(dt)
     return jnp.stack([(1 - z) * (1 - w), (1 - z) * w, z * (1 - w), z * w])
 
 
@@ -662,17 +670,20 @@ def _block_err(rg, tb, wt, inv):
 
 def _scan_blocks(rg: ReconGeometry, cp: _CellPrep, body, init):
     """Run ``body(tb, wt, block, acc) -> (acc, y)`` over all blocks (see :func:`_blocks`);
-    returns (acc, ys).
+    returns (acc, ys, rows), rows (ns, B, J, K) the row y = 0 of the first ns blocks
+    (:func:`_row0_values`, for :func:`_special_values`).
 
     A software pipeline: block i is consumed, then the factors of block i + 1 are formed and
     the corner factors of block i + 2 computed, each travelling to the next step in the scan
     carry. That keeps them materialised: XLA would otherwise fuse each stage into the
-    next and redo it for every element there (18 to 160 times over).
+    next and redo it for every element there (18 to 160 times over). The scan starts at
+    i = -2 from zeros, so the stages are traced (and compiled) once, in the loop; the two
+    extra steps' outputs are dropped.
     """
-    B, _, blocks, _, _ = _blocks(rg)
+    B, _, blocks, _, _, ns = _blocks(rg)
     nb = blocks[0].shape[0]
     dt = cp.az.dtype
-    blk = lambda i: tuple(_at(v, jnp.minimum(i, nb - 1)) for v in blocks)  # noqa: E731
+    blk = lambda i: tuple(_at(v, jnp.clip(i, 0, nb - 1)) for v in blocks)  # noqa: E731
 
     def corners(i):
         return _block_corners(rg, cp, *blk(i)[:3], B) if rg.hv else None
@@ -681,38 +692,49 @@ def _scan_blocks(rg: ReconGeometry, cp: _CellPrep, body, init):
         return _block_tables(rg, cp, *blk(i)[:3], B, kcell)
 
     def step(carry, i):
-        tb, kcell, acc = carry
+        tb, kcell, rows, acc = carry
         bl = blk(i)
-        acc, y = body(tb, _block_weights(rg, bl[0], bl[2], B, dt), bl, acc)
+        wt = _block_weights(rg, bl[0], bl[2], B, dt)
+        acc, y = body(tb, wt, bl, acc)
+        r0 = _row0_values(rg, tb, wt)
+        k = jnp.where((i >= 0) & (i < ns), i, ns)
+        rows = lax.dynamic_update_index_in_dim(rows, r0, k, 0, allow_negative_indices=False)
         # A zero that XLA cannot see through, computed from block i's result: forming the
         # next factors then waits for block i to be consumed, so they overwrite the carry in
         # place. Without it XLA copies every carried table twice per step (1.4 GB per call,
         # 40 % of the loop's time, measured with jax.profiler).
-        d = jax.tree.leaves((y, acc))[0].ravel()[0] * 0
+        d = sum((v.ravel()[0] * 0 for v in jax.tree.leaves((y, acc))[:1]), _at(rows, k, 0, 0, 0) * 0)
         d = jnp.where(d == d, d, 0).astype(jnp.int32)
         nxt = tables(i + 1 + d, kcell), corners(i + 2 + d)
-        return (*nxt, acc), y
+        return (*nxt, rows, acc), y
 
-    init = (tables(0, corners(0)), corners(1), init)
-    (_, _, acc), ys = lax.scan(step, init, jnp.arange(nb))
-    return acc, ys
+    shapes = jax.eval_shape(lambda: (tables(0, corners(0)), corners(1)))
+    tb0, kc0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    rows = jnp.zeros((ns + 1, B, rg.cl_x.shape[1], cp.az.shape[-1]), dt)  # the last: the others'
+    (_, _, rows, acc), ys = lax.scan(step, (tb0, kc0, rows, init), jnp.arange(-2, nb))
+    return acc, jax.tree.map(lambda y: y[2:], ys), rows[:ns]
 
 
 def _blocks(rg: ReconGeometry):
-    """Blocks (gi, b, s, g0, g1) of the slabs with theta_i, theta_v > 0 as int32 arrays
-    (slots s + i, valid where g0 <= s + i < g1), and for each such slab (gi, gv) its
-    (block, slot)."""
+    """Blocks (gi, b, s, g0, g1) as int32 arrays (slots s + i, valid where g0 <= s + i < g1):
+    first the ns blocks of theta_i = 0 whose row y = 0 gives the collapsed slabs (one per run
+    of theta_v brackets and one for theta_v = 0, see :func:`_special_values`; no valid slot),
+    then those of the slabs with theta_i, theta_v > 0; for each such slab (gi, gv) its
+    (block, slot); and ns."""
     G = rg.theta.shape[0]
     B, runs = _runs(rg)
+    sp = np.array([(0, b, s, 0, 0) for b, _, _, s in runs] + [(0, 0, 0, 0, 0)]).T
+    ns = sp.shape[1]
     gi = np.repeat(np.arange(1, G), len(runs))
     b, g0, g1, s = (np.tile([r[i] for r in runs], G - 1) for i in range(4))
     blk = np.zeros((G - 1, G - 1), np.int64)
     slot = np.zeros((G - 1, G - 1), np.int64)
     for r, (_, r0, r1, s0) in enumerate(runs):
-        blk[:, r0 - 1 : r1 - 1] = (np.arange(G - 1) * len(runs) + r)[:, None]
+        blk[:, r0 - 1 : r1 - 1] = (ns + np.arange(G - 1) * len(runs) + r)[:, None]
         slot[:, r0 - 1 : r1 - 1] = np.arange(r0, r1) - s0
     as32 = lambda v: device_array(v, jnp.int32)  # noqa: E731
-    return B, runs, tuple(as32(v) for v in (gi, b, s, g0, g1)), blk, slot
+    blocks = tuple(as32(np.concatenate([c, v])) for c, v in zip(sp, (gi, b, s, g0, g1)))
+    return B, runs, blocks, blk, slot, ns
 
 
 def _row0_values(rg: ReconGeometry, tb, wt):
@@ -730,7 +752,7 @@ def _row0_values(rg: ReconGeometry, tb, wt):
     return out
 
 
-def _special_values(rg: ReconGeometry, cp: _CellPrep):
+def _special_values(rg: ReconGeometry, rows):
     """Values of the slabs with theta_i = 0 or theta_v = 0, where the phi plane collapses
     (see :func:`_collapse`) to one line: theta_i = 0 gives r(phi_i, phi_v) = R(phi_v), theta_v
     = 0 gives R(phi_i). Returns (row (G, N, 3): slabs (0, g) over phi_v; col (G-1, N, 3):
@@ -739,22 +761,12 @@ def _special_values(rg: ReconGeometry, cp: _CellPrep):
     R(phi) is the reconstruction at (0, phi, theta_v, phi): on the diagonal phi_i = phi_v,
     the row y = 0 of the cell layout (``cl_diag``), so it comes from the blocks of
     theta_i = 0, one per run of theta_v brackets, and for theta_v = 0 (the point (0, 0))
-    one more block starting at slot 0 in bracket 0.
+    one more block starting at slot 0 in bracket 0: the first blocks of :func:`_blocks`,
+    whose rows (ns, B, J, K) :func:`_scan_blocks` returns.
     """
     B, runs = _runs(rg)
     G, N = rg.theta.shape[0], rg.n_phi
-    blocks = [(b, s) for b, _, _, s in runs] + [(0, 0)]
-    dt = cp.az.dtype
-
-    def block(bs):
-        b, s = bs[0], bs[1]
-        gi = jnp.zeros((), jnp.int32)
-        kcell = _block_corners(rg, cp, gi, b, s, B) if rg.hv else None
-        tb = _block_tables(rg, cp, gi, b, s, B, kcell)
-        return _row0_values(rg, tb, _block_weights(rg, gi, s, B, dt))
-
-    vals = lax.map(block, jnp.asarray(np.array(blocks, np.int32)))  # (blocks, B, J, K)
-    vals = vals.reshape(len(blocks), B, -1, 3)[:, :, rg.cl_diag]  # (blocks, B, N, 3) over phi
+    vals = rows.reshape(rows.shape[0], B, -1, 3)[:, :, rg.cl_diag]  # (blocks, B, N, 3) over phi
     blk, slot = np.zeros(G, np.int64), np.zeros(G, np.int64)
     for r, (_, g0, g1, s) in enumerate(runs):
         blk[g0:g1], slot[g0:g1] = r, np.arange(g0, g1) - s
@@ -840,13 +852,8 @@ def reconstruct_grid(
         out = lax.map(lambda gi: reconstruct_slab(rg, tabs, gi), jnp.arange(G))
         return out.reshape(G, G, N, N, 3)
     cp = _cell_prep(rg, tabs)
-    row, col = _special_values(rg, cp)
-    B, runs, _, _, _ = _blocks(rg)
+    B = _runs(rg)[0]
     Q = N * N
-    # theta_i = 0: R(phi_v) along phi_i; theta_v = 0: R(phi_i) along phi_v
-    out = jnp.zeros((G, G, Q, 3), row.dtype)
-    out = out.at[0].set(jnp.broadcast_to(row[:, None], (G, N, N, 3)).reshape(G, Q, 3))
-    out = out.at[1:, 0].set(jnp.broadcast_to(col[:, :, None], (G - 1, N, N, 3)).reshape(G - 1, Q, 3))
 
     def body(tb, wt, blk, out):
         gi, _, s, g0, g1 = blk
@@ -857,7 +864,11 @@ def reconstruct_grid(
         v = jnp.where((g >= g0) & (g < g1), v, old)
         return lax.dynamic_update_slice(out, v[None], at), None
 
-    out, _ = _scan_blocks(rg, cp, body, out)
+    out, _, rows = _scan_blocks(rg, cp, body, jnp.zeros((G, G, Q, 3), cp.az.dtype))
+    row, col = _special_values(rg, rows)
+    # theta_i = 0: R(phi_v) along phi_i; theta_v = 0: R(phi_i) along phi_v
+    out = out.at[0].set(jnp.broadcast_to(row[:, None], (G, N, N, 3)).reshape(G, Q, 3))
+    out = out.at[1:, 0].set(jnp.broadcast_to(col[:, :, None], (G - 1, N, N, 3)).reshape(G - 1, Q, 3))
     return out.reshape(G, G, N, N, 3)
 
 
@@ -890,8 +901,17 @@ def grid_mre(rg: ReconGeometry, measured, values, ref, interp: str = DEFAULT_INT
 
         return lax.map(slab, jnp.arange(G)), ref.n_ok, ref.n_out
     cp = _cell_prep(rg, tabs)
-    row, col = _special_values(rg, cp)
     dt = cp.az.dtype
+    B, _, _, blk, slot, _ = _blocks(rg)
+
+    def body(tb, wt, bl, acc):
+        gi, _, s, _, _ = bl
+        inv = _window(ref.inv, (jnp.maximum(gi - 1, 0), jnp.maximum(s - 1, 0)), (1, B))[0]
+        return acc, _block_err(rg, tb, wt, inv)
+
+    _, s_blk, rows = _scan_blocks(rg, cp, body, ())  # (blocks, B)
+    s_reg = s_blk[blk, slot]  # (G-1, G-1)
+    row, col = _special_values(rg, rows)
     # theta_i = 0 / theta_v = 0 slabs: the collapsed value is constant along phi_i / phi_v
     N = rg.n_phi
     sp = jnp.concatenate([row, col]).reshape(2 * G - 1, 1, N * 3)
@@ -901,15 +921,6 @@ def grid_mre(rg: ReconGeometry, measured, values, ref, interp: str = DEFAULT_INT
     acc = sum(jnp.abs(sp * inv_sp[:, :, k] - 1) for k in range(f))  # as in _block_err
     s_sp = jnp.where(jnp.isnan(acc), jnp.nan, acc).sum(axis=(1, 2))
     s_row, s_col = s_sp[:G], s_sp[G:]
-    B, _, _, blk, slot = _blocks(rg)
-
-    def body(tb, wt, bl, acc):
-        gi, _, s, _, _ = bl
-        inv = lax.dynamic_slice_in_dim(lax.dynamic_index_in_dim(ref.inv, gi - 1, 0, False), s - 1, B)
-        return acc, _block_err(rg, tb, wt, inv)
-
-    _, s_blk = _scan_blocks(rg, cp, body, ())  # (blocks, B)
-    s_reg = s_blk[blk, slot]  # (G-1, G-1)
     s = jnp.concatenate([s_col[:, None], s_reg], 1)
     s = jnp.concatenate([s_row[None], s], 0)
     # a left-out point has inv = 0 and so added exactly 1 above

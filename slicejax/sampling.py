@@ -304,22 +304,34 @@ def _select_bisect(w, k):
 
 
 def _select_topk(w, k, cap: int):
-    vals, idx = lax.top_k(w, cap)  # descending; equal values in index order
-    keep = (jnp.arange(cap) < k) & (vals >= 0)
-    return jnp.zeros(w.shape[0], bool).at[idx].set(keep)
+    """Chunks of ``cap`` by ``lax.top_k`` (descending, equal values in index order), each
+    taken out of w before the next: one chunk when k <= cap, the same order in all."""
+
+    def chunk(c):
+        w, sel, left, _ = c
+        vals, idx = lax.top_k(w, cap)
+        keep = (jnp.arange(cap) < left) & (vals >= 0)
+        taken = keep.sum()
+        # only the top values may be used: XLA then runs a top-k, else a sort of all of w
+        w = w.at[idx].set(jnp.where(keep, -1.0, w[idx]).astype(w.dtype))
+        return w, sel.at[idx].set(sel[idx] | keep), left - taken, taken == cap
+
+    init = (w, jnp.zeros(w.shape[0], bool), k, jnp.ones((), bool))
+    return lax.while_loop(lambda c: (c[2] > 0) & c[3], chunk, init)[1]
 
 
 def select_top(w: Float[Array, " U"], k: Int[Array, ""], cap: int = 0) -> Bool[Array, " U"]:
     """Mask of the k largest non-negative entries of w (ties: lowest index first).
 
-    With a static ``cap`` >= k this is one ``lax.top_k`` (a few ms for a million entries on a
-    CPU); otherwise an exact bisection on the IEEE bit patterns of the non-negative weights
-    (monotone in the value) finds the k-th largest and ties are filled in index order. Both
-    give the same mask.
+    With a static ``cap`` this takes ``lax.top_k`` of ``cap`` entries (a few ms for a million
+    entries on a CPU), as many times as k needs (once when k <= cap). With ``cap = 0``, an
+    exact bisection on the IEEE bit patterns of the non-negative weights (monotone in the
+    value) finds the k-th largest and ties are filled in index order. Both give the same
+    mask.
     """
     if cap <= 0 or cap >= w.shape[0]:
         return _select_bisect(w, k)
-    return lax.cond(k <= cap, lambda: _select_topk(w, k, cap), lambda: _select_bisect(w, k))
+    return _select_topk(w, k, cap)
 
 
 def step(
@@ -372,10 +384,9 @@ def simulate(
 ) -> SamplerState:
     """A whole simulated acquisition: measurement = lookup in ``table`` (the material's
     values at every canonical sample). Pure; jit and vmap over tables (materials)."""
-    state = init(geom, table.dtype)
-    state = step(geom, targets, n, state, table)  # absorb the intersections
+    # the first step absorbs the intersections (init's pending batch, never empty)
     return lax.while_loop(
-        lambda s: ~is_done(s, n), lambda s: step(geom, targets, n, s, table), state
+        lambda s: ~is_done(s, n), lambda s: step(geom, targets, n, s, table), init(geom, table.dtype)
     )
 
 

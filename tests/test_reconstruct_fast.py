@@ -91,9 +91,9 @@ def test_cell_path_equals_points_on_the_full_grid(hv, interp):
     G, N = len(grid.theta), len(grid.phi)
     rng = np.random.default_rng(0)
     cp = R._cell_prep(rg, R.slice_tables(rg, s.measured, s.values, interp))
-    B, runs, blocks, _, _ = R._blocks(rg)
+    B, runs, blocks, _, _, ns = R._blocks(rg)
     dirs, got = [], []
-    for i in (0, 3, len(blocks[0]) // 2 + 5, len(blocks[0]) - 1):
+    for i in (ns, ns + 3, len(blocks[0]) // 2 + 5, len(blocks[0]) - 1):
         gi, b, s0, g0, g1 = (int(v[i]) for v in blocks)
         kcell = R._block_corners(rg, cp, gi, b, s0, B) if hv else None
         tb = R._block_tables(rg, cp, gi, b, s0, B, kcell)
@@ -104,7 +104,8 @@ def test_cell_path_equals_points_on_the_full_grid(hv, interp):
             got.append(v[g - s0, q])
             dirs.append(np.stack([np.full(300, grid.theta[gi]), grid.phi[q // N],
                                   np.full(300, grid.theta[g]), grid.phi[q % N]], 1))
-    row, col = (np.asarray(a) for a in R._special_values(rg, cp))
+    _, _, rows = R._scan_blocks(rg, cp, lambda tb, wt, bl, acc: (acc, None), ())
+    row, col = (np.asarray(a) for a in R._special_values(rg, rows))
     for g in (0, 1, 17, G - 1):  # theta_i = 0: r(phi_i, phi_v) = row[g, phi_v]
         q = rng.choice(N * N, 100, replace=False)
         got.append(row[g, q % N])

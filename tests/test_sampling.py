@@ -111,9 +111,9 @@ def test_topk_selection_equals_exact_bisection():
     w = rng.random(5000)
     w[rng.random(5000) < 0.5] = -1.0  # not candidates
     w[::7] = 0.25  # many ties
-    for k in (0, 1, 100, 700, 2400, 4000):
+    for k in (0, 1, 100, 700, 1024, 2048, 2400, 4000):
         exact = S.select_top(jnp.asarray(w), jnp.asarray(k))
-        fast = S.select_top(jnp.asarray(w), jnp.asarray(k), cap=1024)  # k > cap falls back
+        fast = S.select_top(jnp.asarray(w), jnp.asarray(k), cap=1024)  # k > cap: chunks of cap
         assert (np.asarray(exact) == np.asarray(fast)).all()
         assert int(exact.sum()) == min(k, int((w >= 0).sum()))
 
