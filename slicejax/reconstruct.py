@@ -533,15 +533,12 @@ def _cell_prep(rg: ReconGeometry, tabs: SliceTables) -> _CellPrep:
 def _at(arr, *idx):
     """``arr[idx]`` for scalar (traced) indices in range, as one dynamic slice: the same
     value, and tracing it costs a tenth of NumPy-style indexing."""
-    k = len(idx)
-    starts = [lax.convert_element_type(i, np.int32) for i in idx] + [np.int32(0)] * (arr.ndim - k)
-    out = lax.dynamic_slice(arr, starts, (1,) * k + arr.shape[k:], allow_negative_indices=False)
-    return out.reshape(arr.shape[k:])
+    return _window(arr, idx, (1,) * len(idx)).reshape(arr.shape[len(idx):])
 
 
 def _window(arr, start, size):
-    """``arr[start : start + size]`` for a traced start in range (like :func:`_at`), or
-    with tuples, the same along the first axes."""
+    """``arr[start : start + size]`` for a traced start in range, or with tuples, the same
+    along the first axes; one dynamic slice without JAX's handling of negative starts."""
     start, size = (start, size) if isinstance(size, tuple) else ((start,), (size,))
     starts = [lax.convert_element_type(i, np.int32) for i in start] + [np.int32(0)] * (arr.ndim - len(start))
     return lax.dynamic_slice(arr, starts, size + arr.shape[len(size):], allow_negative_indices=False)
@@ -703,7 +700,8 @@ def _scan_blocks(rg: ReconGeometry, cp: _CellPrep, body, init):
         # next factors then waits for block i to be consumed, so they overwrite the carry in
         # place. Without it XLA copies every carried table twice per step (1.4 GB per call,
         # 40 % of the loop's time, measured with jax.profiler).
-        d = sum((v.ravel()[0] * 0 for v in jax.tree.leaves((y, acc))[:1]), _at(rows, k, 0, 0, 0) * 0)
+        done = jax.tree.leaves((y, acc))[:1] + [_at(rows, k)]  # block i's result and its row
+        d = sum(v.ravel()[0] for v in done) * 0
         d = jnp.where(d == d, d, 0).astype(jnp.int32)
         nxt = tables(i + 1 + d, kcell), corners(i + 2 + d)
         return (*nxt, rows, acc), y
