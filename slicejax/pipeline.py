@@ -62,8 +62,9 @@ def sampler_inputs(placement: Placement, n: int, algo: AlgorithmParams = Algorit
     """(geometry, cumulative targets) of an acquisition of n samples, as :func:`simulate`
     and the hardware runner give them to the sampler: the geometry's top-k bound covers
     every scheduled batch. Raises BudgetError when n < n0."""
-    targets = sampling.schedule(n, structure_for(placement).n0, algo.k, algo.p1, algo.p2)
-    return _geometry(placement, sampling.batch_cap_for(targets)), device_array(targets, np.int32)
+    n0 = structure_for(placement).n0
+    targets = sampling.schedule(n, n0, algo.k, algo.p1, algo.p2)
+    return _geometry(placement, sampling.batch_cap_for(targets, n0)), device_array(targets, np.int32)
 
 
 def simulate(brdf: BRDF, n: int, placement: Placement, algo: AlgorithmParams = AlgorithmParams()):

@@ -676,6 +676,11 @@ def _scan_blocks(rg: ReconGeometry, cp: _CellPrep, body, init):
     next and redo it for every element there (18 to 160 times over). The scan starts at
     i = -2 from zeros, so the stages are traced (and compiled) once, in the loop; the two
     extra steps' outputs are dropped.
+
+    ``body`` also runs on the theta_i = 0 blocks and, in the two extra steps, on zero tables
+    with the first of them: blocks without a valid slot (g0 = g1 = 0). Their ``y`` is
+    dropped, but ``acc`` is kept, so a body that accumulates must leave out the slots outside
+    [g0, g1), as :func:`reconstruct_grid`'s does.
     """
     B, _, blocks, _, _, ns = _blocks(rg)
     nb = blocks[0].shape[0]

@@ -74,8 +74,8 @@ class SamplerGeometry(eqx.Module):
         level_az, level_h: grid positions per initial interval of a row (a power of 2);
             the initial positions (multiples of it) are always measured, which bounds every
             neighbour search to one initial interval.
-        batch_cap: static bound on a batch for the fast top-k selection (0: always use the
-            exact bisection; larger batches fall back to it, so results never depend on it).
+        batch_cap: static size of the top-k selection (0: use the exact bisection); larger
+            batches take several top-k chunks, so results never depend on it.
     """
 
     u_az: Int[Array, "Raz Maz"]
@@ -109,10 +109,11 @@ def geometry(structure: SliceStructure, batch_cap: int = 0) -> SamplerGeometry:
     )
 
 
-def batch_cap_for(targets) -> int:
-    """A static top-k bound covering every scheduled batch (rounded up to a power of two so
-    nearby budgets share one compilation)."""
-    d = int(np.max(np.diff(np.concatenate([[0], np.asarray(targets)]))[1:], initial=1))
+def batch_cap_for(targets, n0: int) -> int:
+    """A static top-k bound covering every scheduled batch, the first (from the n0
+    intersections) included, rounded up to a power of two so nearby budgets share one
+    compilation."""
+    d = int(np.max(np.diff(np.concatenate([[n0], np.asarray(targets)])), initial=1))
     return 1 << max(d - 1, 1).bit_length()
 
 
@@ -311,12 +312,12 @@ def _select_topk(w, k, cap: int):
         w, sel, left, _ = c
         vals, idx = lax.top_k(w, cap)
         keep = (jnp.arange(cap) < left) & (vals >= 0)
-        taken = keep.sum()
+        taken = keep.sum(dtype=jnp.int32)
         # only the top values may be used: XLA then runs a top-k, else a sort of all of w
         w = w.at[idx].set(jnp.where(keep, -1.0, w[idx]).astype(w.dtype))
         return w, sel.at[idx].set(sel[idx] | keep), left - taken, taken == cap
 
-    init = (w, jnp.zeros(w.shape[0], bool), k, jnp.ones((), bool))
+    init = (w, jnp.zeros(w.shape[0], bool), jnp.asarray(k).astype(jnp.int32), jnp.ones((), bool))
     return lax.while_loop(lambda c: (c[2] > 0) & c[3], chunk, init)[1]
 
 
@@ -329,6 +330,9 @@ def select_top(w: Float[Array, " U"], k: Int[Array, ""], cap: int = 0) -> Bool[A
     value) finds the k-th largest and ties are filled in index order. Both give the same
     mask.
     """
+    # the candidates as both rank them: NaN (which top_k would put first) and negatives are
+    # none, -0 is 0 (its bit pattern would sort below every other)
+    w = jnp.where(w > 0, w, jnp.where(w == 0, 0.0, -1.0)).astype(w.dtype)
     if cap <= 0 or cap >= w.shape[0]:
         return _select_bisect(w, k)
     return _select_topk(w, k, cap)

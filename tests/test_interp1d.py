@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import PchipInterpolator
 
-from slicejax.interp1d import PERIOD, eval_rows, grid_interval, prepare_rows
+from slicejax.interp1d import PERIOD, _nearest_measured, eval_rows, grid_interval, prepare_rows
 
 
 def _rows(periodic: bool, R=40, M=97, seed=0):
@@ -74,3 +74,17 @@ def test_unknown_interpolation_is_refused():
     with pytest.raises(ValueError, match="interp = 'cubic'"):
         prepare_rows(jnp.asarray(u), jnp.asarray(t), False, jnp.asarray(measured),
                      jnp.asarray(values), "cubic")
+
+
+def test_nearest_measured_positions():
+    rng = np.random.default_rng(1)
+    m = rng.random((9, 50)) < 0.2
+    m[0] = False  # none: -1 and M everywhere
+    m[1] = True
+    last, first = (np.asarray(a) for a in _nearest_measured(jnp.asarray(m)))
+    idx = np.arange(50)
+    want_last = np.maximum.accumulate(np.where(m, idx, -1), axis=1)
+    want_first = np.minimum.accumulate(np.where(m, idx, 50)[:, ::-1], axis=1)[:, ::-1]
+    np.testing.assert_array_equal(last, want_last)
+    np.testing.assert_array_equal(first, want_first)
+    assert (last[0] == -1).all() and (first[0] == 50).all()

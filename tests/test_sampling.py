@@ -38,7 +38,7 @@ def _run(placement, n, table=None, **kw):
     st = build_structure(placement)
     tab = jnp.asarray(smooth_table(st.dirs) if table is None else table(st.dirs))
     targets = jnp.asarray(S.schedule(n, st.n0, **kw))
-    g = S.geometry(st, batch_cap=S.batch_cap_for(targets))
+    g = S.geometry(st, batch_cap=S.batch_cap_for(targets, st.n0))
     return st, g, S.simulate_jit(g, targets, n, tab), tab
 
 
@@ -111,11 +111,18 @@ def test_topk_selection_equals_exact_bisection():
     w = rng.random(5000)
     w[rng.random(5000) < 0.5] = -1.0  # not candidates
     w[::7] = 0.25  # many ties
-    for k in (0, 1, 100, 700, 1024, 2048, 2400, 4000):
-        exact = S.select_top(jnp.asarray(w), jnp.asarray(k))
-        fast = S.select_top(jnp.asarray(w), jnp.asarray(k), cap=1024)  # k > cap: chunks of cap
-        assert (np.asarray(exact) == np.asarray(fast)).all()
-        assert int(exact.sum()) == min(k, int((w >= 0).sum()))
+    w[5:3000:11] = np.nan  # none (a NaN measurement)
+    w[6:3000:13] = -0.0  # weight 0
+    valid = w >= 0
+    for k in (0, 1, 100, 700, 1000, 1024, 2048, 2400, 4000):
+        for dt in (jnp.int32, jnp.int64):
+            exact = S.select_top(jnp.asarray(w), jnp.asarray(k, dt))
+            fast = S.select_top(jnp.asarray(w), jnp.asarray(k, dt), cap=1000)  # k > cap: chunks
+            assert (np.asarray(exact) == np.asarray(fast)).all()
+            assert int(exact.sum()) == min(k, int(valid.sum()))
+            assert valid[np.asarray(exact)].all()
+            # the k largest: nothing left out is larger than anything chosen
+            assert k == 0 or np.nanmax(np.where(np.asarray(exact) | ~valid, -1, w)) <= w[np.asarray(exact)].min()
 
 
 def test_asi_non_periodic_end_samples_use_their_single_neighbour():

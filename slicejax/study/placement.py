@@ -457,7 +457,7 @@ def _simulate_lazy(geom, dirs_rad, targets, n, brdf, chunk: int):
     Same result as :func:`slicejax.sampling.simulate` with the full table: ``step`` reads
     ``values_in`` only at pending samples. Pending batches (the intersections first) are
     evaluated ``chunk`` at a time. The loop body is the only place ``step`` and the model are
-    traced (tracing the first step separately, as ``sampling.simulate`` does, compiled ~25 %
+    traced, as in ``sampling.simulate`` (tracing the first step separately compiled ~25 %
     slower here).
     """
     import jax
@@ -523,10 +523,11 @@ def _cells(geom, dirs_rad, pg, ref, brdfs, targets, n, *, chunk, interp, batchin
         (mre %, se %, samples used, exhausted), each (M, B).
 
     ``batching = "map"`` runs the cells one after another inside the compiled program
-    (``lax.map``); ``"vmap"`` vectorises them. On a CPU map is faster: under vmap the
-    sampler's ``lax.cond`` between top-k and exact selection becomes a select that runs both
-    branches (measured: 1.66 s vs 0.87 s CPU for one 0.7 M-sample acquisition). On a GPU
-    vmap's width may pay.
+    (``lax.map``); ``"vmap"`` vectorises them. On a CPU map was faster when the sampler chose
+    between top-k and exact selection with a ``lax.cond``, which vmap turns into a select
+    running both (measured: 1.66 s vs 0.87 s CPU for one 0.7 M-sample acquisition); the
+    selection is now top-k chunks in a loop, and vmap runs each cell's loop as long as the
+    longest one's (not remeasured). On a GPU vmap's width may pay.
     """
     import jax
     from jax import lax
@@ -607,7 +608,7 @@ class _StudyContext:
             algo = cfg.algorithm
             # one static top-k bound per placement (the largest budget's): one compilation
             # serves all its budgets; results do not depend on the bound (sampling.select_top)
-            cap = sampling.batch_cap_for(sampling.schedule(max(feasible), st.n0, **algo)) if feasible else 1
+            cap = sampling.batch_cap_for(sampling.schedule(max(feasible), st.n0, **algo), st.n0) if feasible else 1
             geom = sampling.geometry(st, cap)
             dtype = jnp.zeros(()).dtype
             dirs = jnp.asarray(np.deg2rad(st.dirs), dtype)
