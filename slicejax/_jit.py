@@ -31,6 +31,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from slicejax.io.files import temp_beside
+
 __all__ = ["CPU_KERNEL_OPTIONS", "backend_jit", "export_dir", "device_array", "persisted"]
 
 CPU_KERNEL_OPTIONS = {
@@ -94,8 +96,7 @@ def _prune(root: Path) -> None:
 
 def _write_atomic(path: Path, data: bytes) -> None:
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        path, tmp = temp_beside(path)
         tmp.write_bytes(data)
         os.replace(tmp, path)
     except OSError:

@@ -39,6 +39,7 @@ import numpy as np
 
 import slicejax
 from slicejax.brdf import BRDF
+from slicejax.io.files import temp_beside
 from slicejax.io.runs import decode_attrs, open_format
 
 __all__ = [
@@ -112,11 +113,6 @@ def chains_path(fit_path) -> Path:
     return p.with_name(stem + ".chains.h5")
 
 
-def _tmp(path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return path.with_name(f".{path.name}.tmp{os.getpid()}")
-
-
 def _attr(v):
     if isinstance(v, bool | np.bool_):
         return bool(v)
@@ -140,8 +136,7 @@ def write_fit(path, result, data_dirs_deg, data_values, attrs: dict | None = Non
     Returns:
         The path written.
     """
-    path = Path(path)
-    tmp = _tmp(path)
+    path, tmp = temp_beside(path)
     root = {
         "format": FIT_FORMAT,
         "format_version": FORMAT_VERSION,
@@ -239,8 +234,7 @@ def write_chains(path, posterior) -> Path:
     """
     import emcee
 
-    path = Path(path)
-    tmp = _tmp(path)
+    path, tmp = temp_beside(path)
     steps, walkers, ndim = posterior.chain_z.shape
     try:
         with h5py.File(tmp, "w") as f:

@@ -30,7 +30,7 @@ import numpy as np
 import slicejax
 from slicejax.brdf import evaluate
 from slicejax.grid import FULL_GRID, Grid
-from slicejax.io.runs import _atomic
+from slicejax.io.files import temp_beside
 from slicejax.io.sources import Source
 
 __all__ = ["cache_dir", "tabulate", "reference_grid", "prepared_reference"]
@@ -69,7 +69,7 @@ def _cache_path(source: Source, grid: Grid, suffix: str = "") -> Path:
 def _write_cache(path: Path, datasets: dict, attrs: dict) -> None:
     """Write datasets contiguously (4 KiB-aligned, for :func:`_read_cache`'s memory map) to a
     temporary file, then rename it over ``path``."""
-    path, tmp = _atomic(path)
+    path, tmp = temp_beside(path)
     try:
         with h5py.File(tmp, "w", alignment_threshold=4096, alignment_interval=4096) as f:
             for name, data in datasets.items():

@@ -31,6 +31,7 @@ import numpy as np
 
 import slicejax
 from slicejax.grid import Grid
+from slicejax.io.files import temp_beside
 
 __all__ = ["RunFormatError", "Run", "write_run", "read_run", "write_brdf", "read_brdf", "decode_attrs", "open_format"]
 
@@ -49,12 +50,6 @@ class Run:
     values: np.ndarray
     step: np.ndarray
     attrs: dict
-
-
-def _atomic(path: Path):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return path, path.with_name(f".{path.name}.tmp{os.getpid()}")
 
 
 def _attrs_out(f, attrs: dict):
@@ -80,7 +75,7 @@ def decode_attrs(attrs) -> dict:
 
 def write_run(path, directions, values, step, attrs: dict) -> Path:
     """Write a complete measurement table atomically."""
-    path, tmp = _atomic(path)
+    path, tmp = temp_beside(path)
     d = np.asarray(directions, np.float64).reshape(-1, 4)
     v = np.asarray(values, np.float64).reshape(-1, 3)
     s = np.asarray(step, np.int32).reshape(-1)
@@ -140,7 +135,7 @@ def read_run(path) -> Run:
 
 def write_brdf(path, brdf: np.ndarray, grid: Grid, attrs: dict) -> Path:
     """Write a dense BRDF atomically."""
-    path, tmp = _atomic(path)
+    path, tmp = temp_beside(path)
     if brdf.shape != grid.shape:
         raise ValueError(f"brdf shape {brdf.shape} does not match the grid {grid.shape}")
     with h5py.File(tmp, "w") as f:

@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from slicejax.io.files import temp_beside
+
 __all__ = ["register", "cmd_render", "load_brdf"]
 
 MAX_SIZE = 4096
@@ -117,8 +119,7 @@ def cmd_render(args) -> int:
             row_labels=[labels[k] for k in views], caption="\n".join(lines),
             title=f"{name} against {ref_name} ({args.lights} lights, shared exposure)",
         )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
+    out, tmp = temp_beside(out)
     try:
         fig.savefig(tmp, format="png")
         os.replace(tmp, out)

@@ -35,6 +35,7 @@ import h5py
 import numpy as np
 
 import slicejax
+from slicejax.io.files import temp_beside
 from slicejax.io.runs import FORMAT_VERSION, RUN_FORMAT, _attrs_out, decode_attrs
 
 __all__ = ["JournalError", "JournalRows", "Journal", "wal_path", "FLAG_OK", "FLAG_REMEASURED",
@@ -159,7 +160,7 @@ def _read_h5(path: Path) -> tuple[dict, JournalRows] | None:
 
 def _create_h5(path: Path, attrs: dict, rows: JournalRows) -> None:
     """Write a journal HDF5 file with ``rows`` atomically (temporary name, then rename)."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    path, tmp = temp_beside(path)
     with h5py.File(tmp, "w") as f:
         g = f.create_group("samples")
         g.create_dataset("directions", data=rows.directions, maxshape=(None, 4), chunks=(_CHUNK, 4))
@@ -172,7 +173,7 @@ def _create_h5(path: Path, attrs: dict, rows: JournalRows) -> None:
 
 
 def _create_wal(path: Path, attrs: dict, rows: JournalRows, fsync: bool) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    path, tmp = temp_beside(path)
     head = json.dumps({"wal": WAL_FORMAT, "version": WAL_VERSION, "attrs": attrs}) + "\n"
     body = b"".join(_wal_line(i, rows.directions[i], rows.values[i], rows.step[i], rows.flag[i])
                     for i in range(len(rows)))

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 import slicejax
+from slicejax.io.files import temp_beside
 from slicejax.pipeline import AlgorithmParams, structure_for
 from slicejax.runner.profile import (
     DeviceProfile,
@@ -527,8 +528,7 @@ def write_plan(plan: Plan, path) -> Path:
     suffix = path.suffix.lower()
     if suffix not in (".json", ".h5", ".hdf5"):
         raise PlanError(f"--out {path}: a plan is .json or .h5")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    path, tmp = temp_beside(path)
     head = plan.header()
     if suffix == ".json":
         obj = {**head, "initial_directions": np.asarray(plan.initial_directions).tolist()}

@@ -47,6 +47,7 @@ import numpy as np
 
 import slicejax
 from slicejax.errors import OneLineError
+from slicejax.io.files import temp_beside
 
 __all__ = [
     "StudyConfigError",
@@ -860,7 +861,7 @@ def write_results(path: Path, res: Results) -> None:
     import h5py
 
     cfg = res.config
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    path, tmp = temp_beside(path)
     with h5py.File(tmp, "w") as f:
         for name in ("err", "se", "n_used", "exhausted", "done"):
             f.create_dataset(name, data=getattr(res, name))
