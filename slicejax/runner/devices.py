@@ -27,7 +27,7 @@ import math
 import socket
 import time
 from dataclasses import dataclass
-from urllib.parse import parse_qsl, urlsplit
+from urllib.parse import parse_qsl
 
 import numpy as np
 
@@ -308,22 +308,54 @@ def fmt_float(x: float) -> str:
     return repr(float(x))
 
 
+MAX_TIMEOUT_S = 1e9  # larger socket timeouts overflow the platform's time_t
+
+
+def check_seconds(name: str, value, strict: bool = True) -> float:
+    """``value`` as seconds: finite, > 0 (>= 0 unless ``strict``) and at most
+    :data:`MAX_TIMEOUT_S`; ValueError naming ``name`` otherwise."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}={value!r} is not a number (seconds)") from None
+    if not (math.isfinite(x) and (x > 0 if strict else x >= 0) and x <= MAX_TIMEOUT_S):
+        raise ValueError(f"{name}={value!r} must be {'>' if strict else '>='} 0 and at most "
+                         f"{MAX_TIMEOUT_S:g} (finite seconds)")
+    return x
+
+
 class TcpDevice:
     """Client of the slicejax line protocol (docs/device-protocol.md).
 
     Args:
-        host, port: where the device server listens.
-        timeout: seconds to wait for an answer to one request before giving up on the
-            connection (the runner then reconnects and retries).
-        connect_timeout: seconds to wait for the connection and the greeting.
+        host, port: where the device server listens (port 1..65535).
+        timeout: read timeout: seconds to wait for the whole answer to one request (or
+            for the device to take the request) before giving up on the connection (the
+            runner then reconnects and retries).
+        connect_timeout: seconds to wait for the connection and then for the greeting.
+
+    Raises (from the methods): :class:`DeviceTimeout` (a timeout expired; the message
+    names which one and its value), :class:`DeviceDisconnected` (connection refused,
+    closed or reset, or the device is busy with another client) and
+    :class:`DeviceProtocolError` (the peer's answer breaks the protocol).
     """
 
     def __init__(self, host: str, port: int, timeout: float = 60.0, connect_timeout: float = 5.0):
-        self.host, self.port = host, int(port)
-        self.timeout, self.connect_timeout = float(timeout), float(connect_timeout)
+        if not host:
+            raise ValueError("TcpDevice needs a host")
+        if not 1 <= int(port) <= 65535:
+            raise ValueError(f"port {port!r} is outside 1..65535")
+        self.host, self.port = str(host), int(port)
+        self.timeout = check_seconds("timeout", timeout)
+        self.connect_timeout = check_seconds("connect_timeout", connect_timeout)
         self._sock: socket.socket | None = None
-        self._buf = b""
+        self._buf = bytearray()
         self.info: dict = {}
+
+    @property
+    def address(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"tcp://{host}:{self.port}"
 
     # -- plumbing
     def _drop(self) -> None:
@@ -332,53 +364,70 @@ class TcpDevice:
                 self._sock.close()
             except OSError:
                 pass
-        self._sock, self._buf = None, b""
+        self._sock, self._buf = None, bytearray()
 
-    def _readline(self, deadline: float) -> str:
+    def _expired(self, what: str, connect: bool) -> DeviceTimeout:
+        self._drop()
+        if connect:
+            return DeviceTimeout(f"{self.address}: connect timeout: no {what} within connect_timeout="
+                                 f"{self.connect_timeout:g} s (is the device serving another client?)")
+        return DeviceTimeout(f"{self.address}: read timeout: no {what} within timeout={self.timeout:g} s")
+
+    def _readline(self, deadline: float, what: str, connect: bool = False) -> str:
         # bounded: at most MAX_LINE bytes, until the deadline
-        while b"\n" not in self._buf:
+        while True:
+            i = self._buf.find(b"\n")
+            if i >= 0:
+                line = bytes(self._buf[:i])
+                del self._buf[: i + 1]
+                return line.decode("utf-8", "replace").strip()
+            if len(self._buf) > MAX_LINE:
+                self._drop()
+                raise DeviceProtocolError(f"{self.address}: the device sent a line longer than {MAX_LINE} bytes")
             left = deadline - time.monotonic()
             if left <= 0:
-                self._drop()
-                raise DeviceTimeout(f"tcp://{self.host}:{self.port}: no answer in {self.timeout:g} s")
-            self._sock.settimeout(left)
+                raise self._expired(what, connect)
             try:
+                self._sock.settimeout(left)
                 chunk = self._sock.recv(65536)
             except TimeoutError:
-                self._drop()
-                raise DeviceTimeout(f"tcp://{self.host}:{self.port}: no answer in {self.timeout:g} s") from None
+                raise self._expired(what, connect) from None
             except OSError as e:
                 self._drop()
-                raise DeviceDisconnected(f"tcp://{self.host}:{self.port}: {e}") from None
+                raise DeviceDisconnected(f"{self.address}: {e.strerror or e}") from None
             if not chunk:
                 self._drop()
-                raise DeviceDisconnected(f"tcp://{self.host}:{self.port}: connection closed by the device")
+                raise DeviceDisconnected(f"{self.address}: connection closed by the device (waiting for {what})")
             self._buf += chunk
-            if len(self._buf) > MAX_LINE and b"\n" not in self._buf:
-                self._drop()
-                raise DeviceProtocolError(f"tcp://{self.host}:{self.port}: line longer than {MAX_LINE} bytes")
-        line, self._buf = self._buf.split(b"\n", 1)
-        return line.decode("utf-8", "replace").strip()
 
-    def _send(self, text: str) -> None:
+    def _send(self, text: str, what: str) -> None:
         if self._sock is None:
-            raise DeviceDisconnected(f"tcp://{self.host}:{self.port}: not connected")
+            raise DeviceDisconnected(f"{self.address}: not connected")
+        if self._buf:
+            # bytes before any request: the device answered more than was asked; the
+            # next answer could not be matched to its request
+            n = len(self._buf)
+            self._drop()
+            raise DeviceProtocolError(f"{self.address}: the device sent {n} bytes nobody asked for")
         try:
+            self._sock.settimeout(self.timeout)
             self._sock.sendall(text.encode())
+        except TimeoutError:
+            raise self._expired(f"room to send {what} (the device does not read)", False) from None
         except OSError as e:
             self._drop()
-            raise DeviceDisconnected(f"tcp://{self.host}:{self.port}: {e}") from None
+            raise DeviceDisconnected(f"{self.address}: {e.strerror or e}") from None
 
     def _check_err(self, line: str) -> None:
         if line.startswith("ERR"):
             parts = line.split(None, 2)
             code = parts[1] if len(parts) > 1 else "unknown"
-            msg = parts[2] if len(parts) > 2 else ""
+            msg = parts[2][:200] if len(parts) > 2 else ""
             if code == "timeout":
-                raise DeviceTimeout(f"device: {msg or 'timeout'}")
+                raise DeviceTimeout(f"{self.address}: the device timed out: {msg or 'timeout'}")
             if code in ("version", "bad-request"):
-                raise DeviceProtocolError(f"device refused the request: {code} {msg}")
-            raise DeviceError(f"device error {code}: {msg}")
+                raise DeviceProtocolError(f"device refused the request: {code[:40]} {msg}")
+            raise DeviceError(f"{self.address}: device error {code[:40]}: {msg}")
 
     # -- protocol
     def open(self) -> dict:
@@ -386,76 +435,85 @@ class TcpDevice:
         try:
             self._sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout)
         except TimeoutError:
-            raise DeviceTimeout(f"tcp://{self.host}:{self.port}: connect timed out") from None
+            raise DeviceTimeout(f"{self.address}: connect timeout: no connection within connect_timeout="
+                                f"{self.connect_timeout:g} s") from None
         except OSError as e:
-            raise DeviceDisconnected(f"tcp://{self.host}:{self.port}: cannot connect ({e})") from None
+            raise DeviceDisconnected(f"{self.address}: cannot connect ({e.strerror or e})") from None
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        greet = self._readline(time.monotonic() + self.connect_timeout)
+        greet = self._readline(time.monotonic() + self.connect_timeout, "greeting", connect=True)
         parts = greet.split(None, 2)
+        if parts[:2] == ["ERR", "busy"]:
+            self._drop()
+            raise DeviceDisconnected(f"{self.address}: device busy ({parts[2][:100] if len(parts) > 2 else ''})")
         if len(parts) < 2 or parts[0] != GREETING:
             self._drop()
-            raise DeviceProtocolError(f"tcp://{self.host}:{self.port}: not a slicejax device (greeting {greet[:60]!r})")
+            raise DeviceProtocolError(f"{self.address}: not a slicejax device (greeting {greet[:60]!r})")
         if parts[1] != str(PROTOCOL_VERSION):
             self._drop()
-            raise DeviceProtocolError(f"tcp://{self.host}:{self.port}: protocol version {parts[1]}, "
+            raise DeviceProtocolError(f"{self.address}: protocol version {parts[1][:20]!r}, "
                                       f"this client speaks {PROTOCOL_VERSION}")
         try:
-            self.info = json.loads(parts[2]) if len(parts) > 2 else {}
+            info = json.loads(parts[2]) if len(parts) > 2 else {}
         except json.JSONDecodeError:
-            self.info = {"greeting": parts[2]}
-        return {"device": "tcp", "host": self.host, "port": self.port, **self.info}
+            info = None
+        self.info = info if isinstance(info, dict) else {"greeting": parts[2]}
+        return {**self.info, "device": "tcp", "host": self.host, "port": self.port}
 
     def measure(self, directions) -> Reading:
         d = np.asarray(directions, np.float64).reshape(-1, 4)
         if not 0 < len(d) <= MAX_BATCH:
             raise ValueError(f"a request holds 1..{MAX_BATCH} pairs, got {len(d)}")
         lines = [f"MEASURE {len(d)}"] + [" ".join(fmt_float(x) for x in row) for row in d]
-        self._send("\n".join(lines) + "\n")
+        self._send("\n".join(lines) + "\n", f"MEASURE {len(d)}")
         deadline = time.monotonic() + self.timeout
-        head = self._readline(deadline)
+        what = f"answer to MEASURE {len(d)}"
+        head = self._readline(deadline, what)
         self._check_err(head)
         parts = head.split()
         if len(parts) != 2 or parts[0] != "OK" or parts[1] != str(len(d)):
             self._drop()
-            raise DeviceProtocolError(f"tcp://{self.host}:{self.port}: expected 'OK {len(d)}', got {head[:60]!r}")
+            raise DeviceProtocolError(f"{self.address}: expected 'OK {len(d)}', got {head[:60]!r}")
         vals = np.empty((len(d), 3))
         status = np.empty(len(d), np.int64)
         for i in range(len(d)):
-            f = self._readline(deadline).split()
+            f = self._readline(deadline, what).split()
             try:
-                status[i] = int(f[0])
-                vals[i] = [float(x) for x in f[1:4]]
                 if len(f) != 4:
                     raise ValueError
-            except (ValueError, IndexError):
+                status[i] = int(f[0])
+                vals[i] = [float(x) for x in f[1:]]
+            except (ValueError, OverflowError):
                 self._drop()
                 raise DeviceProtocolError(
-                    f"tcp://{self.host}:{self.port}: bad value line {' '.join(f)[:60]!r}") from None
+                    f"{self.address}: bad value line {i + 1} {' '.join(f)[:60]!r} "
+                    "(expected: status r g b)") from None
         return Reading(vals, status)
 
+    def _query(self, cmd: str) -> str:
+        self._send(f"{cmd}\n", cmd)
+        line = self._readline(time.monotonic() + self.timeout, f"answer to {cmd}")
+        self._check_err(line)
+        return line.split(None, 1)[1]
+
     def clock(self) -> float | None:
-        """The device's virtual clock (seconds), None when it keeps none."""
+        """The device's virtual clock (seconds), None when it keeps none (or is not there)."""
         try:
-            self._send("CLOCK\n")
-            line = self._readline(time.monotonic() + self.timeout)
-            self._check_err(line)
-            v = float(line.split()[1])
+            v = float(self._query("CLOCK"))
         except (DeviceError, DeviceProtocolError, IndexError, ValueError):
             return None
         return None if math.isnan(v) else v
 
     def stats(self) -> dict:
         try:
-            self._send("STATS\n")
-            line = self._readline(time.monotonic() + self.timeout)
-            self._check_err(line)
-            return json.loads(line.split(None, 1)[1])
+            out = json.loads(self._query("STATS"))
         except (DeviceError, DeviceProtocolError, IndexError, ValueError):
             return {}
+        return out if isinstance(out, dict) else {}
 
     def close(self) -> None:
         if self._sock is not None:
             try:
+                self._sock.settimeout(min(1.0, self.timeout))
                 self._sock.sendall(b"QUIT\n")
             except OSError:
                 pass
@@ -473,8 +531,10 @@ _SIM_PARAMS = {
     "dead_after": "requests answered before an outage (integer)",
     "profile": "device profile TOML: keep a virtual clock by it",
 }
-_TCP_PARAMS = {"timeout": "seconds per request > 0", "connect_timeout": "seconds > 0"}
-URI_FORMS = "sim:MATERIAL[?noise=σ&seed=s&latency=S&faults=...] or tcp://HOST:PORT[?timeout=S]"
+_TCP_PARAMS = {"timeout": f"read timeout, seconds in (0, {MAX_TIMEOUT_S:g}]",
+               "connect_timeout": f"seconds in (0, {MAX_TIMEOUT_S:g}]"}
+URI_FORMS = ("sim:MATERIAL[?noise=σ&seed=s&latency=S&faults=...] or "
+             "tcp://HOST:PORT[?timeout=S&connect_timeout=S]")
 
 
 def _params(uri: str, query: str, allowed: dict) -> dict:
@@ -482,6 +542,8 @@ def _params(uri: str, query: str, allowed: dict) -> dict:
     for k, v in parse_qsl(query, keep_blank_values=True, strict_parsing=False):
         if k not in allowed:
             raise DeviceURIError(f"device {uri!r}: unknown parameter {k!r}; allowed: {', '.join(allowed)}")
+        if k in out:
+            raise DeviceURIError(f"device {uri!r}: parameter {k!r} given twice")
         out[k] = v
     return out
 
@@ -489,13 +551,56 @@ def _params(uri: str, query: str, allowed: dict) -> dict:
 def _num(uri, k, v, typ=float, lo=0.0, strict=False):
     try:
         x = typ(v)
-    except ValueError:
+    except (ValueError, OverflowError):
         raise DeviceURIError(f"device {uri!r}: {k}={v!r} is not {'an integer' if typ is int else 'a number'}") from None
     if typ is float and not math.isfinite(x):
         raise DeviceURIError(f"device {uri!r}: {k}={v!r} is not finite")
     if lo is not None and ((x <= lo) if strict else (x < lo)):
         raise DeviceURIError(f"device {uri!r}: {k}={v!r} must be {'>' if strict else '>='} {lo:g}")
     return x
+
+
+def _tcp_address(uri: str) -> tuple[str, int, str]:
+    """(host, port, query) of ``tcp://HOST:PORT[?query]``; one-line DeviceURIError naming
+    what is wrong otherwise."""
+    expected = "expected tcp://HOST:PORT with a port in 1..65535"
+    rest, _, query = uri[len("tcp://"):].partition("?")
+    if "#" in rest or "#" in query:
+        raise DeviceURIError(f"device {uri!r}: a fragment ('#...') is not allowed; {expected}")
+    netloc, slash, path = rest.partition("/")
+    if path:
+        raise DeviceURIError(f"device {uri!r}: a path ({'/' + path!r}) is not allowed; {expected}")
+    if "@" in netloc:
+        raise DeviceURIError(f"device {uri!r}: user information ('...@') is not allowed; {expected}")
+    if netloc.startswith("["):  # [IPv6]:port
+        host, close, port = netloc[1:].partition("]")
+        if not close or (port and not port.startswith(":")):
+            raise DeviceURIError(f"device {uri!r}: bad [IPv6] host; {expected}")
+        has_port, port = bool(port), port[1:]
+    else:
+        host, colon, port = netloc.rpartition(":")
+        if not colon:
+            host, has_port = netloc, False
+        else:
+            has_port = True
+    if not host:
+        raise DeviceURIError(f"device {uri!r}: no host; {expected}")
+    if not all(c.isprintable() and not c.isspace() for c in host):
+        raise DeviceURIError(f"device {uri!r}: the host has spaces or control characters; {expected}")
+    if not has_port or not port:
+        raise DeviceURIError(f"device {uri!r}: no port; {expected}")
+    if not (port.isascii() and port.isdigit()):
+        raise DeviceURIError(f"device {uri!r}: port {port[:20]!r} is not a number; {expected}")
+    if not 1 <= int(port) <= 65535:
+        raise DeviceURIError(f"device {uri!r}: port {int(port)} is outside 1..65535; {expected}")
+    return host, int(port), query
+
+
+def _seconds(uri: str, k: str, v: str) -> float:
+    try:
+        return check_seconds(k, v)
+    except ValueError as e:
+        raise DeviceURIError(f"device {uri!r}: {e}") from None
 
 
 def from_uri(uri: str):
@@ -532,15 +637,8 @@ def from_uri(uri: str):
             profile=profile,
         )
     if uri.startswith("tcp://"):
-        s = urlsplit(uri)
-        try:
-            port = s.port
-        except ValueError:
-            port = None
-        if not s.hostname or port is None or s.path not in ("", "/"):
-            raise DeviceURIError(f"device {uri!r}: expected tcp://HOST:PORT with a port in 1..65535")
-        p = _params(uri, s.query, _TCP_PARAMS)
-        return TcpDevice(s.hostname, port,
-                         timeout=_num(uri, "timeout", p.get("timeout", "60"), float, 0, True),
-                         connect_timeout=_num(uri, "connect_timeout", p.get("connect_timeout", "5"), float, 0, True))
+        host, port, query = _tcp_address(uri)
+        p = _params(uri, query, _TCP_PARAMS)
+        return TcpDevice(host, port, timeout=_seconds(uri, "timeout", p.get("timeout", "60")),
+                         connect_timeout=_seconds(uri, "connect_timeout", p.get("connect_timeout", "5")))
     raise DeviceURIError(f"unknown device URI {uri!r}; expected {URI_FORMS}")
