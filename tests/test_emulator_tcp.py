@@ -1,4 +1,5 @@
-"""The TCP device client under adversarial use: timeouts, bad URIs, broken peers.
+"""The TCP device emulator and client under adversarial use: refused directions, idle
+clients, a crowd of connections, timeouts, bad options and URIs, broken peers.
 
 In-process servers on 127.0.0.1 only; every wait and every loop is bounded.
 """
@@ -92,6 +93,203 @@ def _one_line(msg: str) -> bool:
     return "\n" not in msg and len(msg) <= 300 and "Traceback" not in msg
 
 
+# --------------------------------------------------------------------------- directions
+
+
+@pytest.mark.parametrize("pair, why", [
+    (b"90.5 0 10 0", b"theta_i=90.5 is outside [0, 90] degrees"),
+    (b"10 0 -0.1 0", b"theta_v=-0.1 is outside [0, 90] degrees"),
+    (b"10 0 1e300 0", b"theta_v=1e+300 is outside [0, 90] degrees"),
+    (b"nan 0 10 0", b"theta_i=nan is not finite"),
+    (b"10 inf 10 0", b"phi_i=inf is not finite"),
+    (b"10 0 10 -nan", b"phi_v=nan is not finite"),
+    (b"10 0 10 1e999", b"phi_v=inf is not finite"),
+    (b"10 0 10", b"expected 4 numbers"),
+    (b"10 0 10 0 5", b"expected 4 numbers"),
+    (b"ten 0 10 0", b"expected 4 numbers"),
+    (b"10 \xff 10 0", b"not UTF-8"),
+])
+def test_directions_out_of_range_or_non_finite_are_refused(pair, why):
+    with emulator() as emu:
+        c = Raw(emu.port)
+        assert c.line().startswith(b"SLICEJAX-DEVICE 1 ")
+        # the bad pair second: the error names it, and the third line is still read
+        ans = c.ask(b"MEASURE 3\n10 0 10 0\n" + pair + b"\n20 0 20 0\n")
+        assert ans.startswith(b"ERR bad-request pair 2: ") and why in ans, ans
+        assert c.ask(b"PING\n") == b"OK PONG\n"  # still in step
+        c.close()
+    assert emu.requests == 0  # nothing was measured
+
+
+def test_directions_at_the_limits_are_measured():
+    with emulator() as emu:
+        dev = D.TcpDevice(LOOP, emu.port, timeout=60)
+        dev.open()
+        # theta 0 and 90 are inside; phi is any finite angle (read modulo 360)
+        r = dev.measure([[0.0, 0.0, 90.0, 0.0], [45.0, -720.5, 30.0, 1e6], [45.0, 359.5, 30.0, 1e6 % 360]])
+        dev.close()
+    assert r.values.shape == (3, 3) and (r.status == 0).all()
+    assert (r.values[1] == r.values[2]).all()
+
+
+def test_client_reports_a_refused_direction_as_a_protocol_error():
+    with emulator() as emu:
+        dev = D.TcpDevice(LOOP, emu.port, timeout=60)
+        dev.open()
+        with pytest.raises(D.DeviceProtocolError, match=r"theta_v=120.0 is outside \[0, 90\]") as e:
+            dev.measure([[10.0, 0.0, 120.0, 0.0]])
+        assert _one_line(str(e.value))
+        with pytest.raises(D.DeviceProtocolError, match=r"theta_i=nan is not finite"):
+            dev.measure([[float("nan"), 0.0, 10.0, 0.0]])
+        dev.close()
+
+
+# --------------------------------------------------------------------------- idle clients
+
+
+def test_empty_lines_and_non_commands_do_not_hold_the_device():
+    idle = 1.0
+    with emulator(idle_timeout=idle) as emu:
+        c = Raw(emu.port)
+        c.line()
+        t0 = time.monotonic()
+        closed_after = None
+        for i in range(100):  # bounded: 10 s
+            try:
+                c.send([b"\n", b"   \n", b"NOPE\n", b"MEASURE x\n", b"PING extra\n"][i % 5])
+                got = c.s.recv(4096, socket.MSG_DONTWAIT)
+                if got == b"":
+                    closed_after = time.monotonic() - t0
+                    break
+            except BlockingIOError:
+                pass
+            except OSError:  # reset: the server closed
+                closed_after = time.monotonic() - t0
+                break
+            time.sleep(0.1)
+        c.close()
+        assert closed_after is not None and idle * 0.8 < closed_after < idle + 2.0, closed_after
+        # no command came at all: the server ends too, soon after the client is dropped
+        for _ in range(50):
+            if emu.stop.is_set():
+                break
+            time.sleep(0.1)
+        assert emu.stop.is_set()
+
+
+def test_commands_keep_a_client_connected_past_the_idle_timeout():
+    idle = 1.0
+    with emulator(idle_timeout=idle) as emu:
+        c = Raw(emu.port)
+        c.line()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.5 * idle:
+            assert c.ask(b"PING\n") == b"OK PONG\n"
+            time.sleep(0.2)
+        c.close()
+        assert not emu.stop.is_set()
+
+
+def test_a_client_is_disconnected_at_max_seconds():
+    with emulator(max_seconds=1.0) as emu:
+        c = Raw(emu.port)
+        c.line()
+        t0 = time.monotonic()
+        ended = None
+        for _ in range(100):  # bounded: about 10 s
+            try:
+                if c.ask(b"PING\n") != b"OK PONG\n":
+                    ended = time.monotonic() - t0
+                    break
+            except OSError:
+                ended = time.monotonic() - t0
+                break
+            time.sleep(0.05)
+        c.close()
+        assert ended is not None and ended < 3.0, ended
+
+
+# --------------------------------------------------------------------------- crowds
+
+
+def _crowd(port, n, hold=None):
+    """n concurrent connects; each returns (first line, seconds to it) or the exception."""
+    out = [None] * n
+    start = threading.Barrier(n)
+
+    def one(i):
+        try:
+            start.wait(timeout=10)
+            t0 = time.monotonic()
+            c = Raw(port, timeout=15)
+            first = c.line()
+            dt = time.monotonic() - t0
+            if first.startswith(b"SLICEJAX-DEVICE"):
+                assert c.ask(b"PING\n") == b"OK PONG\n"
+                c.ask(b"QUIT\n")
+            c.close()
+            out[i] = (first, dt)
+        except Exception as e:  # noqa: BLE001 - reported by the test
+            out[i] = e
+
+    threads = [threading.Thread(target=one, args=(i,), daemon=True) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=40)
+    assert not any(t.is_alive() for t in threads), "a client hung"
+    return out
+
+
+def test_fifty_concurrent_clients_each_get_their_turn():
+    with emulator(busy_wait=10.0) as emu:
+        out = _crowd(emu.port, 50)
+    errors = [o for o in out if isinstance(o, BaseException)]
+    assert not errors, errors[:3]
+    assert all(first.startswith(b"SLICEJAX-DEVICE 1 ") for first, _ in out)
+    assert max(dt for _, dt in out) < 10.0
+    assert emu.connections == 50 and emu.busy == 0
+
+
+def test_fifty_clients_behind_a_holder_are_told_busy_in_bounded_time():
+    busy_wait = 0.5
+    with emulator(busy_wait=busy_wait) as emu:
+        holder = Raw(emu.port)
+        assert holder.line().startswith(b"SLICEJAX-DEVICE")
+        stop = threading.Event()
+
+        def keep():
+            while not stop.is_set():
+                holder.ask(b"PING\n")
+                time.sleep(0.05)
+
+        th = threading.Thread(target=keep, daemon=True)
+        th.start()
+        try:
+            out = _crowd(emu.port, 50)
+            with pytest.raises(D.DeviceDisconnected, match="device busy") as e:
+                D.TcpDevice(LOOP, emu.port, connect_timeout=5).open()
+            assert _one_line(str(e.value))
+        finally:
+            stop.set()
+            th.join(timeout=5)
+            holder.close()
+    errors = [o for o in out if isinstance(o, BaseException)]
+    assert not errors, errors[:3]
+    assert all(first == b"ERR busy serving another client; try again later\n" for first, _ in out)
+    assert max(dt for _, dt in out) < busy_wait + 5.0
+    assert emu.busy == 51
+
+
+def test_a_reconnect_right_after_close_waits_instead_of_busy():
+    with emulator(busy_wait=2.0) as emu:
+        for _ in range(20):
+            dev = D.TcpDevice(LOOP, emu.port, connect_timeout=5)
+            dev.open()
+            dev.close()
+    assert emu.connections == 20 and emu.busy == 0
+
+
 # --------------------------------------------------------------------------- timeouts
 
 
@@ -169,7 +367,65 @@ def test_bytes_nobody_asked_for_are_a_protocol_error():
             dev.measure([[10.0, 0.0, 10.0, 0.0]])
 
 
+def test_garbage_long_lines_and_vanishing_clients_leave_the_emulator_serving():
+    with emulator() as emu:
+        c = Raw(emu.port)
+        c.line()
+        assert c.ask(b"\xff\xfe\xfd\n") == b"ERR bad-request the line is not UTF-8 text\n"
+        assert c.ask(b"\x00\x01 HELLO\n").startswith(b"ERR bad-request unknown command")
+        assert c.ask(b"MEASURE 100001\n").startswith(b"ERR bad-request MEASURE needs a count")
+        assert c.ask(b"MEASURE -1\n").startswith(b"ERR bad-request MEASURE needs a count")
+        c.send(b"A" * 70000)
+        assert c.line() == b"ERR bad-request line longer than 65536 bytes; closing\n"
+        assert c.line() == b""  # closed
+        c.close()
+        # a client that leaves in the middle of a request
+        c = Raw(emu.port)
+        c.line()
+        c.send(b"MEASURE 3\n10 0 10 0\n")
+        c.close()
+        # a client that leaves without reading a large answer
+        c = Raw(emu.port)
+        c.line()
+        c.send(b"MEASURE 2000\n" + b"10 0 10 0\n" * 2000)
+        c.close()
+        dev = D.TcpDevice(LOOP, emu.port, timeout=60)
+        dev.open()
+        assert dev.measure([[10.0, 0.0, 10.0, 0.0]]).values.shape == (1, 3)
+        dev.close()
+
+
 # --------------------------------------------------------------------------- options and URIs
+
+
+def _parsed(opt, text):
+    return int(text) if opt in ("--port", "--seed", "--fault-seed", "--dead-after") else float(text)
+
+
+@pytest.mark.parametrize("opt, value, expected", [
+    ("--noise", "nan", "a finite number >= 0"),
+    ("--noise", "-0.1", "a finite number >= 0"),
+    ("--latency", "nan", "a finite number of seconds in [0, 1e+09]"),
+    ("--latency", "-1", "a finite number of seconds in [0, 1e+09]"),
+    ("--latency", "inf", "a finite number of seconds in [0, 1e+09]"),
+    ("--idle-timeout", "0", "a finite number of seconds in (0, 1e+09]"),
+    ("--idle-timeout", "nan", "a finite number of seconds in (0, 1e+09]"),
+    ("--max-seconds", "-5", "a finite number of seconds in (0, 1e+09]"),
+    ("--max-seconds", "1e300", "a finite number of seconds in (0, 1e+09]"),
+    ("--busy-wait", "-1", "a finite number of seconds in [0, 1e+09]"),
+    ("--port", "70000", "an integer in 0..65535"),
+    ("--port", "-1", "an integer in 0..65535"),
+    ("--seed", "-3", "an integer >= 0"),
+    ("--fault-seed", "-3", "an integer >= 0"),
+    ("--dead-after", "-1", "an integer >= 0"),
+])
+def test_bad_emulator_options_are_one_line_exit_2(capsys, opt, value, expected):
+    args = {"--port": "0", "--material": MATERIAL, "--idle-timeout": "1", "--max-seconds": "1", opt: value}
+    rc = main(["device-emulator", *(x for kv in args.items() for x in kv)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert f"{opt} {_parsed(opt, value)!r}: " in err
+    assert f"expected {expected}" in err and _one_line(err), err
 
 
 @pytest.mark.parametrize("uri, msg", [
@@ -221,3 +477,32 @@ def test_a_bad_tcp_uri_is_exit_2_before_anything_else(capsys, tmp_path):
     assert rc == 2 and "port 0 is outside 1..65535" in err and _one_line(err), err
     assert not (tmp_path / "r.h5").exists()
 
+
+def test_the_runner_retries_a_busy_device_and_completes(tmp_path):
+    from slicejax.runner import plan as P
+    from slicejax.runner.acquire import AcquireOptions, acquire
+    from slicejax.slices import Placement
+
+    plan = P.make_plan(60, Placement(28.0, 180.0), estimate_material=None)
+    with emulator(busy_wait=0.0) as emu:
+        holder = Raw(emu.port)
+        assert holder.line().startswith(b"SLICEJAX-DEVICE")
+
+        def hold():  # holds the device for about a second, then leaves
+            for _ in range(10):
+                holder.ask(b"PING\n")
+                time.sleep(0.1)
+            holder.ask(b"QUIT\n")
+
+        th = threading.Thread(target=hold, daemon=True)
+        th.start()
+        logs = []
+        res = acquire(plan, D.TcpDevice(LOOP, emu.port, timeout=30), tmp_path / "run.h5",
+                      uri=f"tcp://{LOOP}:{emu.port}",
+                      options=AcquireOptions(retries=8, backoff_s=0.2, fsync=False, progress_interval_s=1e9),
+                      log=logs.append)
+        th.join(timeout=10)
+        holder.close()
+    assert res.complete and res.n == 60
+    assert res.device_errors.get("DeviceDisconnected", 0) >= 1 and emu.busy >= 1
+    assert any("device busy" in m for m in logs), logs

@@ -139,13 +139,42 @@ def cmd_acquire(args) -> int:
 # --------------------------------------------------------------------------- emulator
 
 
+def _check_option(name: str, value, expected: str, ok) -> None:
+    """UserError naming the option, its value and what it takes, unless ``ok(value)``."""
+    from slicejax.cli import UserError
+
+    if value is not None and not ok(value):
+        raise UserError(f"--{name} {value!r}: expected {expected}")
+
+
+def _check_emulator_options(args) -> None:
+    import math
+
+    from slicejax.runner.devices import MAX_TIMEOUT_S
+
+    def seconds(lo_ok: bool):
+        return lambda x: math.isfinite(x) and (x >= 0 if lo_ok else x > 0) and x <= MAX_TIMEOUT_S
+
+    _check_option("port", args.port, "an integer in 0..65535 (0 picks a free port)", lambda x: 0 <= x <= 65535)
+    _check_option("noise", args.noise, "a finite number >= 0 (relative sigma)", lambda x: math.isfinite(x) and x >= 0)
+    _check_option("seed", args.seed, "an integer >= 0", lambda x: x >= 0)
+    _check_option("fault-seed", args.fault_seed, "an integer >= 0", lambda x: x >= 0)
+    _check_option("dead-after", args.dead_after, "an integer >= 0 (requests answered)", lambda x: x >= 0)
+    _check_option("latency", args.latency, f"a finite number of seconds in [0, {MAX_TIMEOUT_S:g}]", seconds(True))
+    _check_option("idle-timeout", args.idle_timeout, f"a finite number of seconds in (0, {MAX_TIMEOUT_S:g}]",
+                  seconds(False))
+    _check_option("max-seconds", args.max_seconds, f"a finite number of seconds in (0, {MAX_TIMEOUT_S:g}]",
+                  seconds(False))
+    _check_option("busy-wait", args.busy_wait, f"a finite number of seconds in [0, {MAX_TIMEOUT_S:g}]",
+                  seconds(True))
+
+
 def cmd_emulator(args) -> int:
     from slicejax.cli import UserError
     from slicejax.runner import devices
     from slicejax.runner.emulator import HOST, run_emulator
 
-    if not 0 <= args.port <= 65535:
-        raise UserError(f"--port {args.port}: must be in 0..65535 (0 picks a free port)")
+    _check_emulator_options(args)
     try:
         profile = None
         if args.profile:
@@ -153,8 +182,6 @@ def cmd_emulator(args) -> int:
 
             profile = load_profile(args.profile)
         faults = devices.parse_faults(args.faults or "")
-        if args.noise < 0 or args.latency < 0 or args.seed < 0 or (args.fault_seed or 0) < 0:
-            raise UserError("--noise, --latency, --seed and --fault-seed must be >= 0")
         dev = devices.SimulatedDevice(args.material, noise=args.noise, seed=args.seed, latency=args.latency,
                                       faults=faults, fault_seed=args.fault_seed, dead_after=args.dead_after,
                                       profile=profile)
@@ -169,10 +196,12 @@ def cmd_emulator(args) -> int:
             print(json.dumps(info), flush=True)
 
     try:
-        emu = run_emulator(dev, args.port, args.idle_timeout, args.max_seconds, on_ready=ready)
+        emu = run_emulator(dev, args.port, args.idle_timeout, args.max_seconds, on_ready=ready,
+                           busy_wait=args.busy_wait)
     except OSError as e:
         raise UserError(f"--port {args.port}: cannot listen on {HOST} ({e.strerror or e})") from None
-    _log(f"device-emulator: served {emu.connections} connections, {emu.requests} requests")
+    _log(f"device-emulator: served {emu.connections} connections, {emu.requests} requests, "
+         f"{emu.busy} connections answered busy")
     return 0
 
 
@@ -234,7 +263,11 @@ def register(sub) -> None:
     p.add_argument("--dead-after", type=int, help="requests answered before an outage")
     p.add_argument("--profile", help="device profile TOML: keep a virtual clock (CLOCK command)")
     p.add_argument("--idle-timeout", type=float, default=300.0,
-                   help="seconds without a client before exiting (default 300)")
+                   help="seconds without a command before a client is disconnected and, when no "
+                        "client is served, before exiting (default 300)")
     p.add_argument("--max-seconds", type=float, default=86400.0, help="lifetime in seconds (default 86400)")
+    p.add_argument("--busy-wait", type=float, default=2.0,
+                   help="seconds a connection waits while another client is served before it is "
+                        "answered 'ERR busy' (default 2)")
     p.add_argument("--json", action="store_true", help="print {host, port, uri} on stdout when listening")
     p.set_defaults(func=cmd_emulator)
