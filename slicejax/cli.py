@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import slicejax
-from slicejax.defaults import DEFAULT_INTERP, INTERPOLATIONS
+from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL, INTERPOLATIONS, TRANSFORMS
 
 __all__ = ["main"]
 
@@ -214,6 +214,7 @@ def cmd_simulate(args) -> int:
     src = resolve(args.material, args.bsdf)
     placement, table = _placement(args, n)
     algo = pipeline.AlgorithmParams(args.k, args.p1, args.p2)
+    spec = _transform_spec(args.transform, args.transform_rel)
     st = pipeline.structure_for(placement)
     if n < st.n0:
         raise UserError(
@@ -223,20 +224,23 @@ def cmd_simulate(args) -> int:
     _log(f"simulate {src.name}: n={n}, e_s={placement.e_s:g}, a_s={placement.a_s:g}, "
          f"n0={st.n0}" + (f" (placement from {table})" if table else ""))
     grid = None if args.no_mre else _grid(args, placement.theta_max)  # bad input fails first
-    state = pipeline.simulate(src.brdf, n, placement, algo)
+    state = pipeline.simulate(src.brdf, n, placement, algo, spec)
     dirs, vals, step = pipeline.samples(st, state)
+    tf = pipeline.value_transform(spec, state.values, np.asarray(state.step_of) == 0)
     t_acq = time.perf_counter() - t0
     _log(f"  acquired {len(dirs)} samples in {int(state.it)} batches ({t_acq:.1f} s)")
     out = {
         "material": src.name, "n": int(len(dirs)), "n0": st.n0, "e_s": placement.e_s,
         "a_s": placement.a_s, "theta_max": placement.theta_max, "interp": args.interp,
         "method": "ref2" if args.ref2 else "slices", "exhausted": bool(state.exhausted),
+        "transform": _transform_record(spec, tf),
     }
     if bool(state.exhausted):
         _log(f"  note: no candidate left after {len(dirs)} samples; the placement cannot hold n={n}")
     if args.out:
         attrs = {"placement": placement.__dict__, "algorithm": {"n": n, **algo.to_dict()},
                  "source": src.name, "source_path": src.path, "interp": args.interp,
+                 "transform": out["transform"],
                  "command": "slicejax " + " ".join(sys.argv[1:]) if sys.argv else ""}
         write_run(args.out, dirs, vals, step, attrs)
         out["run"] = str(args.out)
@@ -244,7 +248,7 @@ def cmd_simulate(args) -> int:
     if grid is not None:
         ref = prepared_reference(src, placement, grid)
         mre, left_out = pipeline.grid_mre(placement, state.measured, state.values, ref, grid,
-                                          interp=args.interp)
+                                          interp=args.interp, transform=tf)
         out["grid"] = grid.to_dict()
         out["mre_percent"] = mre
         out["left_out"] = left_out
@@ -274,16 +278,60 @@ def cmd_reconstruct(args) -> int:
     except ValueError as e:
         raise UserError(f"{args.run}: {e}") from None
     interp = args.interp or run.attrs.get("interp", DEFAULT_INTERP)
-    _log(f"reconstruct {args.run}: {len(run.directions)} samples, interp {interp}")
+    spec = _run_transform(args, run)
+    tf = pipeline.value_transform(spec, run.values, np.asarray(run.step) == 0)
+    _log(f"reconstruct {args.run}: {len(run.directions)} samples, interp {interp}, transform {spec.kind}")
     grid = _grid(args, placement.theta_max)
-    brdf = pipeline.reconstruct_grid(placement, measured, values, grid, interp)
-    write_brdf(args.out, brdf, grid, {"run": str(args.run), "interp": interp,
+    brdf = pipeline.reconstruct_grid(placement, measured, values, grid, interp, tf)
+    record = _transform_record(spec, tf)
+    write_brdf(args.out, brdf, grid, {"run": str(args.run), "interp": interp, "transform": record,
                                           "placement": placement.__dict__,
                                           "source": run.attrs.get("source", "")})
-    out = {"path": str(args.out), "shape": list(brdf.shape), "interp": interp,
+    out = {"path": str(args.out), "shape": list(brdf.shape), "interp": interp, "transform": record,
            "seconds": time.perf_counter() - t0}
     _emit(args, out, f"wrote {args.out} {brdf.shape} ({out['seconds']:.1f} s)")
     return 0
+
+
+def _transform_spec(kind: str, rel: float):
+    from slicejax.transform import TransformSpec
+
+    try:
+        return TransformSpec(kind, rel)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+
+
+def _run_transform(args, run):
+    """The transform to reconstruct a run with: the options', else the one the run's samples
+    were chosen with, else none (files written before transforms existed)."""
+    rec = run.attrs.get("transform") or {}
+    if not isinstance(rec, dict):
+        raise UserError(f"{args.run}: transform attribute {rec!r} is not an object")
+    kind = args.transform or rec.get("kind", "none")
+    rel = args.transform_rel if args.transform_rel is not None else rec.get("rel", DEFAULT_TRANSFORM_REL)
+    try:
+        rel = float(rel)
+    except (TypeError, ValueError):
+        raise UserError(f"{args.run}: transform rel {rel!r} is not a number") from None
+    return _transform_spec(kind, rel)
+
+
+def _transform_record(spec, tf) -> dict:
+    """What a file records of the transform: kind, rel and the offset it fixed."""
+    return {**spec.to_dict(), "offset": [] if tf is None else tf.to_dict()["offset"]}
+
+
+def _add_transform(p, default: bool) -> None:
+    p.add_argument("--transform", choices=TRANSFORMS, default=DEFAULT_TRANSFORM if default else None,
+                   help="value domain of the sampler's decisions and of the reconstruction: log "
+                        "(log(f + d)) or none (the paper's, f itself); default "
+                        + (f"{DEFAULT_TRANSFORM}, chosen by measurement (studies/compare/)" if default
+                           else "the run's"))
+    p.add_argument("--transform-rel", type=float, default=DEFAULT_TRANSFORM_REL if default else None,
+                   metavar="REL", help="the log transform's offset d as a fraction of each channel's "
+                   "largest intersection value (default " + (f"{DEFAULT_TRANSFORM_REL:g})" if default
+                                                             else "the run's)"))
 
 
 # --------------------------------------------------------------------------- parser
@@ -356,6 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--interp", choices=INTERPOLATIONS, default=DEFAULT_INTERP,
                    help=f"interpolation along slices (default {DEFAULT_INTERP}, chosen by measurement: "
                         "studies/acquisition/)")
+    _add_transform(p, default=True)
     p.add_argument("--ref2", action="store_true",
                    help="the paper's Ref. [2] variant: axial and diagonal slices only")
     p.add_argument("--k", type=float, default=0.9, help="Algorithm 1's k (default 0.9)")
@@ -372,6 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="BRDF.h5")
     p.add_argument("--interp", choices=INTERPOLATIONS,
                    help=f"interpolation along slices (default: the run's, else {DEFAULT_INTERP})")
+    _add_transform(p, default=False)
     _add_grid(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reconstruct)

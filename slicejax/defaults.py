@@ -1,7 +1,8 @@
 """Defaults shared by the core and the command line (no JAX import: the CLI reads them
 before it loads anything heavy)."""
 
-__all__ = ["INTERPOLATIONS", "DEFAULT_INTERP", "FIT_MODELS"]
+__all__ = ["INTERPOLATIONS", "DEFAULT_INTERP", "TRANSFORMS", "DEFAULT_TRANSFORM", "DEFAULT_TRANSFORM_REL",
+           "FIT_MODELS"]
 
 # Interpolation along slices. The default is chosen by measurement (`python -m slicejax.study
 # acquisition`, studies/acquisition/results.md): on all ten Kurt library materials, at
@@ -9,6 +10,12 @@ __all__ = ["INTERPOLATIONS", "DEFAULT_INTERP", "FIT_MODELS"]
 # method and for the Ref. [2] variant (mean over materials at 8911: 12.1 % against 17.9 %).
 INTERPOLATIONS = ("linear", "pchip")
 DEFAULT_INTERP = "pchip"
+
+# Value transform of the sampler's decisions and of the reconstruction (slicejax.transform):
+# kind and offset rel (a fraction of each channel's largest intersection value).
+TRANSFORMS = ("none", "log")
+DEFAULT_TRANSFORM = "log"
+DEFAULT_TRANSFORM_REL = 1e-3
 
 # Models `slicejax.fit.fit` accepts (CLI `--model`).
 FIT_MODELS = ("kurt", "ward", "ward-duer", "ward-gmd")

@@ -1,11 +1,23 @@
-"""Error metrics (pure JAX)."""
+"""Error metrics: the paper's mean relative error and a robust companion (pure JAX, with
+NumPy twins for the host-side baselines; the tests check they agree).
+
+* MRE (paper Sec. 6.3): mean over grid values with ref > 0 of |rec - ref| / ref, channels
+  separately. It is the headline, comparable with the paper, but it explodes where the
+  reference is near zero (dark grazing regions of measured files).
+* log-RMSE: the root mean square over all grid values of ln(1 + rec cos theta_i) -
+  ln(1 + ref cos theta_i), f in 1/sr. Relative where f cos theta_i >> 1 (highlights),
+  absolute where it is << 1 (dark values), so near-zero references cannot dominate it; the
+  cosine weights what a rendering sees. 0 is exact; 0.01 is about a 1 % error on the bright
+  values.
+"""
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
-__all__ = ["mre_terms", "mre_percent"]
+__all__ = ["mre_terms", "mre_percent", "log_rmse_terms", "log_rmse_terms_np", "log_rmse"]
 
 
 def mre_terms(ref: Float[Array, "..."], rec: Float[Array, "..."]):
@@ -25,3 +37,28 @@ def mre_percent(ref, rec) -> Float[Array, ""]:
     channels treated separately, all points averaged)."""
     s, n, _ = mre_terms(ref, rec)
     return 100.0 * s / jnp.maximum(n, 1)
+
+
+def log_rmse_terms(ref, rec, cos_theta_i):
+    """(sum of squared log differences, number of values) of ``ref`` and ``rec`` whose
+    leading axis is theta_i with cosines ``cos_theta_i`` (values (T, ...))."""
+    c = jnp.reshape(cos_theta_i, (-1,) + (1,) * (ref.ndim - 1))
+    d = jnp.log1p(jnp.maximum(rec, 0.0) * c) - jnp.log1p(jnp.maximum(ref, 0.0) * c)
+    return jnp.sum(d * d), d.size
+
+
+def log_rmse_terms_np(ref: np.ndarray, rec: np.ndarray, cos_theta_i) -> tuple[float, int]:
+    """NumPy twin of :func:`log_rmse_terms` (float64 accumulation)."""
+    c = np.reshape(np.asarray(cos_theta_i, np.float64), (-1,) + (1,) * (ref.ndim - 1))
+    d = np.log1p(np.maximum(rec, 0.0) * c) - np.log1p(np.maximum(ref, 0.0) * c)
+    return float(np.sum(d.astype(np.float64) ** 2)), int(d.size)
+
+
+def log_rmse(ref: np.ndarray, rec: np.ndarray, theta_i_deg) -> float:
+    """log-RMSE of a reconstruction on a grid [theta_i, ...], slab by slab on the host."""
+    s = n = 0
+    cos = np.cos(np.radians(np.asarray(theta_i_deg, np.float64)))
+    for g in range(ref.shape[0]):
+        a, b = log_rmse_terms_np(np.asarray(ref[g:g + 1]), np.asarray(rec[g:g + 1]), cos[g:g + 1])
+        s, n = s + a, n + b
+    return float(np.sqrt(s / max(n, 1)))

@@ -15,6 +15,7 @@ from slicejax.brdf import BRDF, evaluate
 from slicejax.defaults import DEFAULT_INTERP
 from slicejax.grid import FULL_GRID, Grid
 from slicejax.slices import Placement, SliceStructure, build_structure
+from slicejax.transform import TransformSpec, ValueTransform, offset_from
 
 __all__ = [
     "AlgorithmParams",
@@ -26,6 +27,7 @@ __all__ = [
     "reconstruct_grid",
     "prepare_reference",
     "grid_mre",
+    "value_transform",
 ]
 
 
@@ -49,8 +51,9 @@ def structure_for(placement: Placement) -> SliceStructure:
 
 
 @lru_cache(maxsize=8)
-def _geometry(placement: Placement, batch_cap: int = 0) -> sampling.SamplerGeometry:
-    return sampling.geometry(structure_for(placement), batch_cap)
+def _geometry(placement: Placement, batch_cap: int = 0,
+              transform: TransformSpec = TransformSpec()) -> sampling.SamplerGeometry:
+    return sampling.geometry(structure_for(placement), batch_cap, transform)
 
 
 @lru_cache(maxsize=4)
@@ -58,22 +61,26 @@ def recon_geometry(placement: Placement, grid: Grid) -> rec.ReconGeometry:
     return rec.recon_geometry(structure_for(placement), grid)
 
 
-def sampler_inputs(placement: Placement, n: int, algo: AlgorithmParams = AlgorithmParams()):
+def sampler_inputs(placement: Placement, n: int, algo: AlgorithmParams = AlgorithmParams(),
+                   transform: TransformSpec = TransformSpec()):
     """(geometry, cumulative targets) of an acquisition of n samples, as :func:`simulate`
     and the hardware runner give them to the sampler: the geometry's top-k bound covers
     every scheduled batch. Raises BudgetError when n < n0."""
     n0 = structure_for(placement).n0
     targets = sampling.schedule(n, n0, algo.k, algo.p1, algo.p2)
-    return _geometry(placement, sampling.batch_cap_for(targets, n0)), device_array(targets, np.int32)
+    geom = _geometry(placement, sampling.batch_cap_for(targets, n0), transform)
+    return geom, device_array(targets, np.int32)
 
 
-def simulate(brdf: BRDF, n: int, placement: Placement, algo: AlgorithmParams = AlgorithmParams()):
-    """Adaptive acquisition on a simulated device (measurement = evaluating ``brdf``).
+def simulate(brdf: BRDF, n: int, placement: Placement, algo: AlgorithmParams = AlgorithmParams(),
+             transform: TransformSpec = TransformSpec()):
+    """Adaptive acquisition on a simulated device (measurement = evaluating ``brdf``), its
+    decisions taken in the value domain of ``transform``.
 
     Returns the final :class:`slicejax.sampling.SamplerState`.
     Raises BudgetError when n < n0.
     """
-    geom, targets = sampler_inputs(placement, n, algo)
+    geom, targets = sampler_inputs(placement, n, algo, transform)
     table = device_array(evaluate(brdf, structure_for(placement).dirs))
     return sampling.simulate_jit(geom, targets, device_array(n, np.int32), table)
 
@@ -108,11 +115,22 @@ def state_from_samples(structure: SliceStructure, directions, values):
     return device_array(measured), device_array(vals)
 
 
+def value_transform(spec: TransformSpec, values, first) -> ValueTransform | None:
+    """The transform of ``spec`` with its offset fixed from the samples of the first batch
+    (``first``: a mask over ``values``, the intersections), as the sampler fixed it; None
+    for the identity."""
+    if spec.kind == "none":
+        return None
+    v = np.asarray(values, np.float32)
+    return ValueTransform(offset_from(device_array(v), device_array(np.asarray(first, bool)), spec.rel),
+                          spec.kind)
+
+
 def reconstruct_grid(placement: Placement, measured, values, grid: Grid = FULL_GRID,
-                     interp: str = DEFAULT_INTERP) -> np.ndarray:
+                     interp: str = DEFAULT_INTERP, transform: ValueTransform | None = None) -> np.ndarray:
     """Dense reconstruction on the grid, float32 [theta_i, theta_v, phi_i, phi_v, 3]."""
     rg = recon_geometry(placement, grid)
-    return np.asarray(rec.reconstruct_grid_jit(rg, measured, values, interp), np.float32)
+    return np.asarray(rec.reconstruct_grid_jit(rg, measured, values, interp, transform), np.float32)
 
 
 def prepare_reference(placement: Placement, ref, grid: Grid = FULL_GRID) -> rec.PreparedReference:
@@ -121,10 +139,10 @@ def prepare_reference(placement: Placement, ref, grid: Grid = FULL_GRID) -> rec.
 
 
 def grid_mre(placement: Placement, measured, values, ref, grid: Grid = FULL_GRID,
-             interp: str = DEFAULT_INTERP) -> tuple[float, int]:
+             interp: str = DEFAULT_INTERP, transform: ValueTransform | None = None) -> tuple[float, int]:
     """(MRE in percent, points left out) of the reconstruction against ``ref``: the reference
     grid, or the same from :func:`prepare_reference` for this placement and grid (to score
     several acquisitions against one reference without reordering it each time)."""
     rg = recon_geometry(placement, grid)
-    terms = rec.grid_mre_jit(rg, measured, values, rec.prepare_reference(rg, ref), interp)
+    terms = rec.grid_mre_jit(rg, measured, values, rec.prepare_reference(rg, ref), interp, transform)
     return rec.mre_from_terms(terms)

@@ -19,6 +19,7 @@ from slicejax._jit import device_array
 from slicejax.defaults import DEFAULT_INTERP
 from slicejax.interp1d import eval_rows, prepare_rows
 from slicejax.slices import SliceStructure
+from slicejax.transform import ValueTransform
 
 __all__ = ["PointGeometry", "point_geometry", "reconstruct_at", "reconstruct_at_jit"]
 
@@ -104,9 +105,17 @@ def _masked_min(vals, weights):
 
 
 def reconstruct_at(
-    pg: PointGeometry, measured: Bool[Array, " U"], values: Float[Array, "U 3"], interp: str = DEFAULT_INTERP
+    pg: PointGeometry, measured: Bool[Array, " U"], values: Float[Array, "U 3"], interp: str = DEFAULT_INTERP,
+    transform: ValueTransform | None = None,
 ) -> Float[Array, "Q 3"]:
-    """Reconstructed values (Q, 3) at the geometry's query points."""
+    """Reconstructed values (Q, 3) at the geometry's query points; with a ``transform``,
+    interpolated in its domain and mapped back."""
+    if transform is None:
+        return _reconstruct_at(pg, measured, values, interp)
+    return transform.inverse(_reconstruct_at(pg, measured, transform.forward(values), interp))
+
+
+def _reconstruct_at(pg: PointGeometry, measured, values, interp: str):
     az = prepare_rows(pg.az_u, pg.az_t, True, measured, values, interp)
     x, y = pg.x[:, None], pg.y[:, None]
     wx = jnp.stack([1 - pg.x, pg.x])  # (2, Q)

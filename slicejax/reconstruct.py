@@ -42,6 +42,7 @@ from slicejax.defaults import DEFAULT_INTERP
 from slicejax.grid import Grid
 from slicejax.interp1d import eval_rows, grid_interval, prepare_rows
 from slicejax.slices import SliceStructure
+from slicejax.transform import ValueTransform
 
 __all__ = [
     "ReconGeometry",
@@ -59,6 +60,10 @@ __all__ = [
     "grid_mre_jit",
     "reconstruct_grid_jit",
 ]
+
+
+# the untransformed method: ValueTransform's "none" returns its input as it is
+_IDENTITY = ValueTransform(np.zeros(3, np.float32), "none")
 
 
 # --------------------------------------------------------------------------- host geometry
@@ -647,8 +652,9 @@ def _block_values(rg, tb, wt):
     return jnp.stack([_cell_values(tb, wt, y, x, k) for k in range(y.shape[1])], 3)
 
 
-def _block_err(rg, tb, wt, inv):
-    """Per slot of a block, the sum of |rec * inv - 1| (B,); inv (B, 2, J, J, K)."""
+def _block_err(rg, tb, wt, inv, tf: ValueTransform):
+    """Per slot of a block, the sum of |rec * inv - 1| (B,); inv (B, 2, J, J, K); rec is
+    the block's values mapped back by ``tf``."""
     dt = tb[0].dtype
     y, x = rg.cl_y.astype(dt), rg.cl_x.astype(dt)
     acc = None
@@ -657,7 +663,8 @@ def _block_err(rg, tb, wt, inv):
     # J-times smaller array; a reduction fused with it would run XLA's scalar reduction
     # loop instead, several times slower.
     for k in range(y.shape[1]):
-        e = jnp.abs(_cell_values(tb, wt, y, x, k) * inv[:, :, :, k].astype(dt) - 1)
+        rec = tf.inverse(_cell_values(tb, wt, y, x, k))
+        e = jnp.abs(rec * inv[:, :, :, k].astype(dt) - 1)
         acc = e if acc is None else acc + e
     # An identity (a select) that YNNPACK cannot take keeps the fusion above with XLA;
     # YNNPACK then does only the final reduction, at memory speed.
@@ -846,13 +853,15 @@ def prepared_layout_key(rg: ReconGeometry) -> str | None:
 
 
 def reconstruct_grid(
-    rg: ReconGeometry, measured, values, interp: str = DEFAULT_INTERP
+    rg: ReconGeometry, measured, values, interp: str = DEFAULT_INTERP, transform: ValueTransform | None = None
 ) -> Float[Array, "G G N N 3"]:
-    """The dense BRDF on the grid, [theta_i, theta_v, phi_i, phi_v, channel]."""
-    tabs = slice_tables(rg, measured, values, interp)
+    """The dense BRDF on the grid, [theta_i, theta_v, phi_i, phi_v, channel]; with a
+    ``transform``, interpolated in its domain and mapped back."""
+    tf = transform or _IDENTITY
+    tabs = slice_tables(rg, measured, tf.forward(values), interp)
     G, N = rg.theta.shape[0], rg.n_phi
     if not rg.fast:
-        out = lax.map(lambda gi: reconstruct_slab(rg, tabs, gi), jnp.arange(G))
+        out = lax.map(lambda gi: tf.inverse(reconstruct_slab(rg, tabs, gi)), jnp.arange(G))
         return out.reshape(G, G, N, N, 3)
     cp = _cell_prep(rg, tabs)
     B = _runs(rg)[0]
@@ -860,7 +869,7 @@ def reconstruct_grid(
 
     def body(tb, wt, blk, out):
         gi, _, s, g0, g1 = blk
-        v = _block_values(rg, tb, wt).reshape(B, Q, 3)[:, rg.cl_pos]  # natural order
+        v = tf.inverse(_block_values(rg, tb, wt)).reshape(B, Q, 3)[:, rg.cl_pos]  # natural order
         g = s + jnp.arange(B)[:, None, None]
         at = (gi, s, jnp.zeros_like(s), jnp.zeros_like(s))
         old = lax.dynamic_slice(out, at, (1, B, Q, 3))[0]
@@ -868,14 +877,15 @@ def reconstruct_grid(
         return lax.dynamic_update_slice(out, v[None], at), None
 
     out, _, rows = _scan_blocks(rg, cp, body, jnp.zeros((G, G, Q, 3), cp.az.dtype))
-    row, col = _special_values(rg, rows)
+    row, col = (tf.inverse(v) for v in _special_values(rg, rows))
     # theta_i = 0: R(phi_v) along phi_i; theta_v = 0: R(phi_i) along phi_v
     out = out.at[0].set(jnp.broadcast_to(row[:, None], (G, N, N, 3)).reshape(G, Q, 3))
     out = out.at[1:, 0].set(jnp.broadcast_to(col[:, :, None], (G - 1, N, N, 3)).reshape(G - 1, Q, 3))
     return out.reshape(G, G, N, N, 3)
 
 
-def grid_mre(rg: ReconGeometry, measured, values, ref, interp: str = DEFAULT_INTERP):
+def grid_mre(rg: ReconGeometry, measured, values, ref, interp: str = DEFAULT_INTERP,
+             transform: ValueTransform | None = None):
     """MRE terms of the reconstruction against a reference on the grid, a block of slabs at
     a time so the reconstruction is never held whole.
 
@@ -885,6 +895,7 @@ def grid_mre(rg: ReconGeometry, measured, values, ref, interp: str = DEFAULT_INT
         ref: the reference [theta_i, theta_v, phi_i, phi_v, 3], or better, the same prepared
             once by :func:`prepare_reference` (else it is prepared on every call).
         interp: "linear" or "pchip".
+        transform: interpolate in this value domain (None: the values themselves).
 
     Returns:
         Per-slab arrays (G, G): sum of relative errors, points used, points left out
@@ -893,12 +904,13 @@ def grid_mre(rg: ReconGeometry, measured, values, ref, interp: str = DEFAULT_INT
     """
     if not isinstance(ref, PreparedReference):
         ref = _prepare_reference(rg, ref)
-    tabs = slice_tables(rg, measured, values, interp)
+    tf = transform or _IDENTITY
+    tabs = slice_tables(rg, measured, tf.forward(values), interp)
     G = rg.theta.shape[0]
     if not ref.cell:
         def slab(gi):
             r = ref.inv[gi]  # (G, P, 3): here the reference itself
-            rec = reconstruct_slab(rg, tabs, gi).astype(r.dtype)
+            rec = tf.inverse(reconstruct_slab(rg, tabs, gi)).astype(r.dtype)
             ok = r > 0
             return jnp.where(ok, jnp.abs(r - rec) / jnp.where(ok, r, 1.0), 0.0).sum(axis=(1, 2))
 
@@ -910,14 +922,14 @@ def grid_mre(rg: ReconGeometry, measured, values, ref, interp: str = DEFAULT_INT
     def body(tb, wt, bl, acc):
         gi, _, s, _, _ = bl
         inv = _window(ref.inv, (jnp.maximum(gi - 1, 0), jnp.maximum(s - 1, 0)), (1, B))[0]
-        return acc, _block_err(rg, tb, wt, inv)
+        return acc, _block_err(rg, tb, wt, inv, tf)
 
     _, s_blk, rows = _scan_blocks(rg, cp, body, ())  # (blocks, B)
     s_reg = s_blk[blk, slot]  # (G-1, G-1)
     row, col = _special_values(rg, rows)
     # theta_i = 0 / theta_v = 0 slabs: the collapsed value is constant along phi_i / phi_v
     N = rg.n_phi
-    sp = jnp.concatenate([row, col]).reshape(2 * G - 1, 1, N * 3)
+    sp = tf.inverse(jnp.concatenate([row, col])).reshape(2 * G - 1, 1, N * 3)
     inv_sp = ref.inv_row.astype(dt)
     f = next(f for f in (18, 15, 12, 10, 9, 6, 5, 4, 3, 2, 1) if N % f == 0)
     inv_sp = inv_sp.reshape(2 * G - 1, N // f, f, N * 3)
@@ -940,14 +952,15 @@ def mre_from_terms(terms) -> tuple[float, int]:
 
 
 def reconstruct_points(
-    structure: SliceStructure, measured, values, dirs_deg, interp: str = DEFAULT_INTERP
+    structure: SliceStructure, measured, values, dirs_deg, interp: str = DEFAULT_INTERP,
+    transform: ValueTransform | None = None,
 ) -> np.ndarray:
     """Reconstruction at arbitrary direction pairs (N, 4) in degrees (the term-by-term
     reference of :mod:`slicejax.pointwise`). Returns (N, 3)."""
     from slicejax.pointwise import point_geometry, reconstruct_at_jit
 
     pg = point_geometry(structure, dirs_deg)
-    return np.asarray(reconstruct_at_jit(pg, jnp.asarray(measured), jnp.asarray(values), interp))
+    return np.asarray(reconstruct_at_jit(pg, jnp.asarray(measured), jnp.asarray(values), interp, transform))
 
 
 reconstruct_grid_jit = backend_jit(reconstruct_grid, static_argnames=("interp",), persist=True)

@@ -39,6 +39,7 @@ from jaxtyping import Array, Bool, Float, Int
 from slicejax._jit import backend_jit, device_array
 from slicejax.interp1d import _take
 from slicejax.slices import SliceStructure
+from slicejax.transform import TransformSpec, ValueTransform, offset_from
 
 __all__ = [
     "SamplerGeometry",
@@ -76,6 +77,8 @@ class SamplerGeometry(eqx.Module):
             neighbour search to one initial interval.
         batch_cap: static size of the top-k selection (0: use the exact bisection); larger
             batches take several top-k chunks, so results never depend on it.
+        transform: the value domain of the leave-one-out weights (:mod:`slicejax.transform`);
+            its offset is fixed from the intersections when the first batch is absorbed.
     """
 
     u_az: Int[Array, "Raz Maz"]
@@ -87,9 +90,11 @@ class SamplerGeometry(eqx.Module):
     level_az: int = eqx.field(static=True, default=1)
     level_h: int = eqx.field(static=True, default=1)
     batch_cap: int = eqx.field(static=True, default=0)
+    transform: TransformSpec = eqx.field(static=True, default=TransformSpec())
 
 
-def geometry(structure: SliceStructure, batch_cap: int = 0) -> SamplerGeometry:
+def geometry(structure: SliceStructure, batch_cap: int = 0,
+             transform: TransformSpec = TransformSpec()) -> SamplerGeometry:
     """Device arrays for the sampler from a host-side :class:`SliceStructure`."""
     M_az = structure.az_u.shape[-1]
     M_h = structure.h_u.shape[-1]
@@ -106,6 +111,7 @@ def geometry(structure: SliceStructure, batch_cap: int = 0) -> SamplerGeometry:
         level_az=int(structure.az_level),
         level_h=int(structure.h_level) if M_h else 1,
         batch_cap=int(batch_cap),
+        transform=transform,
     )
 
 
@@ -148,6 +154,7 @@ class SamplerState(NamedTuple):
         pending: (U,) the requested batch, to be measured next.
         it: index of the pending batch.
         exhausted: no candidate was left before the budget was reached.
+        offset: (3,) the value transform's offset (zeros without a transform).
     """
 
     measured: Bool[Array, " U"]
@@ -156,6 +163,7 @@ class SamplerState(NamedTuple):
     pending: Bool[Array, " U"]
     it: Int[Array, ""]
     exhausted: Bool[Array, ""]
+    offset: Float[Array, "3"]
 
 
 def init(geom: SamplerGeometry, dtype=None) -> SamplerState:
@@ -169,6 +177,7 @@ def init(geom: SamplerGeometry, dtype=None) -> SamplerState:
         pending=geom.initial,
         it=jnp.zeros((), jnp.int32),
         exhausted=jnp.zeros((), bool),
+        offset=jnp.zeros(3, dtype),
     )
 
 
@@ -367,12 +376,17 @@ def step(
     it = state.it + 1  # index of the batch being chosen now (1..P are scheduled)
     target = jnp.where(it <= P, targets[jnp.clip(it - 1, 0, P - 1)], n)
     k = jnp.clip(jnp.minimum(target, n) - count, 0)
-    w = candidate_weights(geom, measured, values)
+    offset, decide = state.offset, values
+    if geom.transform.kind != "none":
+        first = offset_from(values_in.astype(values.dtype), pend, geom.transform.rel)
+        offset = jnp.where(state.it == 0, first, offset)
+        decide = ValueTransform(offset, geom.transform.kind).forward(values)
+    w = candidate_weights(geom, measured, decide)
     sel = select_top(w, k, geom.batch_cap)
     exhausted = (count < n) & ~jnp.any(w >= 0)
     exhausted = exhausted | (it > P + MAX_EXTRA_ITERATIONS)
     sel = sel & ~exhausted
-    return SamplerState(measured, values, step_of, sel, it, exhausted)
+    return SamplerState(measured, values, step_of, sel, it, exhausted, offset)
 
 
 def is_done(state: SamplerState, n) -> Bool[Array, ""]:

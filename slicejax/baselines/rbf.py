@@ -197,7 +197,7 @@ class RBF:
 
 
 def fit(scheme: Scheme, values: np.ndarray, kernel: str = DEFAULT_KERNEL, shape: float = DEFAULT_SHAPE,
-        eps: float | None = None, transform: str = DEFAULT_TRANSFORM) -> RBF:
+        eps: float | None = None, transform: str = DEFAULT_TRANSFORM, log_delta: float = LOG_DELTA) -> RBF:
     """The RBF interpolant of ``values`` (n, C) measured at ``scheme.pairs()``.
 
     Args:
@@ -206,8 +206,9 @@ def fit(scheme: Scheme, values: np.ndarray, kernel: str = DEFAULT_KERNEL, shape:
         kernel: one of ``KERNELS``.
         shape: dimensionless shape; eps = shape / spacing(directions).
         eps: the shape parameter itself (1 / chordal distance), overriding ``shape``.
-        transform: "log" interpolates log(f + delta), delta = LOG_DELTA * (mean sample value
+        transform: "log" interpolates log(f + delta), delta = log_delta * (mean sample value
             of the channel), and returns max(exp(s) - delta, 0); "none" interpolates f.
+        log_delta: the log transform's offset relative to the channel's mean sample value.
 
     Raises:
         ValueError: unknown kernel, non-positive shape, or a kernel matrix too ill-conditioned
@@ -217,6 +218,8 @@ def fit(scheme: Scheme, values: np.ndarray, kernel: str = DEFAULT_KERNEL, shape:
         raise ValueError(f"kernel {kernel!r} is not one of {', '.join(KERNELS)}")
     if transform not in TRANSFORMS:
         raise ValueError(f"transform {transform!r} is not one of {', '.join(TRANSFORMS)}")
+    if not (np.isfinite(log_delta) and log_delta > 0):
+        raise ValueError(f"log_delta = {log_delta!r} must be a finite number > 0")
     X = unit_vectors(scheme.directions)
     if eps is None:
         if not shape > 0:
@@ -228,7 +231,7 @@ def fit(scheme: Scheme, values: np.ndarray, kernel: str = DEFAULT_KERNEL, shape:
         # The offset keeps log finite where a measured file has zeros (RGL clamps negative
         # values to 0). The Kurt library's darkest values are >= 2e-2 of the channel mean,
         # so delta shifts them by <= 5 % before the log (and exactly back afterwards).
-        delta = LOG_DELTA * np.maximum(values.mean(axis=0), np.finfo(float).tiny)
+        delta = log_delta * np.maximum(values.mean(axis=0), np.finfo(float).tiny)
         values = np.log(np.maximum(values, 0.0) + delta)
     F = sample_matrix(values, scheme.H)
     H, _, nc = F.shape

@@ -41,7 +41,7 @@ import numpy as np
 
 import slicejax
 from slicejax.cli import UserError
-from slicejax.defaults import DEFAULT_INTERP
+from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL
 
 __all__ = ["CompareConfig", "CompareConfigError", "load_config", "run_compare", "summarize", "cmd_compare",
            "DEFAULT_CONFIG", "DEFAULT_OUT", "METHODS"]
@@ -51,6 +51,7 @@ DEFAULT_CONFIG = ROOT / "configs" / "compare.toml"
 DEFAULT_OUT = ROOT / "studies" / "compare"
 METHODS = ("slices", "ref2", "barycentric", "rbf")
 LABELS = {"slices": "Ours (slices)", "ref2": "Ref. [2]", "barycentric": "Baryc.", "rbf": "RBF"}
+METRICS = ["mre_percent", "log_rmse"]  # what every cell holds (part of its fingerprint)
 PAPER = {"mean_mre_ratio": {"barycentric/slices": 7.5, "rbf/slices": 3.9}, "fewer_samples": "2-5x"}
 
 
@@ -72,9 +73,13 @@ class CompareConfig:
         reference_n: the budget whose slices MRE the other methods must reach (paper: 8911).
         methods: subset of METHODS.
         placement_table: slices placement table (None: the default table).
-        interp: interpolation along slices ("linear" or "pchip").
+        interp: interpolation along slices ("linear" or "pchip"), without [tuning].
+        transform: slices' value transform ("none" | "log"), without [tuning].
+        transform_rel: its offset (fraction of the intersections' channel maximum).
         algorithm: Algorithm 1's k, p1, p2.
-        rbf: RBF kernel, shape, transform.
+        rbf: RBF kernel, shape, transform, log_delta, without [tuning].
+        tuning: the ``[tuning]`` section (:mod:`slicejax.study.tuning`) or None: each
+            material's settings are then chosen on the other fold of its kind.
         theta_step, phi_step: evaluation grid steps, degrees.
         render_materials: materials rendered for Fig. 10 (names or bsdf stems).
         render_scheme: the budget of Fig. 10 (paper: 8911 samples, scheme 14).
@@ -90,8 +95,11 @@ class CompareConfig:
     methods: tuple[str, ...] = METHODS
     placement_table: str | None = None
     interp: str = DEFAULT_INTERP
+    transform: str = DEFAULT_TRANSFORM
+    transform_rel: float = DEFAULT_TRANSFORM_REL
     algorithm: dict = field(default_factory=lambda: {"k": 0.9, "p1": 5, "p2": 5})
     rbf: dict = field(default_factory=dict)
+    tuning: dict | None = None
     theta_step: float = 2.0
     phi_step: float = 2.0
     render_materials: tuple[str, ...] = ()
@@ -102,31 +110,43 @@ class CompareConfig:
     def schemes(self) -> tuple[int, ...]:
         return tuple(sorted(set(self.curve_schemes) | set(self.table_schemes)))
 
-    def fingerprint(self, method: str) -> str:
-        """Hash of what one method's cells depend on: the evaluation grid, and for slices /
-        Ref. [2] the interpolation, Algorithm 1's parameters and the placement table's
-        content (with its paper fallback), for RBF its kernel settings. Adding materials or
-        budgets, or changing another method's settings, recomputes nothing."""
+    def fixed_setting(self, method: str) -> dict:
+        """A method's setting without [tuning] (the configuration's)."""
+        if method in ("slices", "ref2"):
+            return {"interp": self.interp, "transform": self.transform,
+                    "rel": self.transform_rel if self.transform != "none" else None}
+        if method == "rbf":
+            return dict(self.rbf)
+        return {}
+
+    def fingerprint(self, method: str, setting: dict | None = None) -> str:
+        """Hash of what one method's cells depend on: the evaluation grid, the metrics, the
+        method's setting, and for slices / Ref. [2] Algorithm 1's parameters and the
+        placement table's content (with its paper fallback). Adding materials or budgets,
+        or changing another method's settings, recomputes nothing."""
         from slicejax.io.tables import PAPER_TABLE, default_table_path
 
-        d: dict = {"method": method, "grid": [self.theta_step, self.phi_step]}
+        setting = self.fixed_setting(method) if setting is None else setting
+        d: dict = {"method": method, "grid": [self.theta_step, self.phi_step], "metrics": METRICS,
+                   "setting": setting}
         if method in ("slices", "ref2"):
             tables = [Path(self.placement_table) if self.placement_table else default_table_path(), PAPER_TABLE]
-            d.update(interp=self.interp, algorithm=self.algorithm,
+            d.update(algorithm=self.algorithm,
                      tables=[hashlib.sha256(t.read_bytes()).hexdigest()[:16] if t.is_file() else str(t)
                              for t in tables])
-        elif method == "rbf":
-            d["rbf"] = self.rbf
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
 _ALLOWED = {
-    "": {"name", "description", "materials", "budgets", "methods", "slices", "rbf", "evaluation", "render"},
+    "": {"name", "description", "materials", "budgets", "methods", "slices", "rbf", "evaluation", "render",
+         "tuning"},
     "materials": {"names", "kurt_library", "bsdf", "bsdf_dirs"},
     "budgets": {"table", "curve", "reference_n"},
     "methods": {"names"},
-    "slices": {"table", "interp", "k", "p1", "p2"},
-    "rbf": {"kernel", "shape", "transform"},
+    "slices": {"table", "interp", "transform", "transform_rel", "k", "p1", "p2"},
+    "rbf": {"kernel", "shape", "transform", "log_delta"},
+    "tuning": {"folds", "schemes", "theta_step", "phi_step", "transform", "interp", "rbf_kernel", "rbf_shape",
+               "rbf_transform"},
     "evaluation": {"theta_step", "phi_step"},
     "render": {"materials", "scheme", "size"},
 }
@@ -201,6 +221,13 @@ def load_config(path: str | os.PathLike) -> CompareConfig:
     interp = s.get("interp", DEFAULT_INTERP)
     if interp not in ("linear", "pchip"):
         bad(f"[slices] interp = {interp!r}; allowed: linear, pchip")
+    transform = s.get("transform", DEFAULT_TRANSFORM)
+    if transform not in ("none", "log"):
+        bad(f"[slices] transform = {transform!r}; allowed: none, log")
+    t_rel = s.get("transform_rel", DEFAULT_TRANSFORM_REL)
+    if not (isinstance(t_rel, (int, float)) and not isinstance(t_rel, bool) and math.isfinite(t_rel) and t_rel > 0):
+        bad(f"[slices] transform_rel = {t_rel!r} must be a number > 0")
+    tuning = _load_tuning(raw.get("tuning"), set(curve) | set(table), bad)
     r = dict(raw.get("rbf", {}))
     if r.get("kernel", RBF_KERNELS[0]) not in RBF_KERNELS:
         bad(f"[rbf] kernel = {r['kernel']!r}; allowed: {list(RBF_KERNELS)}")
@@ -228,9 +255,45 @@ def load_config(path: str | os.PathLike) -> CompareConfig:
         name=str(raw.get("name", p.stem)), materials=tuple(names), bsdf=tuple(files), table_schemes=table,
         curve_schemes=curve, reference_n=ref_n, methods=methods,
         placement_table=str(resolve_path(s["table"])) if s.get("table") else None, interp=interp,
+        transform=transform, transform_rel=float(t_rel), tuning=tuning,
         algorithm={"k": float(s.get("k", 0.9)), "p1": int(s.get("p1", 5)), "p2": int(s.get("p2", 5))},
         rbf=r, theta_step=float(ev.get("theta_step", 2.0)), phi_step=float(ev.get("phi_step", 2.0)),
         render_materials=rmats, render_scheme=rs, render_size=int(rd.get("size", 128)))
+
+
+def _load_tuning(t, schemes, bad) -> dict | None:
+    """The checked ``[tuning]`` section, or None when there is none."""
+    if t is None:
+        return None
+    from slicejax.baselines import RBF_KERNELS
+    from slicejax.grid import Grid
+    from slicejax.study.tuning import parse_transform
+
+    out = {"folds": t.get("folds", 2), "schemes": list(t.get("schemes", [])),
+           "theta_step": float(t.get("theta_step", 4.0)), "phi_step": float(t.get("phi_step", 6.0)),
+           "transform": list(t.get("transform", ["none"])), "interp": list(t.get("interp", [DEFAULT_INTERP])),
+           "rbf_kernel": list(t.get("rbf_kernel", ["matern32"])), "rbf_shape": list(t.get("rbf_shape", [0.3])),
+           "rbf_transform": list(t.get("rbf_transform", ["log:1e-3"]))}
+    if not (isinstance(out["folds"], int) and out["folds"] >= 2):
+        bad(f"[tuning] folds = {out['folds']!r} must be an integer >= 2")
+    if not out["schemes"] or not set(out["schemes"]) <= schemes:
+        bad(f"[tuning] schemes = {out['schemes']} must be a non-empty subset of the budgets' schemes")
+    try:
+        Grid(out["theta_step"], out["phi_step"], 80.0)
+        for x in out["transform"] + out["rbf_transform"]:
+            parse_transform(x)
+    except ValueError as e:
+        bad(f"[tuning] {e}")
+    for i in out["interp"]:
+        if i not in ("linear", "pchip"):
+            bad(f"[tuning] interp {i!r}; allowed: linear, pchip")
+    for k in out["rbf_kernel"]:
+        if k not in RBF_KERNELS:
+            bad(f"[tuning] rbf_kernel {k!r}; allowed: {list(RBF_KERNELS)}")
+    for x in out["rbf_shape"]:
+        if not (isinstance(x, (int, float)) and x > 0):
+            bad(f"[tuning] rbf_shape {x!r} must be > 0")
+    return out
 
 
 # --------------------------------------------------------------------------- cells
@@ -249,23 +312,40 @@ def _sources(cfg: CompareConfig):
         yield "measured", resolve(bsdf=f)
 
 
-def _slices_cell(cfg, src, n, hv, ref, grid):
-    """(MRE, left out, placement dict) of adaptive slices, or None when n < n0."""
+def _slices_state(cfg, src, n, hv, transform: str, rel):
+    """(placement, final sampler state, value transform) of an adaptive acquisition of n
+    samples on the study's placement table, or None when n < n0."""
     from slicejax import pipeline
     from slicejax.io.tables import placement_for
     from slicejax.slices import Placement
+    from slicejax.transform import TransformSpec
 
     e_s, a_s, _ = placement_for(n, cfg.placement_table)
     pl = Placement(e_s=e_s, a_s=a_s, theta_max=80.0, min_step=0.5, hv=hv)
-    st = pipeline.structure_for(pl)
-    if n < st.n0:
+    if n < pipeline.structure_for(pl).n0:
         return None
-    state = pipeline.simulate(src.brdf, n, pl, pipeline.AlgorithmParams(**cfg.algorithm))
-    mre, left = pipeline.grid_mre(pl, state.measured, state.values, ref, grid, interp=cfg.interp)
-    return mre, left, {"e_s": e_s, "a_s": a_s, "n0": st.n0, "exhausted": bool(state.exhausted)}
+    spec = TransformSpec(transform, rel if rel is not None else DEFAULT_TRANSFORM_REL)
+    state = pipeline.simulate(src.brdf, n, pl, pipeline.AlgorithmParams(**cfg.algorithm), spec)
+    return pl, state, pipeline.value_transform(spec, state.values, np.asarray(state.step_of) == 0)
 
 
-def _baseline_model(cfg, method, src, k):
+def _slices_cell(cfg, src, n, hv, ref, grid, setting: dict):
+    """(MRE, log-RMSE, left out, placement dict) of adaptive slices, or None when n < n0."""
+    from slicejax import pipeline
+    from slicejax.metrics import log_rmse
+
+    r = _slices_state(cfg, src, n, hv, setting["transform"], setting["rel"])
+    if r is None:
+        return None
+    pl, state, tf = r
+    mre, left = pipeline.grid_mre(pl, state.measured, state.values, ref, grid, setting["interp"], tf)
+    dense = pipeline.reconstruct_grid(pl, state.measured, state.values, grid, setting["interp"], tf)
+    lr = log_rmse(ref, dense, grid.theta)
+    n0 = pipeline.structure_for(pl).n0
+    return mre, lr, left, {"e_s": pl.e_s, "a_s": pl.a_s, "n0": n0, "exhausted": bool(state.exhausted)}
+
+
+def _baseline_model(cfg, method, src, k, setting: dict):
     from slicejax.baselines import barycentric, rbf
     from slicejax.baselines.schemes import scheme
     from slicejax.brdf import evaluate
@@ -274,75 +354,118 @@ def _baseline_model(cfg, method, src, k):
     vals = evaluate(src.brdf, sc.pairs()).astype(np.float64)
     if method == "barycentric":
         return barycentric.fit(sc, vals)
-    return rbf.fit(sc, vals, **cfg.rbf)
+    return rbf.fit(sc, vals, **setting)
 
 
-def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> list[dict]:
-    """Compute every (material, method, scheme) cell not already in ``out/cells.jsonl``."""
-    from slicejax.baselines.schemes import scheme
-    from slicejax.grid import Grid
-    from slicejax.io.reference import reference_grid
-
-    out.mkdir(parents=True, exist_ok=True)
-    grid = Grid(cfg.theta_step, cfg.phi_step, 80.0)
-    from slicejax.study.placement import git_commit
-
-    fp = {m: cfg.fingerprint(m) for m in cfg.methods}
-    commit = git_commit()  # the code computing this run's cells (each cell says which)
-    path = out / "cells.jsonl"
+def _journal(path: Path, keep) -> list[dict]:
+    """The cells of a JSONL journal that ``keep`` accepts (a line cut by a kill is dropped:
+    that cell is recomputed)."""
     cells = []
     if path.is_file():
         for line in path.read_text().splitlines():
             try:
                 c = json.loads(line)
             except json.JSONDecodeError:
-                continue  # a line cut by a kill: recomputed
-            if c.get("config") == fp.get(c.get("method")):
+                continue
+            if keep(c):
                 cells.append(c)
+    return cells
+
+
+def material_settings(cfg: CompareConfig, choice: dict | None, kinds: dict[str, str]) -> dict:
+    """{material: {method: setting}}: the fixed settings, or with [tuning] those chosen on
+    the other fold of the material's kind."""
+    from slicejax.study.tuning import folds_of
+
+    out = {}
+    for kind in set(kinds.values()):
+        names = sorted(m for m, k in kinds.items() if k == kind)
+        fold = folds_of(names, cfg.tuning["folds"]) if cfg.tuning else {}
+        for m in names:
+            row = {}
+            for meth in cfg.methods:
+                ch = choice[kind][fold[m]].get(meth) if choice else None
+                row[meth] = ch["setting"] if ch else cfg.fixed_setting(meth)
+            out[m] = row
+    return out
+
+
+def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[list[dict], dict | None]:
+    """Compute every (material, method, scheme) cell not already in ``out/cells.jsonl``,
+    after the tuning cells (``tuning.jsonl``) when the configuration has [tuning]. Returns
+    (cells, choice) with choice the tuning's per-fold settings (None without tuning)."""
+    from slicejax.baselines.schemes import scheme
+    from slicejax.grid import Grid
+    from slicejax.io.reference import reference_grid
+    from slicejax.metrics import log_rmse
+    from slicejax.study.placement import git_commit
+
+    out.mkdir(parents=True, exist_ok=True)
+    grid = Grid(cfg.theta_step, cfg.phi_step, 80.0)
+    sources = list(_sources(cfg))
+    kinds = {src.name: kind for kind, src in sources}
+    choice = None
+    if cfg.tuning:
+        from slicejax.study.tuning import choose, run_tuning
+
+        if progress:
+            _log(f"tuning: {len(sources)} materials, schemes {cfg.tuning['schemes']}, grid "
+                 f"{cfg.tuning['theta_step']:g}/{cfg.tuning['phi_step']:g} deg")
+        choice = choose(cfg, run_tuning(cfg, out, sources, progress), kinds)
+    settings = material_settings(cfg, choice, kinds)
+    commit = git_commit()  # the code computing this run's cells (each cell says which)
+    path = out / "cells.jsonl"
+    fps = {m: {meth: cfg.fingerprint(meth, st) for meth, st in row.items()} for m, row in settings.items()}
+    cells = _journal(path, lambda c: c.get("config") == fps.get(c.get("material"), {}).get(c.get("method")))
     done = {(c["material"], c["method"], c["scheme"]) for c in cells}
     renders = {}
-    names = set()
+    # the table budgets first: an interrupted run has its headline cells
+    order = list(cfg.table_schemes) + [k for k in cfg.schemes if k not in cfg.table_schemes]
     with open(path, "a") as fh:
-        for kind, src in _sources(cfg):
-            names.add(src.name)
-            todo = [(m, k) for m in cfg.methods for k in cfg.schemes if (src.name, m, k) not in done]
+        for kind, src in sources:
+            todo = [(m, k) for k in order for m in cfg.methods if (src.name, m, k) not in done]
             want_render = src.name in cfg.render_materials
             if not todo and not want_render:
                 continue
             ref = reference_grid(src, grid, progress=progress)
             for method, k in todo:
                 n = scheme(k).n
+                setting = settings[src.name][method]
                 t0 = time.perf_counter()
                 extra = {}
                 if method in ("slices", "ref2"):
-                    r = _slices_cell(cfg, src, n, method == "slices", ref, grid)
+                    r = _slices_cell(cfg, src, n, method == "slices", ref, grid, setting)
                     if r is None:
-                        mre, left = math.nan, 0
+                        mre, lr, left = math.nan, math.nan, 0
                         extra = {"note": "n < n0 of the placement"}
                     else:
-                        mre, left, extra = r
+                        mre, lr, left, extra = r
                 else:
-                    mre, left = _baseline_model(cfg, method, src, k).grid_mre(ref, grid)
-                cell = {"config": fp[method], "material": src.name, "kind": kind, "method": method, "scheme": k, "n": n,
-                        "mre_percent": float(mre), "left_out": int(left), "seconds": time.perf_counter() - t0,
-                        "commit": commit, **extra}
+                    model = _baseline_model(cfg, method, src, k, setting)
+                    mre, left = model.grid_mre(ref, grid)
+                    lr = log_rmse(ref, model.grid(grid), grid.theta)
+                cell = {"config": fps[src.name][method], "material": src.name, "kind": kind, "method": method,
+                        "scheme": k, "n": n, "mre_percent": float(mre), "log_rmse": float(lr), "left_out": int(left),
+                        "seconds": time.perf_counter() - t0, "commit": commit, "setting": setting, **extra}
                 fh.write(json.dumps(cell) + "\n")
                 fh.flush()
                 cells.append(cell)
                 if progress:
-                    _log(f"  {src.name}: {method} n={n}: MRE {mre:.3f} % ({cell['seconds']:.1f} s)")
+                    _log(f"  {src.name}: {method} n={n}: MRE {mre:.3f} %, log-RMSE {lr:.4f} "
+                         f"({cell['seconds']:.1f} s)")
             if want_render:
-                renders[src.name] = _render(cfg, src)
+                renders[src.name] = _render(cfg, src, settings[src.name])
             del ref
     # the journal may hold cells of materials, schemes or methods this config no longer has
+    names = set(kinds)
     cells = [c for c in cells if c["material"] in names and c["scheme"] in cfg.schemes and c["method"] in cfg.methods]
     for name, (fig, scores) in renders.items():
         fig.savefig(out / f"fig10_{name}.png", dpi=fig.dpi)
         (out / f"fig10_{name}.json").write_text(json.dumps(scores, indent=1))
-    return cells
+    return cells, choice
 
 
-def _render(cfg: CompareConfig, src):
+def _render(cfg: CompareConfig, src, settings: dict):
     """Fig. 10 for one material: sphere renderings of the reference and each reconstruction
     at the render budget, 10x difference images, Delta E 2000 / PSNR."""
     from slicejax import pipeline
@@ -371,20 +494,17 @@ def _render(cfg: CompareConfig, src):
         if method not in cfg.methods:
             continue
         if method == "slices":
-            from slicejax.io.tables import placement_for
-            from slicejax.slices import Placement
-
-            e_s, a_s, _ = placement_for(n, cfg.placement_table)
-            pl = Placement(e_s=e_s, a_s=a_s, theta_max=80.0, min_step=0.5, hv=True)
-            st = pipeline.structure_for(pl)
-            if n < st.n0:
+            st_ = settings["slices"]
+            r = _slices_state(cfg, src, n, True, st_["transform"], st_["rel"])
+            if r is None:
                 continue
-            state = pipeline.simulate(src.brdf, n, pl, pipeline.AlgorithmParams(**cfg.algorithm))
+            pl, state, tf = r
+            st = pipeline.structure_for(pl)
 
-            def fn(d, st=st, state=state):
-                return reconstruct_at(point_geometry(st, d), state.measured, state.values, cfg.interp)
+            def fn(d, st=st, state=state, tf=tf):
+                return reconstruct_at(point_geometry(st, d), state.measured, state.values, st_["interp"], tf)
         else:
-            fn = _baseline_model(cfg, method, src, cfg.render_scheme)
+            fn = _baseline_model(cfg, method, src, cfg.render_scheme, settings[method])
         img = render_batch(clipped(fn), "sphere", size)
         c = compare(ref, img, scale=10.0)
         refcmp = c
@@ -458,6 +578,7 @@ def summarize(cfg: CompareConfig, cells: list[dict]) -> dict:
             row[meth] = {"n": n_star, "ratio": None if n_star is None else n_star / cfg.reference_n,
                          "reached": n_star is not None}
         out["samples_to_match"][m] = row
+    out["per_budget"] = per_budget(cfg, cells)
     for group in ("all", "simulated", "measured"):
         for meth in cfg.methods:
             if meth == "slices":
@@ -472,6 +593,39 @@ def summarize(cfg: CompareConfig, cells: list[dict]) -> dict:
     return out
 
 
+def per_budget(cfg: CompareConfig, cells: list[dict], folds: dict[str, int] | None = None) -> dict:
+    """Per kind (simulated / measured), table budget and metric: the geometric mean over
+    materials of other / slices and how many materials slices win, for every other method;
+    with ``folds`` also per fold of the materials (their settings tuned on the other fold)."""
+    val = {(c["material"], c["method"], c["scheme"]): c for c in cells}
+    kind = {c["material"]: c["kind"] for c in cells}
+    out: dict = {}
+    for kd in sorted(set(kind.values())):
+        names = sorted(m for m in kind if kind[m] == kd)
+        groups = {"all": names}
+        if folds:
+            for f in sorted(set(folds[m] for m in names)):
+                groups[f"fold{f}"] = [m for m in names if folds[m] == f]
+        for g, ms in groups.items():
+            for k in cfg.table_schemes:
+                for metric in METRICS:
+                    for meth in cfg.methods:
+                        if meth == "slices":
+                            continue
+                        r = []
+                        for m in ms:
+                            a, b = val.get((m, meth, k)), val.get((m, "slices", k))
+                            if a and b and all(math.isfinite(x.get(metric, math.nan)) and x[metric] > 0
+                                               for x in (a, b)):
+                                r.append(a[metric] / b[metric])
+                        if r:
+                            out.setdefault(kd, {}).setdefault(g, {}).setdefault(str(_n_of(k)), {}).setdefault(
+                                metric, {})[f"{meth}/slices"] = {
+                                "geometric_mean": float(np.exp(np.log(r).mean())),
+                                "slices_win": int(sum(x > 1 for x in r)), "materials": len(r)}
+    return out
+
+
 def _n_of(k: int) -> int:
     from slicejax.baselines.schemes import scheme_sizes
 
@@ -479,18 +633,20 @@ def _n_of(k: int) -> int:
     return h * (h + 1) // 2
 
 
-def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str) -> dict:
-    """results.csv, table2.md/.csv, fig8.png, fig9.png, summary.json."""
-    cols = ["material", "kind", "method", "scheme", "n", "mre_percent", "left_out", "seconds", "e_s", "a_s", "n0",
-            "commit"]
+def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str, choice: dict | None = None) -> dict:
+    """results.csv, table2.md/.csv, fig8.png, fig9.png, summary.json, and with tuning
+    tuning.json and fair.md."""
+    cols = ["material", "kind", "method", "scheme", "n", "mre_percent", "log_rmse", "left_out", "seconds", "e_s",
+            "a_s", "n0", "setting", "commit"]
     commits = sorted({c.get("commit", "unknown") for c in cells})
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, cols, extrasaction="ignore")
         w.writeheader()
         for c in sorted(cells, key=lambda c: (c["material"], c["method"], c["n"])):
-            w.writerow(c)
+            w.writerow({**c, "setting": json.dumps(c.get("setting", {}), sort_keys=True)})
     mats = sorted({c["material"] for c in cells}, key=lambda m: ({c["material"]: c["kind"] for c in cells}[m], m))
     mre = {(c["material"], c["method"], c["scheme"]): c["mre_percent"] for c in cells}
+    lrm = {(c["material"], c["method"], c["scheme"]): c.get("log_rmse", math.nan) for c in cells}
     order = [m for m in ("barycentric", "rbf", "ref2", "slices") if m in cfg.methods]
     md = ["| samples | material | " + " | ".join(LABELS[m] for m in order) + " |",
           "|---|---|" + "---|" * len(order)]
@@ -501,11 +657,16 @@ def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str
             for m in mats:
                 v = [mre.get((m, meth, k), math.nan) for meth in order]
                 w.writerow([_n_of(k), m] + [f"{x:.4g}" for x in v])
-                md.append(f"| {_n_of(k):,} | {m} | " + " | ".join(f"{x:.2f}%" for x in v) + " |")
+                lr = [lrm.get((m, meth, k), math.nan) for meth in order]
+                md.append(f"| {_n_of(k):,} | {m} | " + " | ".join(f"{x:.2f}% / {y:.4f}" for x, y in zip(v, lr))
+                          + " |")
     (out / "table2.md").write_text(
-        f"# Table 2: MRE of the compared methods (study `{cfg.name}`)\n\n" + "\n".join(md) + "\n\n"
+        f"# Table 2: MRE / log-RMSE of the compared methods (study `{cfg.name}`)\n\n" + "\n".join(md) + "\n\n"
         f"Grid: theta step {cfg.theta_step:g} deg, phi step {cfg.phi_step:g} deg, theta <= 80 deg.\n"
-        f"Slices and Ref. [2]: interpolation along slices `{cfg.interp}`.\n"
+        "Each cell: the paper's MRE, then the log-RMSE (slicejax.metrics).\n"
+        + ("Settings of slices, Ref. [2] and RBF: chosen per material on the other fold of its kind "
+           "(tuning.json).\n" if choice else f"Slices and Ref. [2]: interpolation along slices `{cfg.interp}`, "
+           f"transform `{cfg.transform}`.\n") +
         f"Command: `{command}` at commit `{', '.join(commits)}` (each cell's commit: `results.csv`).\n")
 
     # Figs. 8 and 9, drawn by slicejax.plotting
@@ -517,8 +678,55 @@ def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str
 
     summary = {"study": cfg.name, "command": command, "commit": ", ".join(commits),
                "slicejax_version": slicejax.__version__, "config": asdict(cfg), **summarize(cfg, cells)}
+    if choice:
+        from slicejax.study.tuning import folds_of
+
+        kinds = {c["material"]: c["kind"] for c in cells}
+        folds = {}
+        for kd in set(kinds.values()):
+            folds.update(folds_of(sorted(m for m in kinds if kinds[m] == kd), cfg.tuning["folds"]))
+        summary["per_budget"] = per_budget(cfg, cells, folds)
+        summary["tuning"] = {kd: {str(f): {"test": v["test"], **{m: {"setting": c["setting"], "score": c["score"]}
+                                                               for m, c in v.items() if m != "test"}}
+                                  for f, v in fs.items()} for kd, fs in choice.items()}
+        (out / "tuning.json").write_text(json.dumps({"command": command, "commit": ", ".join(commits),
+                                                     "tuning": cfg.tuning, "choice": choice}, indent=1))
+        (out / "fair.md").write_text(_fair_md(cfg, summary, command, commits))
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _fair_md(cfg: CompareConfig, summary: dict, command: str, commits) -> str:
+    """The fair comparison's headline table: per kind, fold and table budget, the geometric
+    mean over materials of RBF / slices (MRE and log-RMSE) and how many slices win."""
+    lines = ["# Fair comparison: settings tuned on one fold, scored on the other", "",
+             "Every free setting of slices, Ref. [2] and RBF is chosen on the other fold of the material's "
+             "kind (`tuning.json`: candidates, scores, choices); barycentric interpolation has none. "
+             "Geometric mean over the fold's materials of other / slices (> 1: slices better), and how many "
+             "of them slices win.", ""]
+    pb = summary["per_budget"]
+    meths = [m for m in cfg.methods if m != "slices"]
+    lines.append("| kind | materials | n | " + " | ".join(f"{m}/slices MRE (wins) | {m}/slices log-RMSE (wins)"
+                                                          for m in meths) + " |")
+    lines.append("|---|---|---|" + "---|---|" * len(meths))
+    for kd, groups in pb.items():
+        for g, budgets in groups.items():
+            for n, metrics in budgets.items():
+                cellv = []
+                for m in meths:
+                    for metric in METRICS:
+                        r = metrics.get(metric, {}).get(f"{m}/slices")
+                        cellv.append(f"{r['geometric_mean']:.2f} ({r['slices_win']}/{r['materials']})" if r else "–")
+                lines.append(f"| {kd} | {g} | {int(n):,} | " + " | ".join(cellv) + " |")
+    lines += ["", "Chosen settings (tuned on the other fold):", ""]
+    for kd, fs in summary["tuning"].items():
+        for f, v in fs.items():
+            for m, c in v.items():
+                if m != "test":
+                    lines.append(f"- {kd} fold {f} ({len(v['test'])} materials): {m} "
+                                 f"`{json.dumps(c['setting'], sort_keys=True)}` (tuning score {c['score']:.3g})")
+    lines += ["", f"Command: `{command}` at commit `{', '.join(commits)}`.", ""]
+    return "\n".join(lines)
 
 
 def cmd_compare(args) -> int:
@@ -531,8 +739,8 @@ def cmd_compare(args) -> int:
     t0 = time.perf_counter()
     _log(f"compare {cfg.name}: {len(cfg.materials)} simulated + {len(cfg.bsdf)} measured materials, "
          f"schemes {list(cfg.schemes)}, methods {list(cfg.methods)} -> {out}")
-    cells = run_compare(cfg, out, progress=not getattr(args, "quiet", False))
-    summary = write_outputs(cfg, cells, out, command)
+    cells, choice = run_compare(cfg, out, progress=not getattr(args, "quiet", False))
+    summary = write_outputs(cfg, cells, out, command, choice)
     summary["seconds"] = time.perf_counter() - t0
     if getattr(args, "json", False):
         print(json.dumps({k: summary[k] for k in ("study", "mean_mre_ratio", "samples_ratio", "seconds")}))

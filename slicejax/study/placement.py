@@ -94,6 +94,8 @@ class EvaluationConfig:
         interp: interpolation along slices, "linear" or "pchip".
         theta_step: grid step in theta, degrees (2 in the paper).
         phi_step: grid step in phi, degrees (2 in the paper).
+        transform, transform_rel: the value transform of the sampler's decisions and of
+            the reconstruction (:mod:`slicejax.transform`); "none" is the paper's method.
     """
 
     mode: str = "subset"
@@ -102,6 +104,13 @@ class EvaluationConfig:
     interp: str = "linear"
     theta_step: float = 2.0
     phi_step: float = 2.0
+    transform: str = "none"
+    transform_rel: float = 1e-3
+
+    def spec(self):
+        from slicejax.transform import TransformSpec
+
+        return TransformSpec(self.transform, self.transform_rel)
 
 
 @dataclass(frozen=True)
@@ -151,6 +160,8 @@ class StudyConfig:
         """The resolved configuration as plain JSON-able data (``source`` left out)."""
         d = asdict(self)
         d.pop("source")
+        if d["evaluation"]["transform"] == "none":  # studies from before transforms keep their identity
+            del d["evaluation"]["transform"], d["evaluation"]["transform_rel"]
         return d
 
     def to_json(self) -> str:
@@ -176,7 +187,7 @@ _SCHEMA: dict[str, tuple[str, ...]] = {
     "budgets": ("values", "min", "max", "count"),
     "materials": ("names",),
     "algorithm": ("k", "p1", "p2"),
-    "evaluation": ("mode", "n_points", "seed", "interp", "theta_step", "phi_step"),
+    "evaluation": ("mode", "n_points", "seed", "interp", "theta_step", "phi_step", "transform", "transform_rel"),
     "execution": ("material_batch", "budget_batch", "batching"),
     "figures": ("fig6a_e_s", "fig6b_a_s"),
 }
@@ -326,8 +337,13 @@ def _parse(data: dict, where: str) -> StudyConfig:
     n_grid = (round(theta_max / t_step) + 1) ** 2 * round(360.0 / p_step) ** 2
     n_points = number("evaluation", "n_points", ev.get("n_points", 20000), 2, n_grid, integer=True)
     seed = number("evaluation", "seed", ev.get("seed", 0), 0, integer=True)
+    transform = ev.get("transform", "none")
+    if transform not in ("none", "log"):
+        raise fail(f"evaluation.transform = {transform!r} is not allowed (allowed: none, log)")
+    t_rel = number("evaluation", "transform_rel", ev.get("transform_rel", 1e-3), 0, 1e3, lo_open=True)
     evaluation = EvaluationConfig(mode=mode, n_points=n_points, seed=seed, interp=interp,
-                                  theta_step=t_step, phi_step=p_step)
+                                  theta_step=t_step, phi_step=p_step, transform=transform,
+                                  transform_rel=float(t_rel))
 
     # full mode holds one dense reference (650 MB) at a time: one cell per task by default
     mb = number("execution", "material_batch",
@@ -534,10 +550,12 @@ def _cells(geom, dirs_rad, pg, ref, brdfs, targets, n, *, chunk, interp, batchin
     from jax import lax
 
     from slicejax import pointwise
+    from slicejax.transform import ValueTransform
 
     def one(brdf, ref_m, tg, nn):
         st = _simulate_lazy(geom, dirs_rad, tg, nn, brdf, chunk)
-        rec = pointwise.reconstruct_at(pg, st.measured, st.values, interp)
+        tf = None if geom.transform.kind == "none" else ValueTransform(st.offset, geom.transform.kind)
+        rec = pointwise.reconstruct_at(pg, st.measured, st.values, interp, tf)
         mre, se = _subset_terms(ref_m, rec.astype(ref_m.dtype))
         return mre, se, st.measured.sum(), st.exhausted
 
@@ -553,7 +571,7 @@ def _cells(geom, dirs_rad, pg, ref, brdfs, targets, n, *, chunk, interp, batchin
 
 def _simulate_only(geom, dirs_rad, targets, n, brdf, *, chunk):
     st = _simulate_lazy(geom, dirs_rad, targets, n, brdf, chunk)
-    return st.measured, st.values, st.exhausted
+    return st.measured, st.values, st.exhausted, st.offset
 
 
 EVAL_CHUNK = 2048
@@ -610,7 +628,7 @@ class _StudyContext:
             # one static top-k bound per placement (the largest budget's): one compilation
             # serves all its budgets; results do not depend on the bound (sampling.select_top)
             cap = sampling.batch_cap_for(sampling.schedule(max(feasible), st.n0, **algo), st.n0) if feasible else 1
-            geom = sampling.geometry(st, cap)
+            geom = sampling.geometry(st, cap, cfg.evaluation.spec())
             dtype = jnp.zeros(()).dtype
             dirs = jnp.asarray(np.deg2rad(st.dirs), dtype)
             pg = None
@@ -708,9 +726,14 @@ def _run_task(cfg_json: str, task: Task) -> TaskResult:
                     args = (geom, dirs, jnp.asarray(tg[k]), jnp.asarray(nn[k]), brdf)
                     f, dt = _compiled("simulate", args, dict(chunk=chunk))
                     compile_s += dt
-                    meas, vals, ex = f(*args)
+                    meas, vals, ex, offset = f(*args)
+                    tf = None
+                    if geom.transform.kind != "none":
+                        from slicejax.transform import ValueTransform
+
+                        tf = ValueTransform(offset, geom.transform.kind)
                     mre, _ = pipeline.grid_mre(st.placement, meas, vals, ref, grid,
-                                               cfg.evaluation.interp)
+                                               cfg.evaluation.interp, tf)
                     p = pos_of[m]
                     err[p, k], se[p, k] = mre, 0.0
                     used[p, k], exh[p, k] = int(np.asarray(meas).sum()), bool(ex)
