@@ -8,9 +8,12 @@ steps) serve tests.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from slicejax.errors import check_memory
 
 __all__ = ["Grid", "FULL_GRID"]
 
@@ -25,12 +28,24 @@ class Grid:
     theta_max: float = 80.0
 
     def __post_init__(self):
+        for name in ("theta_step", "phi_step", "theta_max"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ValueError(f"{name} = {v!r} is not a number of degrees")
+            if not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} = {v!r} must be a finite number of degrees > 0")
+        if self.theta_max > 90:
+            raise ValueError(f"theta_max = {self.theta_max:g} must be at most 90 degrees")
         nt = self.theta_max / self.theta_step
         nphi = 360.0 / self.phi_step
         if self.theta_step <= 0 or abs(nt - round(nt)) > 1e-9:
             raise ValueError(f"theta_step = {self.theta_step:g} must divide theta_max = {self.theta_max:g}")
         if self.phi_step <= 0 or abs(nphi - round(nphi)) > 1e-9:
             raise ValueError(f"phi_step = {self.phi_step:g} must divide 360")
+        # the table, its reference and a working copy, float32: refused before any allocation
+        n_values = (nt + 1.0) * (nt + 1.0) * nphi * nphi * 3.0  # float products overflow to inf, not an error
+        check_memory(3 * 4 * n_values, f"the {self.theta_step:g} x {self.phi_step:g} degree grid "
+                     f"({n_values:.3g} values)", "choose larger theta and phi steps")
 
     @property
     def theta(self) -> np.ndarray:

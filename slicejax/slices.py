@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from slicejax.errors import check_memory
+
 __all__ = ["Placement", "SliceStructure", "PlacementError", "elevations", "build_structure"]
 
 
@@ -200,9 +202,40 @@ def _canonical_keys(ti, pi, tv, pv, n_phi: int, n_theta: int) -> np.ndarray:
     return np.minimum(k1, k2)
 
 
-def build_structure(placement: Placement) -> SliceStructure:
-    """Build the slice structure of a placement (host-side, NumPy)."""
+_MAX_LEVELS = 62  # bisections beyond this are far below any gonioreflectometer's precision
+
+
+def structure_nbytes(placement: Placement) -> float:
+    """Estimated peak memory of :func:`build_structure` (the int64 keys of every slice
+    position, their sort and inverse), from the placement alone; inf past ``_MAX_LEVELS``."""
     p = placement
+    a_n = 360.0 / p.a_s
+    e_n = math.ceil(p.theta_max / p.e_s - 1e-12) + 1.0
+
+    def levels(length: float) -> float:
+        lev = 0
+        while length / 2.0**lev >= p.min_step - 1e-12:
+            lev += 1
+            if lev > _MAX_LEVELS:
+                return math.inf
+        return float(lev)
+
+    M_az = 2.0 * a_n * 2.0 ** levels(p.a_s / 2.0)
+    M_h = (e_n - 1.0) * 2.0 ** levels(min(p.e_s, p.theta_max)) + 1.0 if p.hv else 0.0
+    C = 2.0 * a_n * a_n
+    keys = e_n * e_n * 2.0 * a_n * M_az + e_n * C * M_h + e_n * e_n * C
+    return 11.0 * 8.0 * keys  # keys, concatenation, sort, inverse and decoded directions (measured)
+
+
+def build_structure(placement: Placement) -> SliceStructure:
+    """Build the slice structure of a placement (host-side, NumPy).
+
+    Raises:
+        MemoryBoundError: the structure would not fit in this machine's memory.
+    """
+    p = placement
+    check_memory(structure_nbytes(p), f"placement e_s={p.e_s:g}, a_s={p.a_s:g}, "
+                 f"min_step={p.min_step:g}", "choose larger steps (e_s, a_s) or a larger min_step")
     a_n = p.a_n
     elev = elevations(p.e_s, p.theta_max)
     e_n = len(elev)
