@@ -154,10 +154,34 @@ def load_bsdf(path: str | os.PathLike, gamma: float = 0.0) -> RGLMeasured:
             raise BSDFFormatError(
                 f"{path}: field '{name}' has dtype {fields[name].dtype}; expected {dtype}"
             )
+    _check_payloads(path, fields)
     try:
         return RGLMeasured.from_tables(fields, gamma=gamma)
     except ValueError as e:
         raise BSDFFormatError(f"{path}: {e}") from e
+
+
+# Densities cannot be negative; 'rgb' can (out-of-gamut conversions of the spectral data,
+# clamped at evaluation: RGLMeasured), so only its NaN / inf are errors.
+_NON_NEGATIVE = ("ndf", "sigma", "vndf", "luminance")
+
+
+def _check_payloads(path: Path, fields: dict[str, np.ndarray]) -> None:
+    """BSDFFormatError naming the field and its first NaN / inf or negative density."""
+    for name, a in fields.items():
+        if a.dtype.kind != "f":
+            continue
+        bad = ~np.isfinite(a)
+        if name in _NON_NEGATIVE:
+            bad |= a < 0
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            idx = [int(i) for i in np.unravel_index(k, a.shape)] if a.ndim else []
+            what = "non-finite or negative" if name in _NON_NEGATIVE else "non-finite"
+            raise BSDFFormatError(
+                f"{path}: field '{name}'{idx} = {float(a.reshape(-1)[k])!r} is {what} "
+                f"({int(bad.sum())} such entries)"
+            )
 
 
 class _Reader:

@@ -1,12 +1,19 @@
 """Files written atomically: to a temporary name beside the target, then renamed over it
-(``os.replace``), so an interruption leaves the old file or the new one, never a part."""
+(``os.replace``), so an interruption leaves the old file or the new one, never a part; and
+the check every command makes of an output path before doing any work."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-__all__ = ["temp_beside"]
+from slicejax.errors import OneLineError
+
+__all__ = ["OutputPathError", "temp_beside", "check_output", "same_file"]
+
+
+class OutputPathError(OneLineError):
+    """An output path cannot be written, or would overwrite an input."""
 
 
 def temp_beside(path) -> tuple[Path, Path]:
@@ -15,3 +22,51 @@ def temp_beside(path) -> tuple[Path, Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return path, path.with_name(f".{path.name}.tmp{os.getpid()}")
+
+
+def same_file(a, b) -> bool:
+    """Whether two paths name one file: ``os.path.samefile`` when both exist (links, hard
+    links), else the resolved paths."""
+    a, b = Path(a), Path(b)
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return a.resolve() == b.resolve()
+
+
+def check_output(path, inputs=(), name: str = "output", folder: bool = False) -> Path:
+    """Refuse an output path before any work: one that names one of ``inputs`` (paths or
+    ``None``); for a file, one that is a directory or whose parent is missing, not a
+    directory or not writable; for a ``folder`` (created with its parents), one whose
+    nearest existing ancestor is a file or not writable. ``name`` says which option it came
+    from in the message."""
+    p = Path(path)
+    where = f"{name} {path}"
+    if not str(path).strip():
+        raise OutputPathError(f"{name}: empty path")
+    for src in inputs:
+        if src is not None and str(src) and same_file(p, src):
+            raise OutputPathError(f"{where}: is also an input ({src}); writing it would overwrite it")
+    if folder:  # created with its parents: the nearest existing ancestor must be a writable folder
+        q = p
+        while not q.exists() and q != q.parent:
+            q = q.parent
+        if not q.is_dir():
+            raise OutputPathError(f"{where}: {q} exists and is not a directory")
+        if not os.access(q, os.W_OK | os.X_OK):
+            raise OutputPathError(f"{where}: folder {q} is not writable")
+        return p
+    if p.is_dir():
+        raise OutputPathError(f"{where}: is a directory; give a file name")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.exists():
+        raise OutputPathError(f"{where}: folder {parent} does not exist")
+    if not parent.is_dir():
+        raise OutputPathError(f"{where}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputPathError(f"{where}: folder {parent} is not writable")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise OutputPathError(f"{where}: file is not writable")
+    return p

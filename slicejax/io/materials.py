@@ -106,6 +106,8 @@ def load_material_file(path: str | os.PathLike) -> MaterialSpec:
         MaterialError: one line `FILE: problem`, naming the key and the allowed range.
     """
     path = Path(path)
+    if path.is_dir():
+        raise MaterialError(f"{path}: is a directory, expected a material .toml file")
     try:
         with path.open("rb") as f:
             data = tomllib.load(f)
@@ -113,6 +115,8 @@ def load_material_file(path: str | os.PathLike) -> MaterialSpec:
         raise MaterialError(f"{path}: cannot read: {e.strerror or e}") from None
     except tomllib.TOMLDecodeError as e:
         raise MaterialError(f"{path}: invalid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise MaterialError(f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r})") from None
 
     def fail(msg: str) -> MaterialError:
         return MaterialError(f"{path}: {msg}")

@@ -33,7 +33,8 @@ import slicejax
 from slicejax.grid import Grid
 from slicejax.io.files import temp_beside
 
-__all__ = ["RunFormatError", "Run", "write_run", "read_run", "write_brdf", "read_brdf", "decode_attrs", "open_format"]
+__all__ = ["RunFormatError", "Run", "write_run", "read_run", "write_brdf", "read_brdf", "decode_attrs", "open_format",
+           "run_placement", "brdf_grid"]
 
 RUN_FORMAT = "slicejax-run"
 BRDF_FORMAT = "slicejax-brdf"
@@ -50,6 +51,7 @@ class Run:
     values: np.ndarray
     step: np.ndarray
     attrs: dict
+    placement: object = None  # the validated slicejax.slices.Placement of attrs["placement"]
 
 
 def _attrs_out(f, attrs: dict):
@@ -98,39 +100,116 @@ def open_format(path, fmt: str, version: int = FORMAT_VERSION, error: type[Excep
     ``format_version`` attributes; ``error`` (one line naming the file) when it is missing,
     not HDF5, or another format or version."""
     p = Path(path)
+    if p.is_dir():
+        raise error(f"{path}: is a directory, expected a {fmt} file")
     if not p.is_file():
         raise error(f"{path}: no such file")
     try:
         f = h5py.File(p, "r")
     except OSError as e:
         raise error(f"{path}: not an HDF5 file ({e.__class__.__name__})") from None
-    got = f.attrs.get("format")
+    try:
+        got = f.attrs.get("format")
+        ver = f.attrs.get("format_version", -1)
+    except OSError as e:  # a damaged attribute table
+        f.close()
+        raise error(f"{path}: unreadable attributes ({e.__class__.__name__})") from None
     got = got.decode() if isinstance(got, bytes) else got
     if got != fmt:
         f.close()
         raise error(f"{path}: format attribute is {got!r}, expected {fmt!r}")
-    ver = int(f.attrs.get("format_version", -1))
+    if isinstance(ver, (bool, np.bool_)) or not isinstance(ver, (int, np.integer)):
+        f.close()
+        raise error(f"{path}: format_version attribute is {ver!r}, expected the integer {version}")
+    ver = int(ver)
     if ver != version:
         f.close()
         raise error(f"{path}: format_version {ver}, this slicejax reads {version}")
     return f
 
 
-def read_run(path) -> Run:
-    with open_format(path, RUN_FORMAT) as f:
+def _first_bad(path, name: str, a: np.ndarray, negative: bool) -> None:
+    """RunFormatError naming the first NaN / inf (or, with ``negative``, negative) entry."""
+    bad = ~np.isfinite(a)
+    if negative:
+        bad |= a < 0
+    if bad.any():
+        idx = tuple(int(i) for i in np.unravel_index(int(np.flatnonzero(bad)[0]), a.shape))
+        what = "non-finite or negative" if negative else "non-finite"
+        raise RunFormatError(f"{path}: {name}{list(idx)} = {float(a[idx])!r} is {what} "
+                             f"({int(bad.sum())} such entries)")
+
+
+def _dataset(path, f, name: str) -> np.ndarray:
+    """A numeric dataset read whole; RunFormatError when missing, not a dataset, not
+    numbers, or unreadable (a truncated file)."""
+    try:
+        ds = f[name]
+    except KeyError:
+        raise RunFormatError(f"{path}: missing dataset /{name}") from None
+    if not isinstance(ds, h5py.Dataset):
+        raise RunFormatError(f"{path}: /{name} is not a dataset")
+    if ds.dtype.kind not in "iuf":
+        raise RunFormatError(f"{path}: /{name} has dtype {ds.dtype}, expected numbers")
+    try:
+        return ds[...]
+    except (OSError, ValueError) as e:
+        raise RunFormatError(f"{path}: /{name} is unreadable ({e.__class__.__name__}: "
+                             f"{' '.join(str(e).split())[:80]})") from None
+
+
+def _decoded(path, f) -> dict:
+    try:
+        return decode_attrs(f.attrs)
+    except (OSError, UnicodeDecodeError) as e:
+        raise RunFormatError(f"{path}: unreadable attributes ({e.__class__.__name__})") from None
+
+
+def _json_attr(path, attrs: dict, name: str) -> dict:
+    """A JSON-object attribute; RunFormatError naming file and attribute otherwise."""
+    if name not in attrs:
+        raise RunFormatError(f"{path}: no {name} attribute")
+    v = attrs[name]
+    if isinstance(v, str):
         try:
-            g = f["samples"]
-            d, v, s = g["directions"][...], g["values"][...], g["step"][...]
-        except KeyError as e:
-            raise RunFormatError(f"{path}: missing dataset {e}") from None
-        attrs = decode_attrs(f.attrs)
+            v = json.loads(v)
+        except json.JSONDecodeError as e:
+            raise RunFormatError(f"{path}: {name} attribute is not valid JSON ({e.msg}, "
+                                 f"column {e.colno})") from None
+    if not isinstance(v, dict):
+        raise RunFormatError(f"{path}: {name} attribute is {v!r}, expected a JSON object")
+    return v
+
+
+def run_placement(path, attrs: dict):
+    """The :class:`~slicejax.slices.Placement` of a run's ``placement`` attribute;
+    RunFormatError naming file and attribute when it is missing or invalid."""
+    from slicejax.slices import Placement
+
+    pl = _json_attr(path, attrs, "placement")
+    try:
+        return Placement(**pl)
+    except (TypeError, ValueError) as e:
+        raise RunFormatError(f"{path}: placement attribute {json.dumps(pl)[:120]} is invalid "
+                             f"({' '.join(str(e).split())})") from None
+
+
+def read_run(path) -> Run:
+    """A measurement table, validated: shapes, finite directions, finite non-negative
+    values and a valid placement attribute (RunFormatError naming the file otherwise)."""
+    with open_format(path, RUN_FORMAT) as f:
+        d = _dataset(path, f, "samples/directions")
+        v = _dataset(path, f, "samples/values")
+        s = _dataset(path, f, "samples/step")
+        attrs = _decoded(path, f)
     if d.ndim != 2 or d.shape[1] != 4 or v.shape != (len(d), 3) or s.shape != (len(d),):
         raise RunFormatError(
             f"{path}: /samples shapes {d.shape}, {v.shape}, {s.shape}; expected (N,4), (N,3), (N,)"
         )
-    if "placement" not in attrs:
-        raise RunFormatError(f"{path}: no placement attribute")
-    return Run(d, v, s, attrs)
+    _first_bad(path, "/samples/directions", d, negative=False)
+    _first_bad(path, "/samples/values", v, negative=True)
+    placement = run_placement(path, attrs)
+    return Run(d, v, s, attrs, placement)
 
 
 def write_brdf(path, brdf: np.ndarray, grid: Grid, attrs: dict) -> Path:
@@ -153,10 +232,33 @@ def write_brdf(path, brdf: np.ndarray, grid: Grid, attrs: dict) -> Path:
     return path
 
 
-def read_brdf(path) -> tuple[np.ndarray, Grid, dict]:
+def _brdf_grid(path, f, attrs: dict) -> Grid:
+    g = _json_attr(path, attrs, "grid")
+    try:
+        grid = Grid(**g)
+    except (TypeError, ValueError) as e:
+        raise RunFormatError(f"{path}: grid attribute {json.dumps(g)[:120]} is invalid "
+                             f"({' '.join(str(e).split())})") from None
+    ds = f.get("brdf")
+    if not isinstance(ds, h5py.Dataset):
+        raise RunFormatError(f"{path}: missing dataset /brdf")
+    if tuple(ds.shape) != grid.shape:
+        raise RunFormatError(f"{path}: /brdf has shape {tuple(ds.shape)}, its grid attribute says {grid.shape}")
+    return grid
+
+
+def brdf_grid(path) -> Grid:
+    """The validated grid of a BRDF.h5 (attributes and the shape of /brdf; no data read)."""
     with open_format(path, BRDF_FORMAT) as f:
-        data = f["brdf"][...]
-        attrs = decode_attrs(f.attrs)
-    g = attrs.get("grid", {})
-    grid = Grid(**g) if isinstance(g, dict) else Grid()
+        return _brdf_grid(path, f, _decoded(path, f))
+
+
+def read_brdf(path) -> tuple[np.ndarray, Grid, dict]:
+    """A dense BRDF, validated: format, grid attribute matching /brdf, finite non-negative
+    values (RunFormatError naming the file and the first bad entry otherwise)."""
+    with open_format(path, BRDF_FORMAT) as f:
+        attrs = _decoded(path, f)
+        grid = _brdf_grid(path, f, attrs)
+        data = _dataset(path, f, "brdf")
+    _first_bad(path, "/brdf", data, negative=True)
     return data, grid, attrs

@@ -34,7 +34,7 @@ def _num(path, i, key, v) -> float:
         x = float(v)
     except (TypeError, ValueError):
         raise TableError(f"{path}: row {i + 1}: {key} = {v!r} is not a number") from None
-    if not x > 0:
+    if not x > 0 or (key != "n_max" and not x < float("inf")):
         raise TableError(f"{path}: row {i + 1}: {key} = {v!r} must be > 0")
     return x
 
@@ -42,18 +42,28 @@ def _num(path, i, key, v) -> float:
 def load_table(path=None) -> list[tuple[float, float, float]]:
     """Rows (n_max, e_s, a_s), n_max ascending."""
     path = Path(path) if path else default_table_path()
+    if path.is_dir():
+        raise TableError(f"{path}: is a directory, expected a placement table (CSV or TOML)")
     if not path.is_file():
-        raise TableError(f"--table {path}: no such file")
+        raise TableError(f"{path}: no such file")
     try:
         if path.suffix == ".toml":
-            rows = tomllib.loads(path.read_text())["rows"]
+            rows = tomllib.loads(path.read_text(encoding="utf-8"))["rows"]
         else:
-            with open(path, newline="") as f:
+            with open(path, newline="", encoding="utf-8") as f:
                 rows = [r for r in csv.DictReader(f)]
-    except (tomllib.TOMLDecodeError, KeyError, csv.Error, UnicodeDecodeError) as e:
+    except UnicodeDecodeError as e:
+        raise TableError(f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r})") from None
+    except (tomllib.TOMLDecodeError, KeyError, csv.Error) as e:
         raise TableError(f"{path}: not a placement table ({e.__class__.__name__}: {e})") from None
+    except OSError as e:
+        raise TableError(f"{path}: cannot read ({e.strerror or e})") from None
+    if not isinstance(rows, list):
+        raise TableError(f"{path}: rows = {rows!r:.60} must be a list of tables {{n_max, e_s, a_s}}")
     out = []
     for i, r in enumerate(rows):
+        if not isinstance(r, dict):
+            raise TableError(f"{path}: row {i + 1} = {r!r:.60} must be a table {{n_max, e_s, a_s}}")
         missing = [k for k in ("n_max", "e_s", "a_s") if k not in r]
         if missing:
             raise TableError(f"{path}: row {i + 1}: missing {', '.join(missing)}")
