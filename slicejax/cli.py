@@ -28,6 +28,18 @@ class UserError(Exception):
     """Bad input: reported as one line, exit status 2."""
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (exit status 2), like every
+    other bad input, instead of a usage block; ``--help`` still prints the usage."""
+
+    def error(self, message: str):
+        msg = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {msg} (see {self.prog} --help)\n")
+
+
+MAX_BATCHES = 100  # p1 + p2: each batch is a pass over every slice (the paper uses 10)
+
+
 def _user_errors() -> tuple[type[BaseException], ...]:
     from slicejax.errors import OneLineError  # MaterialError, StudyConfigError, ...
     from slicejax.io.bsdf import BSDFFormatError
@@ -119,30 +131,54 @@ def cmd_slices(args) -> int:
     return 0
 
 
+def _number(x: str) -> float | None:
+    try:
+        return float(x)
+    except ValueError:
+        return None
+
+
 def _read_dirs_csv(path: str) -> np.ndarray:
     p = Path(path)
+    if p.is_dir():
+        raise UserError(f"{path}: is a directory, expected a CSV file of direction pairs")
     if not p.is_file():
         raise UserError(f"{path}: no such file")
     rows = []
-    with open(p, newline="") as f:
-        for i, row in enumerate(csv.reader(f)):
-            if not row or row[0].strip().startswith("#"):
-                continue
-            try:
-                vals = [float(x) for x in row]
-            except ValueError:
-                if i == 0:
-                    continue  # a header line
-                raise UserError(f"{path}: line {i + 1}: {row!r} is not four numbers") from None
-            if len(vals) != 4:
-                raise UserError(
-                    f"{path}: line {i + 1} has {len(vals)} values, expected 4 "
-                    "(theta_i, phi_i, theta_v, phi_v in degrees)"
-                )
-            rows.append(vals)
+    try:
+        with open(p, newline="", encoding="utf-8") as f:
+            lines = list(csv.reader(f))
+    except UnicodeDecodeError as e:
+        raise UserError(f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r})") from None
+    except csv.Error as e:
+        raise UserError(f"{path}: not a CSV file ({e})") from None
+    except OSError as e:
+        raise UserError(f"{path}: cannot read ({e.strerror or e})") from None
+    first = True
+    for i, row in enumerate(lines):
+        if not row or row[0].strip().startswith("#"):
+            continue
+        vals = [_number(x) for x in row]
+        # a header is the first line, of four names; anything else unparseable is bad data
+        if first and len(row) == 4 and all(v is None for v in vals):
+            first = False
+            continue
+        first = False
+        if any(v is None for v in vals):
+            raise UserError(f"{path}: line {i + 1}: {','.join(row)[:80]!r} is not four numbers "
+                            "(theta_i, phi_i, theta_v, phi_v in degrees)")
+        if len(vals) != 4:
+            raise UserError(
+                f"{path}: line {i + 1} has {len(vals)} values, expected 4 "
+                "(theta_i, phi_i, theta_v, phi_v in degrees)"
+            )
+        rows.append(vals)
+    if not rows:
+        raise UserError(f"{path}: no direction pairs (one row per pair: theta_i, phi_i, theta_v, phi_v)")
     d = np.asarray(rows, np.float64).reshape(-1, 4)
-    if not np.all(np.isfinite(d)):
-        raise UserError(f"{path}: non-finite direction")
+    bad = np.flatnonzero(~np.isfinite(d).all(1))
+    if len(bad):
+        raise UserError(f"{path}: row {bad[0] + 1}: {d[bad[0]].tolist()} is not finite")
     bad = np.flatnonzero((d[:, [0, 2]] < 0).any(1) | (d[:, [0, 2]] > 90).any(1))
     if len(bad):
         raise UserError(f"{path}: row {bad[0] + 1}: theta {d[bad[0], [0, 2]].tolist()} outside [0, 90] degrees")
@@ -154,6 +190,10 @@ def _brdf_lookup(path: str, dirs: np.ndarray) -> np.ndarray:
     from slicejax.io.runs import read_brdf
 
     data, grid, _ = read_brdf(path)
+    beyond = int((dirs[:, [0, 2]] > grid.theta_max + 1e-9).any(1).sum())
+    if beyond:
+        _log(f"warning: {beyond} direction pair(s) have theta beyond {path}'s theta_max = "
+             f"{grid.theta_max:g} deg; they take the values at theta_max")
     th, ph = grid.theta_step, grid.phi_step
     G, N = len(grid.theta), len(grid.phi)
     ti = np.clip(dirs[:, 0] / th, 0, G - 1)
@@ -203,15 +243,56 @@ def _check_n(n: int) -> int:
     return n
 
 
+def _check_algorithm(args) -> None:
+    """Algorithm 1's parameters, bounded so the schedule stays small."""
+    if not 0.0 < args.k <= 1.0:  # NaN fails too
+        raise UserError(f"--k {args.k:g}: must be in (0, 1] (the share of n - n0 given to the p1 batches)")
+    for name, v in (("--p1", args.p1), ("--p2", args.p2)):
+        if not 0 <= v <= MAX_BATCHES:
+            raise UserError(f"{name} {v}: must be in 0..{MAX_BATCHES} (batches of Algorithm 1)")
+    if not 1 <= args.p1 + args.p2 <= MAX_BATCHES:
+        raise UserError(f"--p1 {args.p1} + --p2 {args.p2} must be in 1..{MAX_BATCHES} batches")
+
+
+def _check_capacity(n: int, st) -> None:
+    """A budget beyond the placement's distinct samples cannot be met (and would wrap int32)."""
+    p = st.placement
+    if n > st.n_samples:
+        raise UserError(
+            f"--n {n} is more than the {st.n_samples} distinct samples placement e_s={p.e_s:g}, "
+            f"a_s={p.a_s:g}, min_step={p.min_step:g} can reach; choose n <= {st.n_samples} or a "
+            "denser placement"
+        )
+
+
+def _exhausted_note(n: int, got: int, st, state, algo) -> str:
+    """Why the sampler stopped short of n: no slice interval left to split, or the top-up
+    batches after the schedule ran out (sampling.MAX_EXTRA_ITERATIONS)."""
+    from slicejax.sampling import MAX_EXTRA_ITERATIONS
+
+    P = algo.p1 + algo.p2
+    if int(state.it) > P + MAX_EXTRA_ITERATIONS:
+        return (f"the sampler stopped at {got} of n={n} samples: the {P} scheduled batches and "
+                f"{MAX_EXTRA_ITERATIONS} top-up batches did not reach n")
+    return (f"no candidate left after {got} of n={n} samples: every slice interval of the "
+            f"{st.n_samples} reachable samples is measured or shorter than min_step = "
+            f"{st.placement.min_step:g} deg")
+
+
 def cmd_simulate(args) -> int:
     from slicejax import pipeline
+    from slicejax.io.files import check_output
     from slicejax.io.reference import prepared_reference
     from slicejax.io.runs import write_run
     from slicejax.io.sources import resolve
 
     t0 = time.perf_counter()
     n = _check_n(args.n)
+    _check_algorithm(args)
     src = resolve(args.material, args.bsdf)
+    if args.out:
+        check_output(args.out, (src.path, args.table), "--out")
+    grid = None if args.no_mre else _grid(args, args.theta_max)  # bad input fails first
     placement, table = _placement(args, n)
     algo = pipeline.AlgorithmParams(args.k, args.p1, args.p2)
     st = pipeline.structure_for(placement)
@@ -220,9 +301,9 @@ def cmd_simulate(args) -> int:
             f"--n {n} is smaller than n0 = {st.n0} (the slice intersections of e_s="
             f"{placement.e_s:g}, a_s={placement.a_s:g}); choose n >= {st.n0} or a sparser placement"
         )
+    _check_capacity(n, st)
     _log(f"simulate {src.name}: n={n}, e_s={placement.e_s:g}, a_s={placement.a_s:g}, "
          f"n0={st.n0}" + (f" (placement from {table})" if table else ""))
-    grid = None if args.no_mre else _grid(args, placement.theta_max)  # bad input fails first
     state = pipeline.simulate(src.brdf, n, placement, algo)
     dirs, vals, step = pipeline.samples(st, state)
     t_acq = time.perf_counter() - t0
@@ -233,7 +314,7 @@ def cmd_simulate(args) -> int:
         "method": "ref2" if args.ref2 else "slices", "exhausted": bool(state.exhausted),
     }
     if bool(state.exhausted):
-        _log(f"  note: no candidate left after {len(dirs)} samples; the placement cannot hold n={n}")
+        _log(f"  note: {_exhausted_note(n, len(dirs), st, state, algo)}")
     if args.out:
         attrs = {"placement": placement.__dict__, "algorithm": {"n": n, **algo.to_dict()},
                  "source": src.name, "source_path": src.path, "interp": args.interp,
@@ -258,16 +339,17 @@ def cmd_simulate(args) -> int:
 
 def cmd_reconstruct(args) -> int:
     from slicejax import pipeline
+    from slicejax.io.files import check_output
     from slicejax.io.runs import read_run, write_brdf
-    from slicejax.slices import Placement
 
     t0 = time.perf_counter()
+    check_output(args.out, (args.run,), "--out")
     run = read_run(args.run)
-    pl = run.attrs["placement"]
-    try:
-        placement = Placement(**pl)
-    except TypeError as e:
-        raise UserError(f"{args.run}: placement attribute {pl!r} is invalid ({e})") from None
+    placement = run.placement
+    grid = _grid(args, placement.theta_max)
+    if args.interp is None and run.attrs.get("interp", DEFAULT_INTERP) not in INTERPOLATIONS:
+        raise UserError(f"{args.run}: interp attribute {run.attrs['interp']!r} is not one of "
+                        f"{', '.join(INTERPOLATIONS)} (or give --interp)")
     st = pipeline.structure_for(placement)
     try:
         measured, values = pipeline.state_from_samples(st, run.directions, run.values)
@@ -275,7 +357,6 @@ def cmd_reconstruct(args) -> int:
         raise UserError(f"{args.run}: {e}") from None
     interp = args.interp or run.attrs.get("interp", DEFAULT_INTERP)
     _log(f"reconstruct {args.run}: {len(run.directions)} samples, interp {interp}")
-    grid = _grid(args, placement.theta_max)
     brdf = pipeline.reconstruct_grid(placement, measured, values, grid, interp)
     write_brdf(args.out, brdf, grid, {"run": str(args.run), "interp": interp,
                                           "placement": placement.__dict__,
@@ -313,7 +394,7 @@ def _grid(args, theta_max: float):
     try:
         return Grid(args.theta_step, args.phi_step, theta_max)
     except ValueError as e:
-        raise UserError(str(e)) from None
+        raise UserError(f"evaluation grid: {e}") from None
 
 
 def _add_source(p) -> None:
@@ -323,7 +404,7 @@ def _add_source(p) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = OneLineParser(
         prog="slicejax",
         description="Adaptive slices for acquisition of anisotropic BRDF (Vavra & Filip 2017).",
     )

@@ -66,7 +66,7 @@ def cmd_baseline(args) -> int:
     import json
 
     from slicejax.baselines import barycentric, rbf
-    from slicejax.baselines.schemes import N_SCHEMES, THETA_MAX, nearest_scheme, scheme
+    from slicejax.baselines.schemes import N_SCHEMES, THETA_MAX, nearest_scheme, scheme, scheme_sizes
     from slicejax.brdf import evaluate
     from slicejax.cli import UserError
     from slicejax.grid import Grid
@@ -81,8 +81,8 @@ def cmd_baseline(args) -> int:
             raise UserError(f"--kernel {args.kernel!r}: choose one of {', '.join(rbf.KERNELS)}")
         if args.transform not in rbf.TRANSFORMS:
             raise UserError(f"--transform {args.transform!r}: choose one of {', '.join(rbf.TRANSFORMS)}")
-        if not args.shape > 0:
-            raise UserError(f"--shape {args.shape:g}: must be > 0")
+        if not 0 < args.shape < float("inf"):
+            raise UserError(f"--shape {args.shape:g}: must be a finite number > 0")
     if args.scheme is not None:
         if not 1 <= args.scheme <= N_SCHEMES:
             raise UserError(f"--scheme {args.scheme}: schemes are numbered 1..{N_SCHEMES}")
@@ -90,6 +90,11 @@ def cmd_baseline(args) -> int:
     else:
         if args.n <= 0:
             raise UserError(f"--n {args.n}: the budget must be a positive number of samples")
+        H = scheme_sizes()[-1]
+        largest = H * (H + 1) // 2
+        if args.n > largest:
+            raise UserError(f"--n {args.n}: more than the {largest} samples of the largest uniform "
+                            f"scheme ({N_SCHEMES})")
         k = nearest_scheme(args.n)
     try:
         grid = Grid(args.theta_step, args.phi_step, THETA_MAX)

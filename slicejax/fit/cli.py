@@ -66,12 +66,42 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_fit)
 
 
-def _positive(name: str, v: int, zero_ok: bool = False) -> int:
+# Upper bounds of the counts: beyond them a fit takes hours or more memory than a machine has.
+MAX_POINTS = 1 << 24
+MAX_LOBES = 8
+MAX_STARTS = 1000
+MAX_LM_STEPS = 100_000
+MAX_MCMC_STEPS = 1_000_000
+MAX_WALKERS = 10_000
+
+
+def _positive(name: str, v: int, zero_ok: bool = False, most: int | None = None) -> int:
     from slicejax.cli import UserError
 
     if v < 0 or (v == 0 and not zero_ok):
         raise UserError(f"{name} {v} must be {'>= 0' if zero_ok else 'a positive integer'}")
+    if most is not None and v > most:
+        raise UserError(f"{name} {v} must be at most {most}")
     return v
+
+
+def _check_outputs(args) -> None:
+    """--out, its chains file and --corner: writable and none of them an input."""
+    from slicejax.cli import UserError
+    from slicejax.fit import io as fio
+    from slicejax.io.files import check_output, same_file
+
+    inputs = (args.input, args.bsdf, args.material)
+    if args.out:
+        if not str(args.out).endswith(".h5"):
+            raise UserError(f"--out {args.out}: a fit is written as an .h5 file")
+        check_output(args.out, inputs, "--out")
+        if args.mcmc:
+            check_output(fio.chains_path(args.out), inputs, "--out (its chains file)")
+    if args.corner:
+        check_output(args.corner, inputs, "--corner")
+        if args.out and same_file(args.corner, args.out):
+            raise UserError(f"--corner {args.corner}: is also --out")
 
 
 def _load_samples(args):
@@ -101,17 +131,21 @@ def _load_samples(args):
                 _log(f"  {len(d)} samples; fitting a seeded subset of {args.points} (--points)")
                 d, v = d[keep], v[keep]
             return d, v, {"kind": "run", "path": str(args.input), "name": str(run.attrs.get("source", ""))}, None
+        from slicejax.io.runs import brdf_grid
+
+        brdf_grid(args.input)  # attributes and /brdf shape, one line naming the file
         try:
             grid = fio.dense_grid(args.input)
         except fio.FitFormatError as e:
             raise UserError(str(e)) from None
         idx = _points.grid_points(grid, args.points, seed=rng_seed)
         d = _points.grid_directions(grid, idx)
-        v = fio.read_grid_points(args.input, idx)
+        v = _checked(args.input, idx, fio.read_grid_points(args.input, idx))
         hold = None
         if args.holdout:
             hidx = _points.grid_points(grid, args.holdout, seed=rng_seed + 1, specular_fraction=0.0)
-            hold = (_points.grid_directions(grid, hidx), fio.read_grid_points(args.input, hidx))
+            hold = (_points.grid_directions(grid, hidx), _checked(args.input, hidx,
+                                                                 fio.read_grid_points(args.input, hidx)))
         return d, v, {"kind": "brdf", "path": str(args.input), "grid": grid.to_dict()}, hold
     from slicejax.io.sources import resolve
 
@@ -125,6 +159,19 @@ def _load_samples(args):
         hd = _points.grid_directions(FULL_GRID, hidx)
         hold = (hd, evaluate(src.brdf, hd).astype(np.float64))
     return d, v, {"kind": src.kind, "path": src.path, "name": src.name, "fingerprint": src.fingerprint}, hold
+
+
+def _checked(path, idx, v):
+    """The values read at grid nodes: a NaN / inf / negative one is an error naming the file
+    and the node (the dense file is not read whole, only where the fit looks)."""
+    from slicejax.cli import UserError
+
+    bad = ~np.isfinite(v) | (v < 0)
+    if bad.any():
+        r, c = (int(x) for x in np.argwhere(bad)[0])
+        raise UserError(f"{path}: /brdf{[int(x) for x in idx[r]] + [c]} = {float(v[r, c])!r} is "
+                        f"non-finite or negative")
+    return v
 
 
 def _holdout_mre(brdf, hold) -> dict:
@@ -155,18 +202,28 @@ def cmd_fit(args) -> int:
     from slicejax.fit import FitInputError, fit, layout_for, prepare_data
 
     t0 = time.perf_counter()
+    if args.lobes > MAX_LOBES:
+        raise UserError(f"--lobes {args.lobes} must be at most {MAX_LOBES}")
+    if not np.isfinite(args.gamma_deg):
+        raise UserError(f"--gamma {args.gamma_deg:g}: must be a finite number of degrees")
     try:  # options first: a bad --model fails before any file is read
         layout_for(args.model, args.lobes, args.shared_shape, args.free_gamma, args.gamma_deg)
     except FitInputError as e:
         raise UserError(str(e)) from None
-    _positive("--points", args.points)
-    _positive("--holdout", args.holdout, zero_ok=True)
-    _positive("--starts", args.starts)
-    _positive("--max-steps", args.max_steps)
+    _positive("--points", args.points, most=MAX_POINTS)
+    _positive("--holdout", args.holdout, zero_ok=True, most=MAX_POINTS)
+    _positive("--starts", args.starts, most=MAX_STARTS)
+    _positive("--max-steps", args.max_steps, most=MAX_LM_STEPS)
+    _positive("--seed", args.seed, zero_ok=True, most=2**32 - 2)
     if args.mcmc:
-        _positive("--steps", args.steps)
+        _positive("--steps", args.steps, most=MAX_MCMC_STEPS)
+        if args.walkers is not None:
+            _positive("--walkers", args.walkers, most=MAX_WALKERS)
+        if args.burn is not None and not 0 <= args.burn < args.steps:
+            raise UserError(f"--burn {args.burn} must be in [0, --steps {args.steps})")
     elif args.corner:
         raise UserError("--corner needs --mcmc")
+    _check_outputs(args)
     d, v, source, hold = _load_samples(args)
     where = source.get("path") or "input"
     try:  # validate before the progress line, so bad data give exactly one line on stderr

@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from slicejax.io.files import temp_beside
+from slicejax.io.files import check_output, temp_beside
 
 __all__ = ["register", "cmd_render", "load_brdf"]
 
@@ -62,8 +62,11 @@ def cmd_render(args) -> int:
         raise UserError(f"--size {args.size}: must be between 16 and {MAX_SIZE} pixels")
     if not 0.0 <= args.patch_theta < 90.0:
         raise UserError(f"--patch-theta {args.patch_theta:g}: must be in [0, 90) degrees")
-    if args.scale <= 0:
-        raise UserError(f"--scale {args.scale:g}: must be > 0")
+    if not 0 < args.scale < float("inf"):
+        raise UserError(f"--scale {args.scale:g}: must be a finite number > 0")
+    if not 0.0 <= args.background <= 1.0:
+        raise UserError(f"--background {args.background:g}: must be a display value in [0, 1]")
+    check_output(out, (args.brdf, args.material, args.bsdf, args.reference), "--out")
     if args.brdf is not None:
         if Path(args.brdf).suffix.lower() not in (".h5", ".hdf5"):
             raise UserError(f"{args.brdf}: expected a dense BRDF .h5 file (or use --material / --bsdf)")

@@ -4,12 +4,19 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tomllib
+from pathlib import Path
 
 __all__ = ["main"]
 
+MAX_REPEAT = 100  # timed repetitions of the benchmark
+MAX_BUDGET = 2**31 - 1  # the sampler counts samples in int32
+
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m slicejax.study",
+    from slicejax.cli import OneLineParser
+
+    ap = OneLineParser(prog="python -m slicejax.study",
                                  description="slicejax studies and benchmarks")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
     p = sub.add_parser("bench", help="performance benchmark, reported as ratios against "
@@ -87,6 +94,55 @@ def _compare(args) -> int:
     return cmd_compare(args)
 
 
+class _ArgError(Exception):
+    """A study argument that is bad before any work (one line, exit status 2)."""
+
+
+def _check_toml(path, name: str) -> None:
+    """A configuration file that exists, is UTF-8 and parses as TOML (the study's own loader
+    then checks its keys); one line naming the file otherwise."""
+    p = Path(path)
+    if p.is_dir():
+        raise _ArgError(f"{name} {path}: is a directory, expected a TOML file")
+    if not p.is_file():
+        raise _ArgError(f"{name} {path}: no such file")
+    try:
+        tomllib.loads(p.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise _ArgError(f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise _ArgError(f"{path}: invalid TOML: {e}") from None
+    except OSError as e:
+        raise _ArgError(f"{name} {path}: cannot read ({e.strerror or e})") from None
+
+
+def _check_args(args) -> None:
+    """Arguments checked before any study starts: configuration files, output folders
+    (never an input), budgets and counts."""
+    from slicejax.io.files import check_output
+
+    inputs = []
+    for name in ("config", "extrapolate", "table"):
+        v = getattr(args, name, None)
+        if v and not (name == "extrapolate" and v in ("none", "")):
+            if name != "table":
+                _check_toml(v, f"--{name}")
+            inputs.append(v)
+    if args.command == "stability":
+        src = Path(args.from_dir)
+        if not src.is_dir():
+            raise _ArgError(f"--from {args.from_dir}: not a directory (the placement study's output folder)")
+    if getattr(args, "out", None):
+        check_output(args.out, inputs, "--out", folder=True)
+    if args.command in ("bench", "acquisition"):
+        ns = args.n if isinstance(args.n, list) else [args.n]
+        for n in ns:
+            if not 1 <= n <= MAX_BUDGET:
+                raise _ArgError(f"--n {n}: the budget must be a number of samples in 1..{MAX_BUDGET}")
+    if args.command == "bench" and not 1 <= args.repeat <= MAX_REPEAT:
+        raise _ArgError(f"--repeat {args.repeat}: must be in 1..{MAX_REPEAT}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -97,9 +153,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from slicejax.cli import _setup_jax, _user_errors
 
-    _setup_jax()
     try:
+        _check_args(args)
+        _setup_jax()
         return int(args.func(args) or 0)
-    except _user_errors() as e:  # StudyConfigError is a OneLineError
+    except (_ArgError, *_user_errors()) as e:  # StudyConfigError is a OneLineError
         print(f"slicejax.study {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
