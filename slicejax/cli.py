@@ -290,7 +290,7 @@ def cmd_simulate(args) -> int:
     n = _check_n(args.n)
     _check_algorithm(args)
     src = resolve(args.material, args.bsdf)
-    if args.out:
+    if args.out is not None:
         check_output(args.out, (src.path, args.table), "--out")
     grid = None if args.no_mre else _grid(args, args.theta_max)  # bad input fails first
     placement, table = _placement(args, n)

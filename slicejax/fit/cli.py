@@ -92,13 +92,13 @@ def _check_outputs(args) -> None:
     from slicejax.io.files import check_output, same_file
 
     inputs = (args.input, args.bsdf, args.material)
-    if args.out:
+    if args.out is not None:
         if not str(args.out).endswith(".h5"):
             raise UserError(f"--out {args.out}: a fit is written as an .h5 file")
         check_output(args.out, inputs, "--out")
         if args.mcmc:
             check_output(fio.chains_path(args.out), inputs, "--out (its chains file)")
-    if args.corner:
+    if args.corner is not None:
         check_output(args.corner, inputs, "--corner")
         if args.out and same_file(args.corner, args.out):
             raise UserError(f"--corner {args.corner}: is also --out")

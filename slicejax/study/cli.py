@@ -132,7 +132,7 @@ def _check_args(args) -> None:
         src = Path(args.from_dir)
         if not src.is_dir():
             raise _ArgError(f"--from {args.from_dir}: not a directory (the placement study's output folder)")
-    if getattr(args, "out", None):
+    if getattr(args, "out", None) is not None:
         check_output(args.out, inputs, "--out", folder=True)
     if args.command in ("bench", "acquisition"):
         ns = args.n if isinstance(args.n, list) else [args.n]
@@ -141,6 +141,17 @@ def _check_args(args) -> None:
                 raise _ArgError(f"--n {n}: the budget must be a number of samples in 1..{MAX_BUDGET}")
     if args.command == "bench" and not 1 <= args.repeat <= MAX_REPEAT:
         raise _ArgError(f"--repeat {args.repeat}: must be in 1..{MAX_REPEAT}")
+    if args.command == "acquisition":  # before the first material's reference is tabulated
+        from slicejax.io.tables import load_table
+
+        if args.table:
+            load_table(args.table)
+    if args.command in ("bench", "acquisition"):
+        from slicejax.io.sources import resolve
+
+        for name in getattr(args, "materials", None) or [getattr(args, "material", None)]:
+            if name is not None:
+                resolve(material=name)
 
 
 def main(argv: list[str] | None = None) -> int:
