@@ -603,14 +603,14 @@ RUNNER_CASES = [
       for extra in (["--noise", "-1"], ["--seed", "-1"], ["--faults", "bogus:0.5"], ["--faults", "timeout:2"],
                     ["--faults", "nan:x"], ["--profile", "{D}/profile_broken.toml"],
                     ["--profile", "{D}/profile_nonutf8.toml"])],
-    *[R(["device-emulator", "--port", "0", "--material", MATERIAL, *extra, "--idle-timeout", "1",
+    *[C(["device-emulator", "--port", "0", "--material", MATERIAL, *extra, "--idle-timeout", "1",
          "--max-seconds", "2"])
       for extra in (["--noise", "nan"], ["--latency", "nan"], ["--dead-after", "-1"])],
     C(["device-emulator", "--port", "70000", "--material", MATERIAL, "--idle-timeout", "1"]),
     C(["device-emulator", "--port", "-1", "--material", MATERIAL, "--idle-timeout", "1"]),
     C(["device-emulator", "--port", "0", "--material", "no-such-material", "--idle-timeout", "1"]),
-    R(["device-emulator", "--port", "0", "--material", MATERIAL, "--idle-timeout", "-1", "--max-seconds", "2"]),
-    R(["device-emulator", "--port", "0", "--material", MATERIAL, "--idle-timeout", "1", "--max-seconds", "0"]),
+    C(["device-emulator", "--port", "0", "--material", MATERIAL, "--idle-timeout", "-1", "--max-seconds", "2"]),
+    C(["device-emulator", "--port", "0", "--material", MATERIAL, "--idle-timeout", "1", "--max-seconds", "0"]),
 ]
 
 
