@@ -7,11 +7,11 @@ as it is, finished or not)::
     /samples/values      float64 (N, 3)  RGB, 1/sr (what the sampler was given)
     /samples/step        int32   (N,)    batch that requested the sample (0 = intersections)
     /samples/flag        int8    (N,)    0 good; 1 first reading invalid, re-measured good;
-                                         2 invalid twice (value kept as max(reading, 0),
-                                         non-finite as 0)
+                                         2 invalid twice (value kept as max(reading, 0);
+                                         non-finite or beyond float32 range as 0)
     attributes: format "slicejax-run", format_version, slicejax_version, placement,
-    algorithm, plan (path, fingerprint), device, sampler, journal_state
-    ("running" | "stopped" | "complete"), stop_reason, ...
+    algorithm, plan (path, fingerprint), device, device_info, device_changes, sampler,
+    journal_state ("running" | "stopped" | "complete"), stop_reason, ...
 
 Why a write-ahead log as well. HDF5 without SWMR promises nothing about a file whose writer
 dies in the middle of a flush, and a run that is killed at a random moment will eventually
@@ -20,14 +20,25 @@ with one ``write`` call, optionally ``fsync``-ed: durable against power loss) an
 the HDF5 file (flushed). A sample counts as journaled once its WAL line is complete. On
 resume :meth:`Journal.resume` reads both: a torn last WAL line is dropped (that sample was
 never journaled and is measured again), rows that reached the WAL but not the HDF5 file are
-appended to it, and an HDF5 file that cannot be read is rebuilt from the WAL. The WAL is
-deleted when the run completes.
+appended to it, rows the HDF5 file holds beyond a WAL that lost its last lines are written
+back to the WAL (the HDF5 row is the later state: it is written after its WAL line), and an
+HDF5 file that is corrupt is rebuilt from the WAL; one that cannot be opened (in use,
+permissions) is refused, never rebuilt. The WAL is deleted when the run completes.
+
+One process at a time. ``RUN.h5.lock`` beside the journal is held with an exclusive
+``flock`` from before the journal is read or created until it is closed (the kernel drops
+it when the process dies); it holds the holder's pid, host and start time, which a refused
+second process names.
 """
 
 from __future__ import annotations
 
+import datetime as _dt
+import errno
+import fcntl
 import json
 import os
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,8 +49,8 @@ import slicejax
 from slicejax.io.files import temp_beside
 from slicejax.io.runs import FORMAT_VERSION, RUN_FORMAT, _attrs_out, decode_attrs
 
-__all__ = ["JournalError", "JournalRows", "Journal", "wal_path", "FLAG_OK", "FLAG_REMEASURED",
-           "FLAG_INVALID"]
+__all__ = ["JournalError", "JournalRows", "Journal", "JournalLock", "wal_path", "lock_path",
+           "check_journal_path", "FLAG_OK", "FLAG_REMEASURED", "FLAG_INVALID"]
 
 WAL_FORMAT = "slicejax-journal-wal"
 WAL_VERSION = 1
@@ -85,6 +96,96 @@ class JournalRows:
 def wal_path(path) -> Path:
     p = Path(path)
     return p.with_name(p.name + ".wal")
+
+
+def lock_path(path) -> Path:
+    p = Path(path)
+    return p.with_name(p.name + ".lock")
+
+
+def check_journal_path(path) -> Path:
+    """The journal's path, refused (one line) when it cannot be a journal: a folder, or in a
+    folder that does not exist or cannot be written (checked before any device I/O)."""
+    p = Path(path)
+    if p.is_dir():
+        raise JournalError(f"--journal {p}: is a folder; give the path of a RUN.h5 file")
+    parent = p.parent
+    if not parent.is_dir():
+        raise JournalError(f"--journal {p}: folder {parent} does not exist; create it first")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise JournalError(f"--journal {p}: folder {parent} is not writable")
+    for side in (wal_path(p), lock_path(p)):
+        if side.is_dir():
+            raise JournalError(f"--journal {p}: {side.name} beside it is a folder")
+    return p
+
+
+class JournalLock:
+    """An exclusive ``flock`` on ``RUN.h5.lock`` (module docstring); refuses at once when
+    another process holds it. Released by :meth:`release` or by the process ending."""
+
+    def __init__(self, path):
+        self.journal = Path(path)
+        self.path = lock_path(path)
+        self._fd: int | None = None
+        # a holder may delete the file between our open and our lock (release unlinks it);
+        # then the lock is on a dead inode and we try again; two tries suffice, the bound is a guard
+        for _ in range(16):
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            except OSError as e:
+                raise JournalError(f"--journal {self.journal}: cannot create the lock file "
+                                   f"{self.path.name} ({e.strerror or e})") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as e:
+                holder = _holder(fd)
+                os.close(fd)
+                if e.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                    raise JournalError(f"--journal {self.journal}: cannot lock {self.path.name} "
+                                       f"({e.strerror or e})") from None
+                raise JournalError(f"--journal {self.journal}: in use by another acquisition ({holder}); "
+                                   f"wait for it to end or stop it first") from None
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                self._fd = fd
+                break
+            os.close(fd)
+        else:
+            raise JournalError(f"--journal {self.journal}: could not lock {self.path.name}")
+        me = {"pid": os.getpid(), "host": socket.gethostname(),
+              "started": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, (json.dumps(me) + "\n").encode(), 0)
+
+    def release(self) -> None:
+        """Delete the lock file and let go (in this order: a process that opened the old
+        file sees it was unlinked and tries again)."""
+        if self._fd is None:
+            return
+        try:
+            self.path.unlink(missing_ok=True)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> "JournalLock":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def _holder(fd: int) -> str:
+    """The lock holder as written in its lock file, for the refusal message."""
+    try:
+        h = json.loads(os.pread(fd, 4096, 0).decode() or "null")
+        return f"pid {int(h['pid'])} on {str(h['host'])[:60]} since {str(h['started'])[:32]}"
+    except (OSError, ValueError, TypeError, KeyError, UnicodeDecodeError):
+        return "holder not yet recorded"
 
 
 def _write_all(fd: int, data: bytes) -> None:
@@ -141,21 +242,48 @@ def _read_wal(path: Path) -> tuple[dict, JournalRows, int]:
 
 
 def _read_h5(path: Path) -> tuple[dict, JournalRows] | None:
-    """(attrs, rows) of a journal's HDF5 file, or None when it cannot be read."""
+    """(attrs, rows) of a journal's HDF5 file, or None when it is corrupt (not HDF5,
+    truncated, damaged datasets). A file that cannot be opened for another reason (in use by
+    another process, permissions) raises: rebuilding over a live file destroys it."""
     try:
-        with h5py.File(path, "r") as f:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        # HDF5's own corruption errors carry no errno; a lock conflict or a refused open
+        # does (BlockingIOError, PermissionError, ...)
+        if e.errno is not None or "unable to lock" in str(e).lower():
+            raise JournalError(f"--journal {path}: cannot open it ({' '.join(str(e).split())[:120]}); "
+                               f"is another program using it?") from None
+        return None
+    try:
+        with f:
             g = f["samples"]
             rows = JournalRows(g["directions"][...].astype(np.float64), g["values"][...].astype(np.float64),
                                g["step"][...].astype(np.int64),
                                g["flag"][...].astype(np.int64) if "flag" in g else
                                np.zeros(g["step"].shape[0], np.int64))
             attrs = decode_attrs(f.attrs)
-    except (OSError, KeyError, ValueError, RuntimeError):
+    except (OSError, KeyError, ValueError, RuntimeError, TypeError):
         return None
     n = len(rows.step)
     if rows.directions.shape != (n, 4) or rows.values.shape != (n, 3) or rows.flag.shape != (n,):
         return None
     return attrs, rows
+
+
+def _journal_kind(path: Path, attrs: dict) -> None:
+    """Refuse an HDF5 file that is not an acquisition journal (one line)."""
+    if attrs.get("format") != RUN_FORMAT:
+        raise JournalError(f"--journal {path}: not a slicejax run file")
+    if "journal_state" not in attrs:
+        # slicejax writes run files without a journal state only from `slicejax simulate`
+        raise JournalError(f"--journal {path}: {path.name} is a simulate result, not an acquisition "
+                           f"journal; give acquire a new --journal path")
+
+
+def _sane(rows: JournalRows) -> bool:
+    """Rows that could have been journaled: finite directions, known flags, batches in order."""
+    return (bool(np.all(np.isfinite(rows.directions))) and bool(np.all(np.isin(rows.flag, (0, 1, 2))))
+            and bool(np.all(np.diff(rows.step) >= 0)) and bool(np.all(rows.step >= 0)))
 
 
 def _create_h5(path: Path, attrs: dict, rows: JournalRows) -> None:
@@ -185,24 +313,40 @@ def _create_wal(path: Path, attrs: dict, rows: JournalRows, fsync: bool) -> None
     os.replace(tmp, path)
 
 
+_FILE_KEYS = ("format", "format_version", "slicejax_version")
+
+
+def _wal_attrs(attrs: dict) -> dict:
+    return {k: v for k, v in attrs.items() if k not in _FILE_KEYS}
+
+
 class Journal:
     """An open journal (append-only). Use :meth:`create` or :meth:`resume`.
 
     Args:
         fsync: fsync the WAL after every append (survives power loss, not only a killed
             process); costs a disk flush per request.
+        lock: the :class:`JournalLock` the caller holds; without one the journal takes
+            its own and releases it on :meth:`close`.
     """
 
-    def __init__(self, path: Path, attrs: dict, rows: JournalRows, fsync: bool, notes: list[str]):
+    def __init__(self, path: Path, attrs: dict, rows: JournalRows, fsync: bool, notes: list[str],
+                 lock: JournalLock, owns_lock: bool):
         self.path = Path(path)
         self.wal = wal_path(path)
         self.attrs = attrs
         self.fsync = fsync
         self.notes = notes  # what resume had to repair, for the report
+        self._lock, self._owns_lock = lock, owns_lock
         self._rows = [rows]
         self._n = len(rows)
         self._fd = os.open(self.wal, os.O_WRONLY | os.O_APPEND)
-        self._h5 = h5py.File(self.path, "a")
+        try:
+            self._h5 = h5py.File(self.path, "a")
+        except OSError as e:
+            os.close(self._fd)
+            raise JournalError(f"--journal {self.path}: cannot open it for writing "
+                               f"({' '.join(str(e).split())[:120]})") from None
         # dataset handles kept open: looking them up per append costs more than the write
         self._ds = {k: self._h5["samples"][k] for k in ("directions", "values", "step", "flag")}
         self._h5.attrs["journal_state"] = "running"
@@ -210,56 +354,102 @@ class Journal:
 
     # -- opening
     @classmethod
-    def create(cls, path, attrs: dict, fsync: bool = True) -> "Journal":
+    def create(cls, path, attrs: dict, fsync: bool = True, lock: JournalLock | None = None) -> "Journal":
         """Start a new journal; refuses to overwrite an existing one."""
-        path = Path(path)
-        if path.exists() or wal_path(path).exists():
-            raise JournalError(f"--journal {path}: exists; pass --resume to continue it, or choose a new name")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        attrs = {**attrs, "journal_state": "running"}
-        rows = JournalRows.empty()
-        _create_wal(wal_path(path), attrs, rows, fsync)
-        _create_h5(path, attrs, rows)
-        return cls(path, attrs, rows, fsync, [])
+        path = check_journal_path(path)
+        own = lock is None
+        lock = lock or JournalLock(path)
+        try:
+            if path.exists() or wal_path(path).exists():
+                raise JournalError(f"--journal {path}: exists; pass --resume to continue it, or choose a new name")
+            attrs = {**attrs, "journal_state": "running"}
+            rows = JournalRows.empty()
+            _create_wal(wal_path(path), attrs, rows, fsync)
+            _create_h5(path, attrs, rows)
+            return cls(path, attrs, rows, fsync, [], lock, own)
+        except BaseException:
+            if own:
+                lock.release()
+            raise
 
     @classmethod
-    def resume(cls, path, fsync: bool = True) -> "Journal":
+    def resume(cls, path, fsync: bool = True, lock: JournalLock | None = None) -> "Journal":
         """Reopen a journal, reconciling the WAL and the HDF5 file (module docstring)."""
-        path = Path(path)
+        path = check_journal_path(path)
+        own = lock is None
+        lock = lock or JournalLock(path)
+        try:
+            attrs, rows, notes = cls._reconcile(path, fsync)
+            return cls(path, attrs, rows, fsync, notes, lock, own)
+        except BaseException:
+            if own:
+                lock.release()
+            raise
+
+    @staticmethod
+    def _reconcile(path: Path, fsync: bool) -> tuple[dict, JournalRows, list[str]]:
         wal = wal_path(path)
         notes: list[str] = []
         h5 = _read_h5(path) if path.exists() else None
+        if h5 is not None:
+            _journal_kind(path, h5[0])  # before anything is written beside the user's file
         if wal.exists():
             wattrs, wrows, good_end = _read_wal(wal)
+            if h5 is not None:
+                hrows = h5[1]
+                if not (hrows.head(len(wrows)).equals(wrows) if len(hrows) >= len(wrows)
+                        else wrows.head(len(hrows)).equals(hrows)):
+                    raise JournalError(f"{path}: the HDF5 file and its write-ahead log disagree "
+                                       f"({len(hrows)} vs {len(wrows)} samples)")
+                if len(hrows) > len(wrows) and not _sane(hrows):
+                    raise JournalError(f"{path}: the HDF5 file holds {len(hrows) - len(wrows)} rows beyond "
+                                       f"its write-ahead log that are not valid journal rows")
             if good_end < wal.stat().st_size:
                 os.truncate(wal, good_end)
                 notes.append("dropped a torn last line of the write-ahead log")
             if h5 is None:
                 _create_h5(path, wattrs, wrows)
                 notes.append(f"rebuilt {path.name} from the write-ahead log ({len(wrows)} samples)")
-                attrs, rows = wattrs, wrows
-            else:
-                attrs, hrows = h5
-                if len(hrows) > len(wrows) or not wrows.head(len(hrows)).equals(hrows):
-                    raise JournalError(f"{path}: the HDF5 file and its write-ahead log disagree "
-                                       f"({len(hrows)} vs {len(wrows)} samples)")
-                if len(wrows) > len(hrows):
-                    with h5py.File(path, "a") as f:
-                        _append_h5(f["samples"], wrows.directions[len(hrows):], wrows.values[len(hrows):],
-                                   wrows.step[len(hrows):], wrows.flag[len(hrows):])
-                    notes.append(f"recovered {len(wrows) - len(hrows)} samples from the write-ahead log")
-                rows = wrows
-        else:
-            if h5 is None:
-                if path.exists():
-                    raise JournalError(f"--journal {path}: not a readable journal and no {wal.name} to rebuild it from")
-                raise JournalError(f"--journal {path}: no such journal")
-            attrs, rows = h5
-            if attrs.get("format") != RUN_FORMAT:
-                raise JournalError(f"--journal {path}: not a slicejax run file")
-            _create_wal(wal, {k: v for k, v in attrs.items()
-                              if k not in ("format", "format_version", "slicejax_version")}, rows, fsync)
-        return cls(path, attrs, rows, fsync, notes)
+                return wattrs, wrows, notes
+            attrs, hrows = h5
+            if len(wrows) > len(hrows):
+                with h5py.File(path, "a") as f:
+                    _append_h5(f["samples"], wrows.directions[len(hrows):], wrows.values[len(hrows):],
+                               wrows.step[len(hrows):], wrows.flag[len(hrows):])
+                notes.append(f"recovered {len(wrows) - len(hrows)} samples from the write-ahead log")
+                return attrs, wrows, notes
+            if len(hrows) > len(wrows):
+                # the WAL lost its last lines (torn, or not yet on disk at a power cut) while
+                # the HDF5 file kept the rows, which are written after their WAL lines
+                k = len(wrows)
+                data = b"".join(_wal_line(k + i, hrows.directions[k + i], hrows.values[k + i],
+                                          hrows.step[k + i], hrows.flag[k + i]) for i in range(len(hrows) - k))
+                fd = os.open(wal, os.O_WRONLY | os.O_APPEND)
+                try:
+                    _write_all(fd, data)
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+                notes.append(f"recovered {len(hrows) - k} samples from {path.name} into the write-ahead log "
+                             f"(its last lines were lost)")
+            return attrs, hrows, notes
+        if h5 is None:
+            if path.exists():
+                raise JournalError(f"--journal {path}: not a readable journal and no {wal.name} to rebuild it from")
+            raise JournalError(f"--journal {path}: no such journal")
+        attrs, rows = h5
+        _create_wal(wal, _wal_attrs(attrs), rows, fsync)
+        return attrs, rows, notes
+
+    def update_attrs(self, **attrs) -> None:
+        """Record attributes in both files: the HDF5 file, then the WAL's header (the WAL
+        is rewritten atomically, so a rebuild from it keeps them)."""
+        _attrs_out(self._h5, attrs)
+        self._h5.flush()
+        self.attrs.update(attrs)
+        _create_wal(self.wal, _wal_attrs(self.attrs), self.rows(), self.fsync)
+        old, self._fd = self._fd, os.open(self.wal, os.O_WRONLY | os.O_APPEND)
+        os.close(old)
 
     # -- use
     def rows(self) -> JournalRows:
@@ -302,6 +492,8 @@ class Journal:
         os.close(self._fd)
         if state == "complete":
             self.wal.unlink(missing_ok=True)
+        if self._owns_lock:
+            self._lock.release()
 
 
 def _append_h5(g, d, v, s, fl) -> None:
