@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import socket
 import time
 from dataclasses import dataclass
@@ -56,6 +57,9 @@ FAULT_KINDS = {
     "drop": "the connection drops (nothing measured; the device must be reopened)",
     "nan": "a reading is NaN",
     "negative": "a reading is negative",
+    "inf": "a reading is +inf",
+    "huge": "a reading is finite but beyond float32 range (1e300)",
+    "status": "the device marks a reading bad (status 1; the value itself is fine)",
 }
 MAX_LINE = 1 << 16  # bytes; a protocol line is far shorter
 MAX_BATCH = 100_000  # pairs per MEASURE request
@@ -133,20 +137,42 @@ def _uniform(h: np.ndarray) -> np.ndarray:
     return ((h >> np.uint64(11)).astype(np.float64) + 0.5) / float(1 << 53)
 
 
+def _pair_hash(h0: np.ndarray, canon: np.ndarray) -> np.ndarray:
+    """(B,) uint64: ``h0`` hashed with each sample, its canonical pair quantised to 1e-6
+    degrees."""
+    q = np.rint(np.asarray(canon, np.float64) * 1e6).astype(np.int64).view(np.uint64)
+    with np.errstate(over="ignore"):
+        h = _splitmix(np.broadcast_to(h0, (len(q),)).astype(np.uint64))
+        for k in range(4):
+            h = _splitmix(h ^ q[:, k])
+    return h
+
+
 def noise_normals(seed: int, canon: np.ndarray) -> np.ndarray:
     """Standard normals (B, 3), a deterministic function of (seed, sample): the sample is
     its canonical pair quantised to 1e-6 degrees (Box-Muller on splitmix64 hashes)."""
-    q = np.rint(np.asarray(canon, np.float64) * 1e6).astype(np.int64).view(np.uint64)
+    h = _pair_hash(np.uint64(seed & 0xFFFFFFFFFFFFFFFF), canon)
+    out = np.empty((len(h), 3))
     with np.errstate(over="ignore"):
-        h = _splitmix(np.full(len(q), np.uint64(seed & 0xFFFFFFFFFFFFFFFF)))
-        for k in range(4):
-            h = _splitmix(h ^ q[:, k])
-        out = np.empty((len(q), 3))
         for c in range(3):
             u1 = _uniform(_splitmix(h + np.uint64(2 * c + 1)))
             u2 = _uniform(_splitmix(h + np.uint64(2 * c + 2)))
             out[:, c] = np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
     return out
+
+
+_FAULT_DOMAIN = np.uint64(0xFA017FA017FA017F)  # fault draws never coincide with noise draws
+
+
+def fault_hashes(fault_seed: int, canon: np.ndarray, attempts: np.ndarray, kind: str) -> np.ndarray:
+    """(B,) uint64 hashes of (fault seed, sample, attempt, fault kind): a fault depends on
+    which sample is measured for the how-many-th time, never on the requests before it."""
+    h0 = np.uint64(fault_seed & 0xFFFFFFFFFFFFFFFF) ^ _FAULT_DOMAIN
+    h = _pair_hash(h0, canon)
+    with np.errstate(over="ignore"):
+        salt = np.uint64(list(FAULT_KINDS).index(kind) + 1) * np.uint64(0x9E3779B97F4A7C15)
+        h = _splitmix(h ^ salt)
+        return _splitmix(h + np.asarray(attempts, np.uint64))
 
 
 def parse_faults(spec: str) -> dict[str, float]:
@@ -177,8 +203,13 @@ class SimulatedDevice:
         seed: noise seed.
         latency: seconds each request takes (really slept).
         faults: {kind: probability per request (timeout, drop) or per reading (nan,
-            negative)}; kinds in :data:`FAULT_KINDS`.
-        fault_seed: seed of the fault draws (they follow the request sequence).
+            negative, inf, huge, status)}; kinds in :data:`FAULT_KINDS`.
+        fault_seed: seed of the fault draws. Each draw is a function of (fault seed, sample,
+            attempt: how many times this device measured that sample before, kind), so
+            retries of a sample draw independent faults and a run's faults do not depend on
+            where a session began. Without a seed every instance draws its own (a resumed
+            run meets new faults, and a fault that beat every retry cannot recur forever);
+            with one, the same seed gives the same faults for the same attempts.
         dead_after: after this many answered requests every request times out (an outage
             that outlasts the runner's retries).
         profile: if given, the device keeps a virtual clock by this profile (seconds of
@@ -199,7 +230,8 @@ class SimulatedDevice:
         self.faults = dict(faults or {})
         self.dead_after = dead_after
         self.profile = profile
-        self._rng = np.random.default_rng([int(seed if fault_seed is None else fault_seed), 0xFA])
+        self.fault_seed = int.from_bytes(os.urandom(8), "little") if fault_seed is None else int(fault_seed)
+        self._attempts: dict[bytes, int] = {}  # sample (quantised canonical pair) -> measurements
         self._open = False
         self._answered = 0
         self._injected = dict.fromkeys(FAULT_KINDS, 0)
@@ -268,6 +300,16 @@ class SimulatedDevice:
             self._clock += slowest + (p.settle_s if moved else 0.0) + p.sample_s
             self._pos = target
 
+    def _count_attempts(self, canon: np.ndarray) -> np.ndarray:
+        """(B,) how many times each sample was measured before (then counts this one)."""
+        q = np.rint(canon * 1e6).astype(np.int64)
+        out = np.empty(len(q), np.int64)
+        for i, row in enumerate(q):
+            key = row.tobytes()
+            out[i] = self._attempts.get(key, 0)
+            self._attempts[key] = out[i] + 1
+        return out
+
     def measure(self, directions) -> Reading:
         if not self._open:
             raise DeviceDisconnected("simulated device is not open")
@@ -278,22 +320,43 @@ class SimulatedDevice:
             self._injected["outage"] += 1
             raise DeviceTimeout(f"simulated outage after {self.dead_after} requests")
         f = self.faults
-        if f.get("timeout", 0) and self._rng.random() < f["timeout"]:
-            self._injected["timeout"] += 1
-            raise DeviceTimeout("simulated timeout")
-        if f.get("drop", 0) and self._rng.random() < f["drop"]:
-            self._injected["drop"] += 1
-            self._open = False
-            raise DeviceDisconnected("simulated dropped connection")
+        canon = canonical_pairs(d)
+        attempts = self._count_attempts(canon)
+
+        def hit(kind: str) -> np.ndarray:
+            u = _uniform(fault_hashes(self.fault_seed, canon, attempts, kind))
+            return u < f[kind]
+
+        for kind in ("timeout", "drop"):
+            # per request: the request fails when any of its pairs draws the fault, with the
+            # per-pair probability chosen so that a request fails with probability p
+            if f.get(kind, 0):
+                p_pair = 1.0 - (1.0 - f[kind]) ** (1.0 / len(d))
+                u = _uniform(fault_hashes(self.fault_seed, canon, attempts, kind))
+                if np.any(u < p_pair):
+                    self._injected[kind] += 1
+                    if kind == "timeout":
+                        raise DeviceTimeout("simulated timeout")
+                    self._open = False
+                    raise DeviceDisconnected("simulated dropped connection")
         v = self.clean_values(d)
         if self.noise > 0:
-            v = np.maximum(v * (1.0 + self.noise * noise_normals(self.seed, canonical_pairs(d))), 0.0)
+            v = np.maximum(v * (1.0 + self.noise * noise_normals(self.seed, canon)), 0.0)
         status = np.zeros(len(d), np.int64)
-        for kind, bad in (("nan", np.nan), ("negative", None)):
+        for kind in ("nan", "negative", "inf", "huge", "status"):
             if f.get(kind, 0):
-                hit = self._rng.random(len(d)) < f[kind]
-                self._injected[kind] += int(hit.sum())
-                v[hit] = bad if bad is not None else -(np.abs(v[hit]) + 1e-3)
+                m = hit(kind)
+                self._injected[kind] += int(m.sum())
+                if kind == "nan":
+                    v[m] = np.nan
+                elif kind == "negative":
+                    v[m] = -(np.abs(v[m]) + 1e-3)
+                elif kind == "inf":
+                    v[m] = np.inf
+                elif kind == "huge":
+                    v[m] = 1e300
+                else:
+                    status[m] = 1
         if self.profile is not None:
             self._advance_clock(d)
         self._answered += 1
