@@ -66,6 +66,9 @@ __all__ = [
     "PLAN_VERSION",
     "ORDERING",
     "PlanError",
+    "MAX_BATCHES",
+    "check_budget",
+    "check_algorithm",
     "Plan",
     "BatchOrder",
     "order_batch",
@@ -82,7 +85,41 @@ DEFAULT_ESTIMATE_MATERIAL = "kurt-brushed-aluminium"
 
 
 class PlanError(ValueError):
-    """A plan file is unreadable, malformed or of another version (one-line message)."""
+    """A plan file is unreadable, malformed or of another version, or a budget or algorithm
+    parameter is out of bounds (one-line message)."""
+
+
+MAX_BATCHES = 1000  # p1 + p2: each batch is a sampler step and an ordering; the paper uses 10
+
+
+def check_budget(n, placement: Placement) -> int:
+    """``n`` as an int, refused (one line) unless it is an integer the placement can hold:
+    at most its number of distinct samples (beyond, the sampler's int32 counts would wrap)."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+        raise PlanError(f"n = {str(n)[:40]!r} is not an integer budget")
+    cap = int(structure_for(placement).n_samples)
+    if n > cap:
+        raise PlanError(f"n = {n} is more than the {cap} distinct samples of the placement "
+                        f"e_s={placement.e_s:g}, a_s={placement.a_s:g}; choose n <= {cap} or a denser "
+                        f"placement (smaller --e-s / --a-s)")
+    return int(n)
+
+
+def check_algorithm(k, p1, p2) -> AlgorithmParams:
+    """Algorithm 1's parameters, refused (one line) unless k is a number in (0, 1] and p1,
+    p2 are integers >= 0 with 1 <= p1 + p2 <= :data:`MAX_BATCHES`."""
+    if isinstance(k, bool) or not isinstance(k, (int, float, np.integer, np.floating)):
+        raise PlanError(f"k = {str(k)[:40]!r} is not a number")
+    if not (math.isfinite(k) and 0 < k <= 1):
+        raise PlanError(f"k = {k!r} must be in (0, 1]")
+    for name, p in (("p1", p1), ("p2", p2)):
+        if isinstance(p, bool) or not isinstance(p, (int, np.integer)):
+            raise PlanError(f"{name} = {str(p)[:40]!r} is not an integer")
+        if not 0 <= p <= MAX_BATCHES:
+            raise PlanError(f"{name} = {p} must be in 0..{MAX_BATCHES}")
+    if not 1 <= p1 + p2 <= MAX_BATCHES:
+        raise PlanError(f"p1 + p2 = {p1 + p2} must be in 1..{MAX_BATCHES} (batches of the schedule)")
+    return AlgorithmParams(float(k), int(p1), int(p2))
 
 
 # --------------------------------------------------------------------------- ordering
@@ -495,13 +532,16 @@ def make_plan(n: int, placement: Placement, table: str = "",
     """Build a plan (and its time estimate unless ``estimate_material`` is None).
 
     Raises:
-        slicejax.sampling.BudgetError: n < n0 or bad algorithm parameters.
+        PlanError: n beyond the placement's capacity or bad algorithm parameters.
+        slicejax.sampling.BudgetError: n < n0.
     """
     from slicejax import sampling
 
     profile = profile or load_profile()
     st = structure_for(placement)
-    sampling.schedule(n, st.n0, algo.k, algo.p1, algo.p2)  # validates n and algo
+    n = check_budget(n, placement)
+    algo = check_algorithm(algo.k, algo.p1, algo.p2)
+    sampling.schedule(n, st.n0, algo.k, algo.p1, algo.p2)  # validates n >= n0
     init = initial_order(placement, profile)
     est = _estimate(placement, algo, n, profile, estimate_material, progress) if estimate_material else {}
     return Plan(
@@ -611,15 +651,23 @@ def read_plan(path) -> Plan:
     except PlacementError as e:
         raise PlanError(f"{path}: {e}") from None
     al = _need(path, d, "algorithm", dict, "a table {k, p1, p2}")
-    try:
-        algo = AlgorithmParams(**al)
-    except TypeError as e:
-        raise PlanError(f"{path}: algorithm {al!r} is invalid ({e})") from None
+    if set(al) - {"k", "p1", "p2"}:
+        raise PlanError(f"{path}: algorithm has unknown keys {sorted(set(al) - {'k', 'p1', 'p2'})}; "
+                        f"expected k, p1, p2")
+    default = AlgorithmParams()
     from slicejax.sampling import BudgetError, schedule
 
+    try:
+        algo = check_algorithm(al.get("k", default.k), al.get("p1", default.p1), al.get("p2", default.p2))
+    except PlanError as e:
+        raise PlanError(f"{path}: algorithm: {e}") from None
+    try:
+        n = check_budget(n, placement)
+    except PlanError as e:
+        raise PlanError(f"{path}: {e}") from None
     st = structure_for(placement)
     try:
-        schedule(n, st.n0, float(algo.k), int(algo.p1), int(algo.p2))
+        schedule(n, st.n0, algo.k, algo.p1, algo.p2)
     except (BudgetError, TypeError, ValueError) as e:
         raise PlanError(f"{path}: {e}") from None
     try:
