@@ -18,15 +18,23 @@ Reliability rules:
 * device errors (timeouts, dropped connections) are retried ``retries`` times with
   exponential backoff, reopening the device each time; then the run stops cleanly, the
   journal closed and resumable;
-* a reading that is non-finite, negative or flagged by the device is measured once more;
-  the row records whether that helped (flags in :mod:`slicejax.runner.journal`) and the
-  result reports it;
+* a reading that is non-finite, negative, beyond float32 range or flagged by the device is
+  measured once more; the row records whether that helped (flags in
+  :mod:`slicejax.runner.journal`) and the result reports it; a journal whose share of rows
+  invalid twice exceeds ``max_invalid`` (checked once it holds ``INVALID_CHECK_AFTER`` rows,
+  and at the end) stops the run, resumable, rather than being reported complete;
+* the journal records the device's URI and self-description (what ``open()`` returns); a
+  resume on another device, or a device that describes itself otherwise, is refused unless
+  ``allow_device_change``, and then each change is recorded with the row where it began;
+* one process at a time: the journal's lock is taken before anything is read or written;
 * SIGINT (Ctrl-C) stops after the current request; a second SIGINT stops at once (the
   write-ahead log keeps the journal safe even then).
 """
 
 from __future__ import annotations
 
+import datetime as _dt
+import json
 import math
 import signal
 import sys
@@ -34,6 +42,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import jax
 import jax.numpy as jnp
@@ -41,20 +50,40 @@ import numpy as np
 
 from slicejax import sampling
 from slicejax.pipeline import AlgorithmParams, sampler_inputs, structure_for
-from slicejax.runner.devices import DeviceError, DeviceProtocolError, Reading
+from slicejax.runner.devices import MAX_BATCH, DeviceError, DeviceProtocolError, Reading
 from slicejax.runner.journal import (
     FLAG_INVALID,
     FLAG_OK,
     FLAG_REMEASURED,
     Journal,
     JournalError,
+    JournalLock,
+    check_journal_path,
     wal_path,
 )
-from slicejax.runner.plan import Plan, order_batch
+from slicejax.runner.plan import Plan, check_budget, order_batch
 from slicejax.runner.profile import axis_positions
 from slicejax.slices import Placement
 
-__all__ = ["HostSampler", "AcquireOptions", "AcquireResult", "acquire"]
+__all__ = ["HostSampler", "AcquireOptions", "AcquireResult", "AcquireError", "acquire", "reading_valid",
+           "INVALID_CHECK_AFTER"]
+
+INVALID_CHECK_AFTER = 50  # rows before the invalid share is judged (a few bad ones early mean little)
+MAX_RETRIES = 1000
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+class AcquireError(ValueError):
+    """Bad options of an acquisition (one-line message)."""
+
+
+def reading_valid(values, status) -> np.ndarray:
+    """(B,) True where a reading is usable: status 0 and every channel finite, >= 0 and
+    within float32 range (the sampler's precision: beyond it a value becomes inf)."""
+    v = np.asarray(values, np.float64).reshape(-1, 3)
+    with np.errstate(invalid="ignore"):
+        ok = np.all(np.isfinite(v) & (v >= 0) & (v <= _F32_MAX), axis=1)
+    return ok & (np.asarray(status).reshape(-1) == 0)
 
 _step_jit = jax.jit(sampling.step)
 _done_jit = jax.jit(sampling.is_done)  # one compile instead of one per primitive
@@ -124,6 +153,10 @@ class AcquireOptions:
         request_size: direction pairs per device request.
         fsync: fsync the journal's write-ahead log after every request.
         progress_interval_s: seconds between progress lines on stderr (0: every request).
+        max_invalid: largest share of journal rows invalid twice (flag 2) before the run
+            stops (0..1).
+        allow_device_change: resume with another device or one that describes itself
+            otherwise (the change is recorded in the journal).
     """
 
     retries: int = 5
@@ -132,6 +165,25 @@ class AcquireOptions:
     request_size: int = 1
     fsync: bool = True
     progress_interval_s: float = 5.0
+    max_invalid: float = 0.01
+    allow_device_change: bool = False
+
+    def check(self) -> None:
+        """Refuse options that cannot run (one line naming the CLI option)."""
+        def num(name, v, lo, hi, what):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not math.isfinite(v) or not lo <= v <= hi:
+                raise AcquireError(f"{name} {v!r}: must be {what}")
+
+        for name, v in (("--retries", self.retries), ("--request-size", self.request_size)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise AcquireError(f"{name} {v!r}: must be an integer")
+        num("--retries", self.retries, 0, MAX_RETRIES, f"an integer in 0..{MAX_RETRIES}")
+        num("--request-size", self.request_size, 1, MAX_BATCH, f"an integer in 1..{MAX_BATCH}")
+        num("--backoff", self.backoff_s, 0, 86400, "a finite number of seconds in [0, 86400]")
+        num("backoff_max_s", self.backoff_max_s, 0, 86400, "a finite number of seconds in [0, 86400]")
+        num("--progress-interval", self.progress_interval_s, 0, 1e12, "a finite number of seconds >= 0")
+        num("--max-invalid", self.max_invalid, 0, 1, "a share in [0, 1] (0.01 = 1 %)")
 
 
 @dataclass
@@ -160,6 +212,9 @@ class AcquireResult:
     device_clock_s: float | None = None
     journal_notes: list = field(default_factory=list)
     flags_total: dict = field(default_factory=dict)
+    exhausted_reason: str | None = None
+    device_info: dict | None = None
+    device_changed: bool = False
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -179,8 +234,9 @@ def _fmt_eta(s: float) -> str:
 
 
 class _Runner:
-    def __init__(self, plan: Plan, device, uri: str, opts: AcquireOptions, log):
+    def __init__(self, plan: Plan, device, uri: str, opts: AcquireOptions, log, on_open=None):
         self.plan, self.device, self.uri, self.opts, self.log = plan, device, uri, opts, log
+        self.on_open = on_open  # called with what each open() returned (identity check)
         self.is_open = False
         self.stop_requested = False
         self.errors: dict[str, int] = {}
@@ -200,8 +256,10 @@ class _Runner:
         for attempt in range(o.retries + 1):
             try:
                 if not self.is_open:
-                    self.device.open()
+                    info = self.device.open()
                     self.is_open = True
+                    if self.on_open is not None:
+                        self.on_open(info)
                 r = self.device.measure(directions)
                 v = np.asarray(r.values, np.float64).reshape(-1, 3)
                 s = np.asarray(r.status, np.int64).reshape(-1)
@@ -233,25 +291,71 @@ class _Runner:
         readings; invalid readings are measured once more."""
         r = self.request(directions)
         v = r.values.copy()
-        bad = (r.status != 0) | ~np.all(np.isfinite(v), axis=1) | np.any(v < 0, axis=1)
+        bad = ~reading_valid(r.values, r.status)
         flags = np.full(len(v), FLAG_OK, np.int64)
         still = []
         if bad.any():
             idx = np.flatnonzero(bad)
             r2 = self.request(directions[idx])
-            bad2 = (r2.status != 0) | ~np.all(np.isfinite(r2.values), axis=1) | np.any(r2.values < 0, axis=1)
+            bad2 = ~reading_valid(r2.values, r2.status)
             for j, i in enumerate(idx):
                 if bad2[j]:
                     flags[i] = FLAG_INVALID
                     still.append((int(i), v[i].tolist(), r2.values[j].tolist()))
-                    # keep the sampler defined: a non-finite reading counts as 0, a negative
-                    # one as its clipped value; the flag tells reconstruct users which rows
+                    # keep the sampler defined: a negative reading counts as 0 (clipped), one
+                    # that is non-finite or beyond float32 (inf in the sampler) as 0 too; the
+                    # flag tells reconstruct users which rows
                     x = r2.values[j]
-                    v[i] = np.where(np.isfinite(x), np.maximum(x, 0.0), 0.0)
+                    with np.errstate(invalid="ignore"):
+                        v[i] = np.where(np.isfinite(x) & (np.abs(x) <= _F32_MAX), np.maximum(x, 0.0), 0.0)
                 else:
                     flags[i] = FLAG_REMEASURED
                     v[i] = r2.values[j]
         return v, flags, still
+
+
+def _json_norm(obj):
+    """``obj`` as it reads back from the journal's JSON attributes (tuples as lists, ...)."""
+    try:
+        return json.loads(json.dumps(obj, default=str))
+    except (TypeError, ValueError):
+        return {"unrecorded": str(obj)[:200]}
+
+
+def device_key(uri: str) -> str:
+    """What names the device in a URI: ``sim:MATERIAL`` (noise and seed are in its
+    self-description; faults, latency and clocks describe a session, not the device) or
+    ``tcp://HOST:PORT`` (timeouts are the client's)."""
+    uri = str(uri).strip()
+    if uri.startswith("sim:"):
+        return "sim:" + uri[4:].partition("?")[0]
+    if uri.startswith("tcp://"):
+        try:
+            s = urlsplit(uri)
+            return f"tcp://{s.hostname}:{s.port}"
+        except ValueError:
+            return uri
+    return uri
+
+
+def _current_identity(attrs: dict) -> tuple[str | None, object]:
+    """(URI, self-description) the journal's rows were last measured with."""
+    ch = attrs.get("device_changes")
+    if isinstance(ch, list) and ch and isinstance(ch[-1], dict):
+        return ch[-1].get("device"), ch[-1].get("info")
+    return attrs.get("device"), attrs.get("device_info")
+
+
+def _short(obj) -> str:
+    return json.dumps(obj, sort_keys=True, default=str)[:90]
+
+
+def _diff(old, new) -> str:
+    """What differs between two self-descriptions, briefly: ``seed 2 -> 3, noise ...``."""
+    if not (isinstance(old, dict) and isinstance(new, dict)):
+        return f"{_short(old)[:40]} -> {_short(new)[:40]}"
+    keys = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+    return ", ".join(f"{k} {_short(old.get(k))[:24]} -> {_short(new.get(k))[:24]}" for k in keys)[:110]
 
 
 def _journal_attrs(plan: Plan, plan_path: str, uri: str, sampler: HostSampler) -> dict:
@@ -280,33 +384,57 @@ def acquire(plan: Plan, device, journal_path, *, uri: str = "", plan_path: str =
         uri: the device's URI (recorded in the journal).
         plan_path: the plan's file (recorded).
         resume: continue an existing journal (a missing one is started).
-        options: retries, backoff, request size, fsync, progress.
+        options: retries, backoff, request size, fsync, progress, invalid share, device
+            change.
         log: a function taking one line (default: stderr).
 
     Returns:
         An :class:`AcquireResult`; ``complete`` is False when the run stopped (device
-        failure or interrupt) with the journal closed and resumable.
+        failure, too many invalid readings, interrupt) with the journal closed and
+        resumable.
 
     Raises:
-        JournalError: the journal exists (without ``resume``), belongs to another plan, or
-            does not follow this plan.
+        AcquireError: bad options.
+        PlanError: a budget beyond the placement's capacity.
+        JournalError: the journal is in use by another process, is not a journal, exists
+            (without ``resume``), belongs to another plan or another device, or does not
+            follow this plan; the journal path cannot be written.
     """
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    options.check()
+    check_budget(plan.n, plan.placement)
+    journal_path = check_journal_path(journal_path)
+    # taken before anything is read, so a second process is refused at once and nothing
+    # it does can touch a live journal
+    with JournalLock(journal_path) as lock:
+        return _acquire_locked(plan, device, journal_path, lock, uri, plan_path, resume, options, log)
+
+
+def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, uri: str, plan_path: str,
+                    resume: bool, options: AcquireOptions, log) -> AcquireResult:
     t0 = time.monotonic()
     placement = plan.placement
     st = structure_for(placement)
     sampler = HostSampler(placement, plan.algorithm, plan.n)
     attrs = _journal_attrs(plan, plan_path, uri, sampler)
-    exists = journal_path is not None and (
-        Path(journal_path).exists() or wal_path(journal_path).exists())
+    exists = journal_path.exists() or wal_path(journal_path).exists()
+    uri_changed = False
     if resume and exists:
-        journal = Journal.resume(journal_path, fsync=options.fsync)
-        jp = journal.attrs.get("plan")
-        fp = jp.get("fingerprint") if isinstance(jp, dict) else None
-        if fp != plan.fingerprint():
+        journal = Journal.resume(journal_path, fsync=options.fsync, lock=lock)
+        try:
+            jp = journal.attrs.get("plan")
+            fp = jp.get("fingerprint") if isinstance(jp, dict) else None
+            if fp != plan.fingerprint():
+                raise JournalError(f"--journal {journal_path} was written for another plan "
+                                   f"(fingerprint {str(fp)[:12]}, this plan {plan.fingerprint()[:12]})")
+            old_uri, _ = _current_identity(journal.attrs)
+            uri_changed = isinstance(old_uri, str) and device_key(old_uri) != device_key(uri)
+            if uri_changed and not options.allow_device_change:
+                raise JournalError(f"--journal {journal_path} was measured with --device {old_uri[:60]}, "
+                                   f"not {uri[:60]}; --allow-device-change continues it, recording the change")
+        except BaseException:
             journal.close(journal.attrs.get("journal_state", "stopped"))
-            raise JournalError(f"--journal {journal_path} was written for another plan "
-                               f"(fingerprint {str(fp)[:12]}, this plan {plan.fingerprint()[:12]})")
+            raise
         old = journal.attrs.get("sampler", {})
         if isinstance(old, dict) and (old.get("dtype"), old.get("x64")) != (sampler.dtype, attrs["sampler"]["x64"]):
             log(f"acquire: warning: the journal was written with sampler dtype {old.get('dtype')}, "
@@ -316,17 +444,58 @@ def acquire(plan: Plan, device, journal_path, *, uri: str = "", plan_path: str =
     else:
         if resume:
             log(f"acquire: {journal_path}: no journal yet, starting one")
-        journal = Journal.create(journal_path, attrs, fsync=options.fsync)
+        journal = Journal.create(journal_path, attrs, fsync=options.fsync, lock=lock)
 
-    runner = _Runner(plan, device, uri, options, log)
     res = AcquireResult(n=len(journal), budget=plan.n, complete=False, exhausted=False, batches=0,
                         journal=str(journal_path), device=uri, resumed=bool(resume and exists),
                         journal_notes=list(journal.notes))
+    opens = [0]
+
+    def on_open(info) -> None:
+        """Check each open's self-description against the journal's device (first open of
+        a session: refuse as bad input; a later one: the device changed under the run)."""
+        info = _json_norm(info if isinstance(info, dict) else {"description": info})
+        res.device_info = info
+        first = opens[0] == 0
+        opens[0] += 1
+        changed_uri = uri_changed and first
+        _, old_info = _current_identity(journal.attrs)
+        if not changed_uri and old_info is None:
+            journal.update_attrs(device_info=info)  # the journal's first device description
+            return
+        if not changed_uri and old_info == info:
+            return
+        if not options.allow_device_change:
+            msg = f"the device describes itself otherwise than the journal's ({_diff(old_info, info)})"
+            if first:
+                raise JournalError(f"--journal {journal_path}: {msg}; --allow-device-change continues "
+                                   f"on it, recording the change")
+            raise _Stop(f"the device changed during the run: {msg}")
+        changes = list(journal.attrs.get("device_changes") or [])
+        changes.append({"row": len(journal), "device": uri, "info": info,
+                        "time": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")})
+        journal.update_attrs(device_changes=changes)
+        res.device_changed = True
+        log(f"acquire: device change recorded at row {len(journal)}: {uri[:80]} {_short(info)}")
+
+    runner = _Runner(plan, device, uri, options, log, on_open)
     rows = journal.rows()
     row_ids = st.sample_ids(rows.directions) if len(rows) else np.zeros(0, np.int64)
     cursor = 0
     pos = np.asarray(plan.profile.home, np.float64)
     initial_ids = st.sample_ids(plan.initial_directions)
+    n_invalid = [int(np.sum(rows.flag == FLAG_INVALID)), 0]  # in the journal, in this session
+
+    def check_invalid(final: bool = False) -> None:
+        """Judge this session's readings once there are enough (a fixed device resumes
+        cleanly), and the whole journal at the end (what the journal will hold)."""
+        bad, n, where = ((n_invalid[0], len(journal), "journaled") if final else
+                         (n_invalid[1], len(journal) - measured_at_start, "this session's"))
+        if n == 0 or (n < INVALID_CHECK_AFTER and not final) or bad <= options.max_invalid * n:
+            return
+        raise _Stop(f"{bad} of {n} {where} readings are invalid ({100 * bad / n:.1f} %, more than --max-invalid "
+                    f"{100 * options.max_invalid:g} %): check the device, then --resume"
+                    + (" with a --max-invalid above that share to accept them" if final else ""))
 
     old_handler = None
     if threading.current_thread() is threading.main_thread():
@@ -373,7 +542,7 @@ def acquire(plan: Plan, device, journal_path, *, uri: str = "", plan_path: str =
             cursor += k
             res.replayed += k
             t_ids, t_dirs = order_ids[todo], order_dirs[todo]
-            rs = max(1, int(options.request_size))
+            rs = int(options.request_size)
             for s in range(0, len(t_ids), rs):
                 d = t_dirs[s:s + rs]
                 v, flags, still = runner.measure(d)
@@ -381,6 +550,8 @@ def acquire(plan: Plan, device, journal_path, *, uri: str = "", plan_path: str =
                 for i, u in enumerate(t_ids[s:s + rs]):
                     values[where[int(u)]] = v[i]
                 res.remeasured += int(np.sum(flags == FLAG_REMEASURED))
+                n_invalid[0] += len(still)
+                n_invalid[1] += len(still)
                 for i, first, second in still:
                     res.still_invalid += 1
                     if len(res.invalid_rows) < 100:
@@ -394,25 +565,31 @@ def acquire(plan: Plan, device, journal_path, *, uri: str = "", plan_path: str =
                     eta = (plan.n - len(journal)) / rate if rate > 0 else math.inf
                     log(f"acquire: {len(journal)}/{plan.n} samples ({100 * len(journal) / plan.n:.1f} %), "
                         f"batch {b}, {rate:.2f} samples/s, ETA {_fmt_eta(eta)}")
+                check_invalid()
                 if runner.stop_requested:
                     raise _Stop("interrupted")
             sampler.absorb(ids, values)
-            pos = axis_positions(pos, order_dirs)[-1]
+            if len(order_dirs):  # an empty batch (no candidate) moves nothing
+                pos = axis_positions(pos, order_dirs)[-1]
             res.batches = sampler.batch
         if cursor != len(rows):
             raise JournalError(f"--journal {journal_path}: {len(rows) - cursor} rows beyond the end of the plan")
         if sampler.done:
+            check_invalid(final=True)
             state = "complete"
             res.complete = True
             res.exhausted = sampler.exhausted
             if res.exhausted:
-                log(f"acquire: no candidate left after {sampler.measured} samples; "
-                    f"the placement cannot hold n={plan.n}")
+                res.exhausted_reason = _exhausted_reason(sampler, journal.rows(), n_invalid[0], plan.n)
+                log(f"acquire: {res.exhausted_reason}")
     except _Stop as e:
         res.stopped = str(e.args[0])
         res.interrupted = res.stopped == "interrupted"
         log(f"acquire: stopped: {res.stopped}; {len(journal)} samples journaled in {journal_path} "
             f"(continue with --resume)")
+    except JournalError as e:
+        res.stopped = str(e)
+        raise
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGINT, old_handler)
@@ -443,3 +620,16 @@ def acquire(plan: Plan, device, journal_path, *, uri: str = "", plan_path: str =
                       invalid={"remeasured": res.remeasured, "still_invalid": res.still_invalid})
         res.seconds = time.monotonic() - t0
     return res
+
+
+def _exhausted_reason(sampler: HostSampler, rows, n_invalid: int, n: int) -> str:
+    """Why the sampler found no candidate: invalid readings (journaled as 0) or equal
+    readings leave it nothing to rank; otherwise the placement holds fewer samples."""
+    head = f"no candidate left after {sampler.measured} samples"
+    if n_invalid:
+        return (f"{head}; {n_invalid} readings were invalid twice (journaled as 0), which leaves the "
+                f"sampler too little to rank: check the device")
+    if len(rows) and np.all(rows.values == rows.values[0]):
+        return (f"{head}; every reading is {rows.values[0].tolist()}, so the sampler has nothing to rank: "
+                f"check the device")
+    return f"{head}; the placement cannot hold n={n} (choose a smaller n or a denser placement)"

@@ -3,7 +3,8 @@
 Registered into the main parser by :func:`register` (``slicejax.cli._COMMAND_MODULES``).
 Errors of the input (files, URIs, options) are re-raised as ``slicejax.cli.UserError`` so
 the CLI prints one line and exits 2. ``acquire`` exits 0 when the run is complete, 1 when
-it stopped on a device failure (journal intact, ``--resume`` continues), 130 on Ctrl-C.
+it stopped on a device failure or too many invalid readings (journal intact, ``--resume``
+continues), 130 on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -28,12 +29,13 @@ def _user_error(e: Exception):
 
 
 def _runner_errors() -> tuple[type[BaseException], ...]:
+    from slicejax.runner.acquire import AcquireError
     from slicejax.runner.devices import DeviceURIError
     from slicejax.runner.journal import JournalError
     from slicejax.runner.plan import PlanError
     from slicejax.runner.profile import ProfileError
 
-    return (DeviceURIError, JournalError, PlanError, ProfileError)
+    return (AcquireError, DeviceURIError, JournalError, PlanError, ProfileError)
 
 
 def _emit(args, obj: dict, text: str) -> None:
@@ -48,7 +50,7 @@ def _emit(args, obj: dict, text: str) -> None:
 
 def cmd_plan(args) -> int:
     from slicejax.cli import UserError
-    from slicejax.pipeline import AlgorithmParams, structure_for
+    from slicejax.pipeline import structure_for
     from slicejax.runner import plan as planmod
     from slicejax.runner.profile import load_profile
     from slicejax.slices import Placement
@@ -75,13 +77,14 @@ def cmd_plan(args) -> int:
             raise UserError("give both --e-s and --a-s, or neither (then the placement table decides)")
         else:
             e_s, a_s = args.e_s, args.a_s
+        algo = planmod.check_algorithm(args.k, args.p1, args.p2)
         placement = Placement(e_s=e_s, a_s=a_s, theta_max=args.theta_max, min_step=args.min_step)
         st = structure_for(placement)
         if args.n < st.n0:
             raise UserError(f"--n {args.n} is smaller than n0 = {st.n0} (the slice intersections of "
                             f"e_s={e_s:g}, a_s={a_s:g})")
+        planmod.check_budget(args.n, placement)
         profile = load_profile(args.device_profile)
-        algo = AlgorithmParams(args.k, args.p1, args.p2)
         material = None if args.no_estimate else args.estimate_material
         if material:
             from slicejax.io.sources import resolve
@@ -107,22 +110,31 @@ def cmd_plan(args) -> int:
 
 
 def cmd_acquire(args) -> int:
-    from slicejax.cli import UserError
     from slicejax.runner import devices
     from slicejax.runner.acquire import AcquireOptions, acquire
+    from slicejax.runner.journal import check_journal_path
     from slicejax.runner.plan import read_plan
 
     try:
-        if args.retries < 0 or args.backoff < 0 or args.request_size < 1:
-            raise UserError("--retries and --backoff must be >= 0 and --request-size >= 1")
+        opts = AcquireOptions(retries=args.retries, backoff_s=args.backoff, request_size=args.request_size,
+                              fsync=not args.no_fsync, progress_interval_s=args.progress_interval,
+                              max_invalid=args.max_invalid, allow_device_change=args.allow_device_change)
+        opts.check()
+        check_journal_path(args.journal)
         plan = read_plan(args.plan)
         device = devices.from_uri(args.device)
-        opts = AcquireOptions(retries=args.retries, backoff_s=args.backoff, request_size=args.request_size,
-                              fsync=not args.no_fsync, progress_interval_s=args.progress_interval)
-        _log(f"acquire: {args.plan} (n={plan.n}, e_s={plan.placement.e_s:g}, a_s={plan.placement.a_s:g}) "
-             f"on {args.device} -> {args.journal}" + (" (resume)" if args.resume else ""))
+        header = [f"acquire: {args.plan} (n={plan.n}, e_s={plan.placement.e_s:g}, a_s={plan.placement.a_s:g}) "
+                  f"on {args.device} -> {args.journal}" + (" (resume)" if args.resume else "")]
+
+        def log(msg: str) -> None:
+            if header:  # printed with the run's first line: a refused run says one line only
+                _log(header.pop())
+            _log(msg)
+
         res = acquire(plan, device, args.journal, uri=args.device, plan_path=args.plan, resume=args.resume,
-                      options=opts)
+                      options=opts, log=log)
+        if header:  # a run that had nothing to say (a complete journal resumed)
+            _log(header.pop())
     except _runner_errors() as e:
         raise _user_error(e) from None
     d = res.to_dict()
@@ -219,6 +231,12 @@ def register(sub) -> None:
                         "not a power cut)")
     p.add_argument("--progress-interval", type=float, default=5.0,
                    help="seconds between progress lines on stderr (default 5)")
+    p.add_argument("--max-invalid", type=float, default=0.01, metavar="SHARE",
+                   help="stop (exit 1, resumable) when more than this share of the journaled readings "
+                        "is invalid twice (default 0.01 = 1 %%; judged from 50 readings on, and at the end)")
+    p.add_argument("--allow-device-change", action="store_true",
+                   help="resume on another device, or one that describes itself otherwise; the change is "
+                        "recorded in the journal (device_changes)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_acquire)
 
