@@ -4,10 +4,13 @@ The subprocess tests (SIGKILL + resume, the TCP emulator) are in test_runner_pro
 Budgets are small (placement e_s = 28, a_s = 180, n0 = 55) to keep the run short.
 """
 
+import dataclasses
+import fcntl
 import json
 import math
 import os
 import signal
+import socket
 
 import h5py
 import numpy as np
@@ -18,7 +21,7 @@ from slicejax.pipeline import structure_for
 from slicejax.runner import devices as D
 from slicejax.runner import journal as J
 from slicejax.runner import plan as P
-from slicejax.runner.acquire import AcquireOptions, acquire
+from slicejax.runner.acquire import INVALID_CHECK_AFTER, AcquireOptions, acquire
 from slicejax.runner.profile import load_profile, move_seconds, profile_from_dict, travel
 from slicejax.slices import Placement
 
@@ -221,6 +224,23 @@ def _plan_variants(plan, tmp_path):
     prof["axes"]["theta_i"]["accel_deg_s2"] = 0
     yield "profile", json.dumps({**good, "profile": prof}), "accel_deg_s2 = 0 must be > 0"
     yield "ordering", json.dumps({**good, "ordering": "tsp/9"}), "ordering 'tsp/9'"
+    al = good["algorithm"]
+    yield "p1 string", json.dumps({**good, "algorithm": {**al, "p1": "5"}}), "p1 = '5' is not an integer"
+    yield "p2 bool", json.dumps({**good, "algorithm": {**al, "p2": True}}), "p2 = 'True' is not an integer"
+    yield "p1 float", json.dumps({**good, "algorithm": {**al, "p1": 5.0}}), "p1 = '5.0' is not an integer"
+    yield "p1 negative", json.dumps({**good, "algorithm": {**al, "p1": -1}}), "p1 = -1 must be in 0..1000"
+    yield "p2 huge", json.dumps({**good, "algorithm": {**al, "p2": 1000000}}), "p2 = 1000000 must be in 0..1000"
+    yield "p none", json.dumps({**good, "algorithm": {**al, "p1": 0, "p2": 0}}), "p1 + p2 = 0 must be in 1..1000"
+    yield "k nan", json.dumps({**good, "algorithm": {**al, "k": float("nan")}}), "k = nan must be in (0, 1]"
+    yield "k inf", json.dumps({**good, "algorithm": {**al, "k": float("inf")}}), "k = inf must be in (0, 1]"
+    yield "k zero", json.dumps({**good, "algorithm": {**al, "k": 0}}), "k = 0 must be in (0, 1]"
+    yield "k big", json.dumps({**good, "algorithm": {**al, "k": 1.5}}), "k = 1.5 must be in (0, 1]"
+    yield "k string", json.dumps({**good, "algorithm": {**al, "k": "0.9"}}), "k = '0.9' is not a number"
+    yield "algo key", json.dumps({**good, "algorithm": {**al, "q": 1}}), "unknown keys ['q']"
+    cap = structure_for(PL).n_samples
+    yield "n wraps", json.dumps({**good, "n": 2**32 + 100}), f"n = {2**32 + 100} is more than the {cap} distinct"
+    yield "n over", json.dumps({**good, "n": cap + 1}), f"choose n <= {cap}"
+    yield "n bool", json.dumps({**good, "n": True}), "is not a positive integer budget"
 
 
 def test_malformed_plans_are_one_line_exit_2(capsys, tmp_path, plan):
@@ -246,12 +266,45 @@ def test_malformed_plans_are_one_line_exit_2(capsys, tmp_path, plan):
     assert rc == 2 and "no such file" in err
 
 
+@pytest.mark.parametrize("argv, msg", [
+    (["--n", 4294967396], "n = 4294967396 is more than the"),
+    (["--n", 4000, "--e-s", 80, "--a-s", 360], "n = 4000 is more than the 3580 distinct samples"),
+    (["--n", 200, "--k", "nan"], "k = nan must be in (0, 1]"),
+    (["--n", 200, "--k", 0], "k = 0.0 must be in (0, 1]"),
+    (["--n", 200, "--p2", 1000000], "p2 = 1000000 must be in 0..1000"),
+    (["--n", 200, "--p1", -1], "p1 = -1 must be in 0..1000"),
+])
+def test_plan_cli_bounds_are_one_line_exit_2(capsys, tmp_path, argv, msg):
+    rc, out, err = run_cli(capsys, "plan", *argv, "--no-estimate", "--out", tmp_path / "p.json")
+    assert rc == 2, err
+    assert msg in err and len(err.strip().splitlines()) == 1 and len(err.strip()) <= 300, err
+    assert "Traceback" not in err and not (tmp_path / "p.json").exists()
+
+
+def test_budget_beyond_capacity_is_refused_by_the_library(plan):
+    cap = structure_for(PL).n_samples
+    with pytest.raises(P.PlanError, match=f"n = {cap + 1} is more than the {cap} distinct samples"):
+        P.make_plan(cap + 1, PL, estimate_material=None)
+    assert P.check_budget(cap, PL) == cap
+    with pytest.raises(P.PlanError, match="more than the"):
+        acquire(dataclasses.replace(plan, n=2**32 + 100), D.SimulatedDevice(MATERIAL), "/nonexistent/r.h5")
+
+
 # --------------------------------------------------------------------------- journal
 
 
 def _rows(n, step=0):
     rng = np.random.default_rng(n)
     return rng.uniform(0, 80, (n, 4)), rng.uniform(0, 1, (n, 3)), np.zeros(n, np.int64)
+
+
+def _abandon(j):
+    """What a kill leaves: the files let go of without closing the journal (the kernel
+    drops the lock; the lock file stays)."""
+    j._h5.close()
+    os.close(j._fd)
+    os.close(j._lock._fd)
+    j._lock._fd = None
 
 
 def test_journal_recovers_from_wal(tmp_path):
@@ -263,8 +316,7 @@ def test_journal_recovers_from_wal(tmp_path):
     # a kill: the process lets go of its files without closing the journal (HDF5 would
     # otherwise share the still-open file with the resume below). A torn line at the end of
     # the WAL is dropped...
-    j._h5.close()
-    os.close(j._fd)
+    _abandon(j)
     with open(J.wal_path(path), "ab") as fh:
         fh.write(b'{"i": 5, "s": 0, "f": 0, "d": [1.0, 2')
     r = J.Journal.resume(path, fsync=False)
@@ -399,7 +451,8 @@ def test_fault_injection_never_loses_a_journaled_sample(plan, tmp_path):
     what was journaled stays journaled, unchanged; every good row holds the device's true
     value; the flags account for the invalid readings."""
     run = tmp_path / "run.h5"
-    faults = {"timeout": 0.08, "drop": 0.08, "nan": 0.05, "negative": 0.05}
+    faults = {"timeout": 0.08, "drop": 0.08, "nan": 0.05, "negative": 0.05, "inf": 0.03, "huge": 0.03,
+              "status": 0.03}
     injected = dict.fromkeys([*D.FAULT_KINDS, "outage"], 0)
     snapshot = None
     stops = 0
@@ -409,8 +462,9 @@ def test_fault_injection_never_loses_a_journaled_sample(plan, tmp_path):
         # random faults of every kind
         dev = D.SimulatedDevice(MATERIAL, faults=faults if session else {}, fault_seed=session,
                                 dead_after=30 if session == 0 else None)
+        # max_invalid=1: this test is about losing nothing; the invalid-share stop has its own
         res = acquire(plan, dev, run, resume=session > 0, options=AcquireOptions(
-            retries=1, backoff_s=0.0005, fsync=False, progress_interval_s=1e9))
+            retries=1, backoff_s=0.0005, fsync=False, progress_interval_s=1e9, max_invalid=1.0))
         for k, c in dev.stats()["faults_injected"].items():
             injected[k] += c
         rows = _read(run)
@@ -432,5 +486,283 @@ def test_fault_injection_never_loses_a_journaled_sample(plan, tmp_path):
     good = snapshot["flag"] != J.FLAG_INVALID
     assert np.array_equal(snapshot["values"][good], clean.clean_values(snapshot["directions"][good]))
     assert np.all(np.isfinite(snapshot["values"])) and np.all(snapshot["values"] >= 0)
+    assert np.all(snapshot["values"] <= np.finfo(np.float32).max)  # 'huge' never reached the sampler
     n_flagged = int(np.sum(snapshot["flag"] != J.FLAG_OK))
-    assert 0 < n_flagged <= injected["nan"] + injected["negative"]
+    assert 0 < n_flagged <= sum(injected[k] for k in ("nan", "negative", "inf", "huge", "status"))
+
+
+# --------------------------------------------------------------------------- bad input to acquire
+
+
+def _one_line(rc, err, code=2):
+    assert rc == code, err
+    line = err.strip()
+    assert len(line.splitlines()) == 1 and len(line) <= 300 and "Traceback" not in line, err
+    return line
+
+
+@pytest.mark.parametrize("opt, msg", [
+    (["--backoff", "nan"], "--backoff nan: must be a finite number"),
+    (["--backoff", "inf"], "--backoff inf: must be a finite number"),
+    (["--backoff", "-1"], "--backoff -1.0: must be a finite number"),
+    (["--retries", "-1"], "--retries -1: must be an integer in 0..1000"),
+    (["--retries", "100000000"], "--retries 100000000: must be an integer in 0..1000"),
+    (["--request-size", "0"], "--request-size 0: must be an integer in 1..100000"),
+    (["--progress-interval", "nan"], "--progress-interval nan: must be a finite"),
+    (["--progress-interval", "-5"], "--progress-interval -5.0: must be a finite"),
+    (["--max-invalid", "nan"], "--max-invalid nan: must be a share in [0, 1]"),
+    (["--max-invalid", "1.5"], "--max-invalid 1.5: must be a share in [0, 1]"),
+])
+def test_bad_acquire_options_are_one_line_exit_2(capsys, tmp_path, plan, opt, msg):
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    rc, _, err = run_cli(capsys, "acquire", pf, "--device", "tcp://127.0.0.1:9", "--journal",
+                         tmp_path / "r.h5", *opt)
+    assert msg in _one_line(rc, err)
+    assert sorted(os.listdir(tmp_path)) == ["p.json"]
+
+
+def test_bad_journal_paths_fail_before_any_device_io(capsys, tmp_path, plan):
+    """A journal path that is a folder, or in a missing or read-only folder: one line, exit
+    2, nothing written. The device is a closed port: opening it would retry and exit 1."""
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    (tmp_path / "dir.h5").mkdir()
+    cases = [(tmp_path / "dir.h5", "is a folder"), (tmp_path / "none" / "r.h5", "does not exist")]
+    if os.geteuid() != 0:  # root writes anywhere
+        ro = tmp_path / "ro"
+        ro.mkdir(mode=0o500)
+        cases.append((ro / "r.h5", "is not writable"))
+    for journal, msg in cases:
+        for extra in ([], ["--resume"]):
+            rc, _, err = run_cli(capsys, "acquire", pf, "--device", "tcp://127.0.0.1:9", "--journal", journal,
+                                 "--retries", "0", *extra)
+            assert msg in _one_line(rc, err), err
+    assert not (tmp_path / "none").exists() and os.listdir(tmp_path / "dir.h5") == []
+
+
+def test_resume_on_a_simulate_result_is_refused_untouched(capsys, tmp_path, plan):
+    run = tmp_path / "sim.h5"
+    rc, _, err = run_cli(capsys, "simulate", "--material", MATERIAL, "--n", N, "--e-s", 28, "--a-s", 180,
+                         "--no-mre", "--out", run)
+    assert rc == 0, err
+    before = run.read_bytes()
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    rc, _, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}", "--journal", run, "--resume")
+    assert "sim.h5 is a simulate result, not an acquisition journal" in _one_line(rc, err)
+    assert run.read_bytes() == before and sorted(os.listdir(tmp_path)) == ["p.json", "sim.h5"]
+
+
+# --------------------------------------------------------------------------- one process per journal
+
+
+def test_lock_refuses_a_second_user_and_names_the_holder(tmp_path):
+    path = tmp_path / "run.h5"
+    j = J.Journal.create(path, {"placement": {}}, fsync=False)
+    holder = json.loads(J.lock_path(path).read_text())
+    assert holder["pid"] == os.getpid() and holder["host"] == socket.gethostname()
+    for attempt in (lambda: J.Journal.resume(path, fsync=False), lambda: J.Journal.create(path, {}),
+                    lambda: J.JournalLock(path)):
+        with pytest.raises(J.JournalError, match=f"in use by another acquisition \\(pid {os.getpid()} on "):
+            attempt()
+    j.append(*_rows(1)[:2], 0, [0])
+    j.close()
+    assert not J.lock_path(path).exists()  # released and removed
+    r = J.Journal.resume(path, fsync=False)  # free again
+    assert len(r) == 1
+    r.close()
+
+
+def test_a_stale_lock_file_of_a_killed_process_does_not_block(tmp_path):
+    path = tmp_path / "run.h5"
+    j = J.Journal.create(path, {}, fsync=False)
+    _abandon(j)  # the lock file stays, its flock is gone
+    assert J.lock_path(path).exists()
+    r = J.Journal.resume(path, fsync=False)
+    assert json.loads(J.lock_path(path).read_text())["pid"] == os.getpid()
+    r.close()
+
+
+def test_an_hdf5_file_in_use_is_refused_never_rebuilt(tmp_path):
+    """Another program holding the HDF5 file (HDF5's own flock): resume refuses in one line
+    and leaves both files as they were; a genuinely corrupt file is still rebuilt."""
+    path = tmp_path / "run.h5"
+    j = J.Journal.create(path, {}, fsync=False)
+    d, v, f = _rows(3)
+    j.append(d, v, 0, f)
+    j.close()
+    before = (path.read_bytes(), J.wal_path(path).read_bytes())
+    fd = os.open(path, os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(J.JournalError, match="cannot open it .*another program using it"):
+            J.Journal.resume(path, fsync=False)
+    finally:
+        os.close(fd)
+    assert (path.read_bytes(), J.wal_path(path).read_bytes()) == before
+    assert not J.lock_path(path).exists()
+    path.write_bytes(path.read_bytes()[:100])  # truncated: corrupt, rebuilt from the WAL
+    r = J.Journal.resume(path, fsync=False)
+    assert len(r) == 3 and np.array_equal(r.rows().values, v) and any("rebuilt" in n for n in r.notes)
+    r.close()
+
+
+# --------------------------------------------------------------------------- torn last line
+
+
+def test_torn_last_wal_line_with_the_row_in_hdf5_is_recovered(tmp_path):
+    path = tmp_path / "run.h5"
+    j = J.Journal.create(path, {"placement": {}}, fsync=False)
+    d, v, f = _rows(5)
+    for i in range(5):
+        j.append(d[i:i + 1], v[i:i + 1], 0, f[i:i + 1])
+    _abandon(j)
+    wal = J.wal_path(path)
+    full = wal.read_bytes()
+    last = full[:-1].rfind(b"\n") + 1
+    wal.write_bytes(full[:last + 20])  # the last line torn; the HDF5 file has that row
+    r = J.Journal.resume(path, fsync=False)
+    assert len(r) == 5 and np.array_equal(r.rows().values, v) and np.array_equal(r.rows().directions, d)
+    assert any("recovered 1 samples from run.h5 into the write-ahead log" in n for n in r.notes), r.notes
+    assert wal.read_bytes() == full  # the WAL line is back, byte for byte
+    r.close()
+    # rows of the HDF5 file that disagree with the WAL are still refused
+    with h5py.File(path, "a") as fh:
+        fh["samples/values"][2] = [9.0, 9.0, 9.0]
+    with pytest.raises(J.JournalError, match="disagree"):
+        J.Journal.resume(path, fsync=False)
+
+
+# --------------------------------------------------------------------------- faults
+
+
+def test_faults_are_keyed_by_sample_and_attempt():
+    pairs = P.initial_order(PL, load_profile()).directions[:40]
+
+    def pattern(dev, order):
+        dev.open()
+        out = {}
+        for _ in range(3):  # attempts 0, 1, 2 of every sample
+            for i in order:
+                out.setdefault(i, []).append(bool(np.isnan(dev.measure(pairs[i:i + 1]).values).any()))
+        return out
+
+    a = pattern(D.SimulatedDevice(MATERIAL, faults={"nan": 0.5}, fault_seed=4), range(40))
+    b = pattern(D.SimulatedDevice(MATERIAL, faults={"nan": 0.5}, fault_seed=4), range(39, -1, -1))
+    assert a == b  # the same sample's attempt draws the same, whatever came before
+    # retries of a sample draw independently: some fail then pass, some pass then fail
+    assert any(x[0] and not x[1] for x in a.values()) and any(x[1] and not x[0] for x in a.values())
+    c = pattern(D.SimulatedDevice(MATERIAL, faults={"nan": 0.5}), range(40))
+    d = pattern(D.SimulatedDevice(MATERIAL, faults={"nan": 0.5}), range(40))
+    assert c != d != a  # without a seed, every instance (process) draws its own
+
+
+def test_timeouts_of_one_in_two_eventually_finish(plan, tmp_path):
+    """faults=timeout:0.5 with three retries stops once in 16 samples; each resume draws new
+    faults, so the run ends, with every sample's value untouched by the faults."""
+    run = tmp_path / "run.h5"
+    res, sessions = None, 0
+    for sessions in range(1, 101):  # bounded; expected about 14 sessions
+        res = acquire(plan, D.SimulatedDevice(MATERIAL, faults={"timeout": 0.5}), run, resume=sessions > 1,
+                      options=AcquireOptions(retries=3, backoff_s=0.0, fsync=False, progress_interval_s=1e9),
+                      log=lambda m: None)
+        if res.complete:
+            break
+    assert res.complete and res.n == N and sessions > 1
+    ref = acquire(plan, D.SimulatedDevice(MATERIAL), tmp_path / "ref.h5", options=FAST, log=lambda m: None)
+    a, b = _read(run), _read(tmp_path / "ref.h5")
+    assert ref.complete and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("kind", ["nan", "inf", "huge", "status", "negative"])
+def test_a_device_of_invalid_readings_stops_with_exit_1(capsys, tmp_path, plan, kind):
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    run = tmp_path / "run.h5"
+    argv = ["acquire", pf, "--device", f"sim:{MATERIAL}?faults={kind}:1.0", "--journal", run, "--no-fsync",
+            "--json", "--progress-interval", "1000"]
+    rc, out, err = run_cli(capsys, *argv)
+    d = json.loads(out)
+    assert rc == 1 and not d["complete"], err
+    assert "50 of 50 this session's readings are invalid" in d["stopped"] and "--max-invalid" in err
+    with h5py.File(run) as f:
+        assert f.attrs["journal_state"] == "stopped" and "invalid" in f.attrs["stop_reason"]
+        vals, flag = f["samples/values"][...], f["samples/flag"][...]
+    assert len(flag) == INVALID_CHECK_AFTER == 50
+    assert np.all(flag == J.FLAG_INVALID) and np.all(np.isfinite(vals)) and np.all(vals >= 0)
+    assert np.all(vals <= np.finfo(np.float32).max)
+    # a resume on a good device continues, keeping the journaled rows; at the end the whole
+    # journal is judged (50 of 200 invalid), so it completes once the user accepts that share
+    good = ["acquire", pf, "--device", f"sim:{MATERIAL}", "--journal", run, "--no-fsync", "--json", "--resume",
+            "--progress-interval", "1000"]
+    rc, out, err = run_cli(capsys, *good)
+    d = json.loads(out)
+    assert rc == 1 and d["n"] == N and d["measured_now"] == N - 50, err
+    assert d["stopped"].startswith("50 of 200 journaled readings are invalid (25.0 %")
+    rc, out, err = run_cli(capsys, *good, "--max-invalid", "0.25")
+    d = json.loads(out)
+    assert rc == 0 and d["complete"] and d["n"] == N and d["replayed"] == N and d["measured_now"] == 0, err
+    r = _read(run)
+    assert np.array_equal(r["values"][:50], vals) and int(np.sum(r["flag"] == J.FLAG_INVALID)) == 50
+
+
+def test_invalid_share_is_judged_at_the_end_too(tmp_path):
+    """Under INVALID_CHECK_AFTER rows nothing is judged until the end: a short journal of
+    invalid rows is not reported complete."""
+    small = P.make_plan(40, Placement(40.0, 360.0), estimate_material=None)
+    assert small.n < INVALID_CHECK_AFTER
+    res = acquire(small, D.SimulatedDevice(MATERIAL, faults={"nan": 1.0}), tmp_path / "r.h5", options=FAST,
+                  log=lambda m: None)
+    assert not res.complete and res.stopped.startswith(f"{res.n} of {res.n} journaled readings are invalid")
+    with h5py.File(tmp_path / "r.h5") as f:
+        assert f.attrs["journal_state"] == "stopped"
+
+
+def test_exhaustion_names_invalid_readings_not_the_placement(plan, tmp_path):
+    logs = []
+    res = acquire(plan, D.SimulatedDevice(MATERIAL, faults={"huge": 1.0}), tmp_path / "r.h5",
+                  options=dataclasses.replace(FAST, max_invalid=1.0), log=logs.append)
+    r = _read(tmp_path / "r.h5")
+    assert np.all(r["values"] == 0) and np.all(r["flag"] == J.FLAG_INVALID)  # never inf in the sampler
+    if res.exhausted:
+        assert "invalid" in res.exhausted_reason and "placement" not in res.exhausted_reason
+    else:
+        assert res.complete and res.n == N
+
+
+# --------------------------------------------------------------------------- identity on resume
+
+
+def test_resume_with_another_device_is_refused_or_recorded(capsys, tmp_path, plan):
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    run = tmp_path / "run.h5"
+    first = f"sim:{MATERIAL}?noise=0.01&seed=2&latency=0"
+    ctl = _Interrupting(MATERIAL, noise=0.01, seed=2, at=80)  # a stopped journal to resume
+    res = acquire(plan, ctl, run, uri=first, options=FAST, log=lambda m: None)
+    assert res.interrupted and res.n == 81
+    with h5py.File(run) as f:
+        info = json.loads(f.attrs["device_info"])
+    assert info["material"] == MATERIAL and info["seed"] == 2 and info["noise"] == 0.01
+    before = _read(run)
+    base = ["acquire", pf, "--journal", run, "--resume", "--no-fsync", "--json", "--progress-interval", "1000"]
+    # another material: refused before any device I/O
+    rc, _, err = run_cli(capsys, *base, "--device", "sim:kurt-wood")
+    assert "was measured with --device sim:kurt-red-velvet" in _one_line(rc, err)
+    assert "--allow-device-change" in err
+    # the same device name describing itself otherwise (another noise seed): refused at open
+    rc, _, err = run_cli(capsys, *base, "--device", f"sim:{MATERIAL}?noise=0.01&seed=3")
+    assert "the device describes itself otherwise than the journal's (seed 2 -> 3)" in _one_line(rc, err)
+    # session parameters (faults, latency) are not another device
+    after = _read(run)
+    assert all(np.array_equal(before[k], after[k]) for k in before)
+    with h5py.File(run) as f:
+        assert "device_changes" not in f.attrs and f.attrs["journal_state"] == "stopped"
+    # with the flag: accepted, and the change recorded with the row where it began
+    rc, out, err = run_cli(capsys, *base, "--device", "sim:kurt-wood", "--allow-device-change")
+    d = json.loads(out)
+    assert rc == 0 and d["complete"] and d["device_changed"], err
+    with h5py.File(run) as f:
+        ch = json.loads(f.attrs["device_changes"])
+        assert f.attrs["device"] == first
+    assert len(ch) == 1 and ch[0]["row"] == 81 and ch[0]["device"] == "sim:kurt-wood"
+    assert ch[0]["info"]["material"] == "kurt-wood"
+    # and the new device is now the one a further resume is compared with
+    rc, _, err = run_cli(capsys, *base, "--device", f"sim:{MATERIAL}?noise=0.01&seed=2")
+    assert "was measured with --device sim:kurt-wood" in _one_line(rc, err)

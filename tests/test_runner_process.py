@@ -174,8 +174,8 @@ def test_tcp_faults_of_every_kind_lose_nothing(tmp_path):
     """In-process emulator thread with every fault kind; the TCP client maps them onto
     retries (reconnecting after drops) and the journal keeps everything."""
     plan = P.make_plan(120, PL, estimate_material=None)
-    dev = D.SimulatedDevice(MATERIAL, faults={"timeout": 0.05, "drop": 0.05, "nan": 0.04, "negative": 0.04},
-                            fault_seed=3)
+    dev = D.SimulatedDevice(MATERIAL, faults={"timeout": 0.05, "drop": 0.05, "nan": 0.04, "negative": 0.04,
+                                              "inf": 0.03, "huge": 0.03, "status": 0.03}, fault_seed=3)
     emu = Emulator(dev, 0, idle_timeout=60, max_seconds=120, log=lambda m: None)
     port = emu.bind()
     th = threading.Thread(target=emu.serve, daemon=True)
@@ -185,9 +185,10 @@ def test_tcp_faults_of_every_kind_lose_nothing(tmp_path):
         res = None
         for session in range(20):  # bounded
             client = D.TcpDevice("127.0.0.1", port, timeout=10)
+            # max_invalid=1: this test is about losing nothing; the invalid-share stop has its own
             res = acquire(plan, client, run, uri=f"tcp://127.0.0.1:{port}", resume=session > 0,
                           options=AcquireOptions(retries=3, backoff_s=0.001, fsync=False,
-                                                 progress_interval_s=1e9), log=lambda m: None)
+                                                 progress_interval_s=1e9, max_invalid=1.0), log=lambda m: None)
             if res.complete:
                 break
     finally:
@@ -201,3 +202,39 @@ def test_tcp_faults_of_every_kind_lose_nothing(tmp_path):
     good = rows["flag"] != J.FLAG_INVALID
     clean = D.SimulatedDevice(MATERIAL)
     assert np.array_equal(rows["values"][good], clean.clean_values(rows["directions"][good]))
+    assert np.all(rows["values"] <= np.finfo(np.float32).max)  # 1e300 over the wire never kept
+
+
+def test_a_second_acquisition_on_a_running_journal_is_refused(plan_file, reference, tmp_path, capsys):
+    """While one acquire runs (a slow device), a second one on its journal, with or without
+    --resume, is refused at once in one line naming the holder, and touches nothing: the
+    first completes with the journal of an uninterrupted run."""
+    from slicejax.cli import main
+
+    run = tmp_path / "run.h5"
+    first = subprocess.Popen(_acquire_cmd(plan_file, f"sim:{MATERIAL}?{NOISE}&latency=0.03", run, "--json"),
+                             env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while _wal_rows(run) < 5 and first.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert first.poll() is None, first.communicate()
+        for extra in ([], ["--resume"]):
+            rc = main(["acquire", str(plan_file), "--device", f"sim:{MATERIAL}?{NOISE}", "--journal", str(run),
+                       "--no-fsync", *extra])
+            err = capsys.readouterr().err.strip()
+            assert rc == 2 and len(err.splitlines()) == 1 and len(err) <= 300, err
+            assert "in use by another acquisition" in err and f"(pid {first.pid} on " in err, err
+        assert first.poll() is None  # the refusals came while it ran
+        out, err = first.communicate(timeout=WAIT_S)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait(timeout=30)
+    assert first.returncode == 0, err
+    d = json.loads(out)
+    assert d["complete"] and d["n"] == N and d["measured_now"] == N
+    a = _read(run)
+    for k in a:
+        assert np.array_equal(a[k], reference[k]), k
+    assert not J.wal_path(run).exists() and not J.lock_path(run).exists()

@@ -1,6 +1,8 @@
-"""The issue's reliability check at full size (slow: minutes): n = 8911 on the paper's
-placement (e_s = 14, a_s = 36), every fault kind, outages that exhaust the retries, and
-SIGKILLs at random points; the journal must lose nothing. Prints the tally.
+"""The reliability checks at full size (slow: minutes): n = 8911 on the paper's placement
+(e_s = 14, a_s = 36), every fault kind, outages that exhaust the retries, and SIGKILLs at
+random points, the journal must lose nothing (prints the tally); and a kill campaign of 24
+random SIGKILLs of `slicejax acquire` on a faulty device, whose final journal must equal an
+uninterrupted run's bit for bit (faults keyed by sample and attempt make that possible).
 
     pytest -m slow tests/test_runner_slow.py -s
 """
@@ -22,9 +24,11 @@ from slicejax.runner import journal as J
 from slicejax.runner import plan as P
 from slicejax.slices import Placement
 
+KILLS = 24
+
 N = 8911
 MATERIAL = "kurt-brushed-aluminium"
-FAULTS = "timeout:0.01,drop:0.01,nan:0.01,negative:0.01"
+FAULTS = "timeout:0.01,drop:0.01,nan:0.01,negative:0.01,inf:0.005,huge:0.005,status:0.01"
 WAIT_S = 1800
 
 
@@ -132,3 +136,64 @@ def test_n8911_faults_outages_and_kills_lose_nothing(tmp_path):
     assert tally["samples"] == N and tally["distinct"] == N
     assert tally["lost"] == 0 and tally["changed"] == 0 and tally["good_rows_wrong"] == 0
     assert all(v > 0 for v in tally["faults_injected"].values())
+
+
+def _wal_count(path) -> int:
+    try:
+        return max(J.wal_path(path).read_bytes().count(b"\n") - 1, 0)
+    except FileNotFoundError:
+        return 0
+
+
+def _rows_of(path):
+    with h5py.File(path) as f:
+        g = f["samples"]
+        return {k: g[k][...] for k in ("directions", "values", "step", "flag")}
+
+
+@pytest.mark.slow
+def test_kill_campaign_resume_is_identical_to_an_uninterrupted_run(tmp_path):
+    """KILLS kill -9 of `slicejax acquire` at random moments (a request in flight, a journal
+    write, start-up), each followed by --resume, on a noisy device with NaN, status and
+    timeout faults keyed by (sample, attempt): the final journal equals an uninterrupted
+    run's in every row, value and flag."""
+    n = 400
+    plan = P.make_plan(n, Placement(28.0, 180.0), estimate_material=None)
+    pf = P.write_plan(plan, tmp_path / "plan.json")
+    dev = "sim:kurt-red-velvet?noise=0.02&seed=11&faults=nan:0.03,status:0.02,timeout:0.03&fault_seed=5"
+
+    def cmd(run, uri, *extra):
+        return [sys.executable, "-m", "slicejax", "acquire", str(pf), "--device", uri, "--journal", str(run),
+                "--no-fsync", "--backoff", "0.001", "--progress-interval", "1000", *extra]
+
+    ref = tmp_path / "ref.h5"
+    p = subprocess.run(cmd(ref, dev, "--json"), env=_env(), capture_output=True, text=True, timeout=WAIT_S)
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["flags_total"]["remeasured"] > 0  # the faults did happen
+    run = tmp_path / "run.h5"
+    rng = np.random.default_rng(2015)
+    targets = np.sort(rng.choice(np.arange(1, n - 1), KILLS, replace=False))
+    kills, killed_at = 0, []
+    for target in targets:
+        proc = subprocess.Popen(cmd(run, dev + "&latency=0.005", "--resume"), env=_env(),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + WAIT_S
+        while _wal_count(run) < target and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.002)
+        time.sleep(rng.uniform(0, 0.01))  # land anywhere in a request or a journal write
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.wait(timeout=60)
+        killed_at.append(_wal_count(run))
+    final = subprocess.run(cmd(run, dev, "--resume", "--json"), env=_env(), capture_output=True, text=True,
+                           timeout=WAIT_S)
+    assert final.returncode == 0, final.stderr
+    out = json.loads(final.stdout)
+    assert out["complete"] and out["n"] == n and out["resumed"]
+    print(f"\nKILLS {kills} at journal rows {killed_at}")
+    assert kills >= 20 and len(set(killed_at)) > 10
+    a, b = _rows_of(run), _rows_of(ref)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), (k, killed_at)
+    assert not J.wal_path(run).exists() and not J.lock_path(run).exists()
