@@ -703,6 +703,24 @@ def test_a_device_of_invalid_readings_stops_with_exit_1(capsys, tmp_path, plan, 
     assert np.array_equal(r["values"][:50], vals) and int(np.sum(r["flag"] == J.FLAG_INVALID)) == 50
 
 
+class _OneBadSample(D.SimulatedDevice):
+    """Invalid twice on the third sample only (its reading and its re-measurement)."""
+
+    def measure(self, directions):
+        r = super().measure(directions)
+        if self._answered in (3, 4):
+            return D.Reading(np.full_like(r.values, np.nan), r.status)
+        return r
+
+
+def test_one_unlucky_reading_early_does_not_stop_a_good_device(plan, tmp_path):
+    """1 invalid among the first 50 readings is 2 %, but not clearly above 1 %: the run goes
+    on, and the journal (1 of 200, 0.5 %) is complete."""
+    res = acquire(plan, _OneBadSample(MATERIAL), tmp_path / "r.h5", options=FAST, log=lambda m: None)
+    assert res.complete and res.n == N and res.still_invalid == 1, res.stopped
+    assert int(np.sum(_read(tmp_path / "r.h5")["flag"] == J.FLAG_INVALID)) == 1
+
+
 def test_invalid_share_is_judged_at_the_end_too(tmp_path):
     """Under INVALID_CHECK_AFTER rows nothing is judged until the end: a short journal of
     invalid rows is not reported complete."""

@@ -20,9 +20,10 @@ Reliability rules:
   journal closed and resumable;
 * a reading that is non-finite, negative, beyond float32 range or flagged by the device is
   measured once more; the row records whether that helped (flags in
-  :mod:`slicejax.runner.journal`) and the result reports it; a journal whose share of rows
-  invalid twice exceeds ``max_invalid`` (checked once it holds ``INVALID_CHECK_AFTER`` rows,
-  and at the end) stops the run, resumable, rather than being reported complete;
+  :mod:`slicejax.runner.journal`) and the result reports it; a session whose readings are
+  invalid twice clearly more often than ``max_invalid`` (judged from ``INVALID_CHECK_AFTER``
+  readings on), or a journal that holds more than that share at the end, stops the run,
+  resumable, rather than being reported complete;
 * the journal records the device's URI and self-description (what ``open()`` returns); a
   resume on another device, or a device that describes itself otherwise, is refused unless
   ``allow_device_change``, and then each change is recorded with the row where it began;
@@ -488,10 +489,15 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
 
     def check_invalid(final: bool = False) -> None:
         """Judge this session's readings once there are enough (a fixed device resumes
-        cleanly), and the whole journal at the end (what the journal will hold)."""
+        cleanly), and the whole journal at the end (what the journal will hold). During the
+        run the count must be clearly above the share (3 sigma of a Poisson count), or one
+        unlucky reading among the first 50 would stop a good device; at the end, any excess."""
         bad, n, where = ((n_invalid[0], len(journal), "journaled") if final else
                          (n_invalid[1], len(journal) - measured_at_start, "this session's"))
-        if n == 0 or (n < INVALID_CHECK_AFTER and not final) or bad <= options.max_invalid * n:
+        allowed = options.max_invalid * n
+        if not final:
+            allowed += 3.0 * math.sqrt(allowed)
+        if n == 0 or (n < INVALID_CHECK_AFTER and not final) or bad <= allowed:
             return
         raise _Stop(f"{bad} of {n} {where} readings are invalid ({100 * bad / n:.1f} %, more than --max-invalid "
                     f"{100 * options.max_invalid:g} %): check the device, then --resume"

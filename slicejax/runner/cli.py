@@ -232,8 +232,9 @@ def register(sub) -> None:
     p.add_argument("--progress-interval", type=float, default=5.0,
                    help="seconds between progress lines on stderr (default 5)")
     p.add_argument("--max-invalid", type=float, default=0.01, metavar="SHARE",
-                   help="stop (exit 1, resumable) when more than this share of the journaled readings "
-                        "is invalid twice (default 0.01 = 1 %%; judged from 50 readings on, and at the end)")
+                   help="stop (exit 1, resumable) when clearly more than this share of a session's "
+                        "readings is invalid twice (judged from 50 readings on), or more than it of the "
+                        "journal's at the end (default 0.01 = 1 %%)")
     p.add_argument("--allow-device-change", action="store_true",
                    help="resume on another device, or one that describes itself otherwise; the change is "
                         "recorded in the journal (device_changes)")
