@@ -403,7 +403,7 @@ def _transform_record(spec, tf) -> dict:
     return {**spec.to_dict(), "offset": [] if tf is None else tf.to_dict()["offset"]}
 
 
-def _add_transform(p, default: bool) -> None:
+def add_transform_options(p, default: bool) -> None:
     p.add_argument("--transform", choices=TRANSFORMS, default=DEFAULT_TRANSFORM if default else None,
                    help="value domain of the sampler's decisions and of the reconstruction: log "
                         "(log(f + d)) or none (the paper's, f itself); default "
@@ -485,7 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--interp", choices=INTERPOLATIONS, default=DEFAULT_INTERP,
                    help=f"interpolation along slices (default {DEFAULT_INTERP}, chosen by measurement: "
                         "studies/acquisition/)")
-    _add_transform(p, default=True)
+    add_transform_options(p, default=True)
     p.add_argument("--ref2", action="store_true",
                    help="the paper's Ref. [2] variant: axial and diagonal slices only")
     p.add_argument("--k", type=float, default=0.9, help="Algorithm 1's k (default 0.9)")
@@ -502,7 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="BRDF.h5")
     p.add_argument("--interp", choices=INTERPOLATIONS,
                    help=f"interpolation along slices (default: the run's, else {DEFAULT_INTERP})")
-    _add_transform(p, default=False)
+    add_transform_options(p, default=False)
     _add_grid(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reconstruct)

@@ -555,7 +555,7 @@ PENDING = (pytest.mark.runner_pending, pytest.mark.xfail(reason="fix pending in 
 
 def R(argv, env=None):
     """A runner case that fails today because of runner code."""
-    return C(argv, env, marks=PENDING)
+    return C(argv, env)
 
 
 RUNNER_CASES = [

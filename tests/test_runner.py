@@ -784,3 +784,64 @@ def test_resume_with_another_device_is_refused_or_recorded(capsys, tmp_path, pla
     # and the new device is now the one a further resume is compared with
     rc, _, err = run_cli(capsys, *base, "--device", f"sim:{MATERIAL}?noise=0.01&seed=2")
     assert "was measured with --device sim:kurt-wood" in _one_line(rc, err)
+
+
+# --------------------------------------------------------------------------- value transform
+
+
+def test_plan_with_transform_acquires_as_simulate_decides(capsys, tmp_path, profile):
+    """A plan's transform drives the hardware runner's decisions with the offset of the first
+    batch: on a noise-free device the journal holds the samples `simulate` chooses, and
+    `reconstruct` on it uses the same transform."""
+    from slicejax import pipeline
+    from slicejax.io.runs import read_run
+    from slicejax.io.sources import resolve
+    from slicejax.transform import TransformSpec
+
+    spec = TransformSpec("log", 1e-4)
+    pf = tmp_path / "p.json"
+    rc, out, err = run_cli(capsys, "plan", "--n", N, "--e-s", PL.e_s, "--a-s", PL.a_s, "--no-estimate",
+                           "--transform", "log", "--transform-rel", "1e-4", "--out", pf, "--json")
+    assert rc == 0, err
+    assert json.loads(out)["transform"] == spec.to_dict()
+    plan = P.read_plan(pf)
+    assert plan.transform == spec and plan.fingerprint() != dataclasses.replace(plan, transform=TransformSpec()).fingerprint()
+    run = tmp_path / "run.h5"
+    rc, _, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}", "--journal", run, "--no-fsync")
+    assert rc == 0, err
+    rr = read_run(run)
+    st = structure_for(PL)
+    got = st.sample_ids(rr.directions)
+    state = pipeline.simulate(resolve(MATERIAL).brdf, N, PL, transform=spec)
+    want = np.flatnonzero(np.asarray(state.measured))
+    np.testing.assert_array_equal(np.sort(got), want)
+    np.testing.assert_array_equal(rr.step, np.asarray(state.step_of)[got])
+    assert rr.attrs["transform"]["kind"] == "log"
+    np.testing.assert_allclose(rr.attrs["transform"]["offset"], np.asarray(state.offset), rtol=1e-6)
+    # untransformed, the same device gives another acquisition
+    plain = pipeline.simulate(resolve(MATERIAL).brdf, N, PL)
+    assert (np.asarray(plain.measured) != np.asarray(state.measured)).any()
+    out_h5 = tmp_path / "brdf.h5"
+    rc, out, err = run_cli(capsys, "reconstruct", run, "--out", out_h5, "--theta-step", "10", "--phi-step", "30",
+                           "--json")
+    assert rc == 0, err
+    rec = json.loads(out)["transform"]
+    assert rec["kind"] == "log" and rec["rel"] == 1e-4
+    np.testing.assert_allclose(rec["offset"], np.asarray(state.offset), rtol=1e-6)
+
+
+def test_plan_transform_is_checked(tmp_path, plan):
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    d = json.loads(pf.read_text())
+    assert d["transform"] == {"kind": "none", "rel": 1e-3}
+    for bad, msg in (({"kind": "sqrt"}, "'sqrt'"), ({"kind": "log", "rel": -1}, "rel"),
+                     ("log", "not a table"), ({"kind": "log", "rel": True}, "not a table"),
+                     ({"kind": "log", "d": 1}, "not a table")):
+        d["transform"] = bad
+        pf.write_text(json.dumps(d))
+        with pytest.raises(P.PlanError, match=msg):
+            P.read_plan(pf)
+    del d["transform"]  # a plan from before transforms: the untransformed method, same fingerprint
+    pf.write_text(json.dumps(d))
+    old = P.read_plan(pf)
+    assert old.transform.kind == "none" and old.fingerprint() == plan.fingerprint()

@@ -65,6 +65,7 @@ from slicejax.runner.journal import (
 from slicejax.runner.plan import Plan, check_budget, order_batch
 from slicejax.runner.profile import axis_positions
 from slicejax.slices import Placement
+from slicejax.transform import TransformSpec
 
 __all__ = ["HostSampler", "AcquireOptions", "AcquireResult", "AcquireError", "acquire", "reading_valid",
            "INVALID_CHECK_AFTER"]
@@ -97,11 +98,14 @@ class HostSampler:
         placement: slice placement.
         algo: Algorithm 1's parameters.
         n: sample budget.
+        transform: the value transform of the decisions (its offset is fixed by the first
+            batch, so a replay of the journal decides the same).
     """
 
-    def __init__(self, placement: Placement, algo: AlgorithmParams, n: int):
+    def __init__(self, placement: Placement, algo: AlgorithmParams, n: int,
+                 transform: TransformSpec = TransformSpec()):
         self.structure = structure_for(placement)
-        self.geom, self.targets = sampler_inputs(placement, n, algo)
+        self.geom, self.targets = sampler_inputs(placement, n, algo, transform)
         self.n = int(n)
         self._n = jnp.asarray(n)
         self.state = sampling.init(self.geom)
@@ -363,6 +367,7 @@ def _journal_attrs(plan: Plan, plan_path: str, uri: str, sampler: HostSampler) -
     return {
         "placement": dict(plan.placement.__dict__),
         "algorithm": {"n": plan.n, **plan.algorithm.to_dict()},
+        "transform": plan.transform.to_dict(),
         "plan": {"path": str(plan_path), "fingerprint": plan.fingerprint(), "ordering": plan.ordering,
                  "profile": plan.profile.name},
         "device": uri,
@@ -416,7 +421,7 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
     t0 = time.monotonic()
     placement = plan.placement
     st = structure_for(placement)
-    sampler = HostSampler(placement, plan.algorithm, plan.n)
+    sampler = HostSampler(placement, plan.algorithm, plan.n, plan.transform)
     attrs = _journal_attrs(plan, plan_path, uri, sampler)
     exists = journal_path.exists() or wal_path(journal_path).exists()
     uri_changed = False
@@ -622,7 +627,10 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
         flags = journal.rows().flag
         res.flags_total = {"remeasured": int(np.sum(flags == FLAG_REMEASURED)),
                            "still_invalid": int(np.sum(flags == FLAG_INVALID))}
-        journal.close(state, stop_reason=res.stopped or "",
+        # the offset the decisions used (fixed by the first batch; zeros before it or without one)
+        tr = {**plan.transform.to_dict(), "offset": [float(x) for x in np.asarray(sampler.state.offset)]
+              if plan.transform.kind != "none" and sampler.batch > 0 else []}
+        journal.close(state, stop_reason=res.stopped or "", transform=tr,
                       invalid={"remeasured": res.remeasured, "still_invalid": res.still_invalid})
         res.seconds = time.monotonic() - t0
     return res

@@ -68,6 +68,14 @@ def cmd_plan(args) -> int:
             raise UserError(f"--n {args.n}: the budget must be a positive number of samples")
         if not str(args.out).lower().endswith((".json", ".h5", ".hdf5")):
             raise UserError(f"--out {args.out}: a plan is .json or .h5")
+        from slicejax.io.files import check_output
+        from slicejax.transform import TransformSpec
+
+        check_output(args.out, (args.table, args.device_profile), "--out")
+        try:
+            transform = TransformSpec(args.transform, args.transform_rel)
+        except ValueError as e:
+            raise UserError(str(e)) from None
         table = ""
         if args.e_s is None and args.a_s is None:
             from slicejax.io.tables import placement_for
@@ -97,7 +105,7 @@ def cmd_plan(args) -> int:
         def progress(sampler):
             _log(f"  estimate: {sampler.measured}/{args.n} samples, batch {sampler.batch}")
 
-        p = planmod.make_plan(args.n, placement, table, algo, profile, material, progress)
+        p = planmod.make_plan(args.n, placement, table, algo, profile, material, progress, transform)
         planmod.write_plan(p, args.out)
         _log(f"  wrote {args.out}")
         _emit(args, {**p.summary(), "path": str(args.out)}, planmod.describe(p))
@@ -121,6 +129,9 @@ def cmd_acquire(args) -> int:
                               max_invalid=args.max_invalid, allow_device_change=args.allow_device_change)
         opts.check()
         check_journal_path(args.journal)
+        from slicejax.io.files import check_output
+
+        check_output(args.journal, (args.plan,), "--journal")
         plan = read_plan(args.plan)
         device = devices.from_uri(args.device)
         header = [f"acquire: {args.plan} (n={plan.n}, e_s={plan.placement.e_s:g}, a_s={plan.placement.a_s:g}) "
@@ -222,6 +233,8 @@ def cmd_emulator(args) -> int:
 
 def register(sub) -> None:
     """Add ``plan``, ``acquire`` and ``device-emulator`` to the CLI's subparsers."""
+    from slicejax.cli import add_transform_options
+
     p = sub.add_parser("plan", help="acquisition plan: placement, parameters, initial directions "
                        "in measurement order, time estimate on a device profile")
     p.add_argument("--n", type=int, help="sample budget")
@@ -234,6 +247,7 @@ def register(sub) -> None:
     p.add_argument("--k", type=float, default=0.9, help="Algorithm 1's k (default 0.9)")
     p.add_argument("--p1", type=int, default=5, help="Algorithm 1's p1 (default 5)")
     p.add_argument("--p2", type=int, default=5, help="Algorithm 1's p2 (default 5)")
+    add_transform_options(p, default=True)
     p.add_argument("--device-profile", metavar="PROFILE.toml",
                    help="device profile (default configs/devices/generic-4axis.toml)")
     p.add_argument("--estimate-material", default="kurt-brushed-aluminium",
@@ -277,8 +291,10 @@ def register(sub) -> None:
     p.add_argument("--noise", type=float, default=0.0, help="relative noise sigma (default 0)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     p.add_argument("--latency", type=float, default=0.0, help="seconds per request (default 0)")
-    p.add_argument("--faults", help="kind:probability,... (kinds: timeout, drop, nan, negative)")
-    p.add_argument("--fault-seed", type=int, help="seed of the fault draws (default: --seed)")
+    p.add_argument("--faults", help="kind:probability,... (kinds: timeout, drop, nan, negative, inf, huge, "
+                   "status)")
+    p.add_argument("--fault-seed", type=int, help="seed of the fault draws (default: a fresh one per process, "
+                   "so a restarted emulator draws new faults)")
     p.add_argument("--dead-after", type=int, help="requests answered before an outage")
     p.add_argument("--profile", help="device profile TOML: keep a virtual clock (CLOCK command)")
     p.add_argument("--idle-timeout", type=float, default=300.0,

@@ -60,6 +60,7 @@ from slicejax.runner.profile import (
     travel,
 )
 from slicejax.slices import Placement, PlacementError, SliceStructure
+from slicejax.transform import TransformSpec
 
 __all__ = [
     "PLAN_FORMAT",
@@ -424,6 +425,8 @@ class Plan:
         table: the placement table the placement came from ("" when given explicitly).
         estimate: time and travel estimate (see :func:`make_plan`); may be empty.
         ordering: name and version of the ordering rule.
+        transform: the value transform of the sampler's decisions (and the reconstruction's
+            default); plans written before transforms have "none".
         created: ISO time of creation.
         slicejax_version: the version that wrote it.
     """
@@ -437,6 +440,7 @@ class Plan:
     table: str = ""
     estimate: dict = field(default_factory=dict)
     ordering: str = ORDERING
+    transform: TransformSpec = TransformSpec()
     created: str = ""
     slicejax_version: str = slicejax.__version__
 
@@ -449,6 +453,8 @@ class Plan:
         al = {"k": float(self.algorithm.k), "p1": int(self.algorithm.p1), "p2": int(self.algorithm.p2)}
         core = {"n": int(self.n), "placement": pl, "algorithm": al, "ordering": self.ordering,
                 "profile": prof, "initial": np.asarray(self.initial_directions).tolist()}
+        if self.transform.kind != "none":  # plans from before transforms keep their fingerprint
+            core["transform"] = self.transform.to_dict()
         return hashlib.sha256(json.dumps(core, sort_keys=True).encode()).hexdigest()
 
     def header(self) -> dict:
@@ -459,7 +465,7 @@ class Plan:
             "n": self.n, "n0": self.n0, "placement": dict(self.placement.__dict__),
             "table": self.table, "algorithm": self.algorithm.to_dict(),
             "ordering": self.ordering, "profile": self.profile.to_dict(),
-            "estimate": self.estimate,
+            "transform": self.transform.to_dict(), "estimate": self.estimate,
         }
 
     def summary(self) -> dict:
@@ -469,7 +475,7 @@ class Plan:
             "n": self.n, "e_s": self.placement.e_s, "a_s": self.placement.a_s,
             "theta_max": self.placement.theta_max, "n0": self.n0,
             "algorithm": self.algorithm.to_dict(), "table": self.table,
-            "profile": self.profile.name, "ordering": self.ordering,
+            "profile": self.profile.name, "ordering": self.ordering, "transform": self.transform.to_dict(),
             "estimated_hours": e.get("hours"), "estimated_hours_naive": e.get("hours_naive"),
             "travel_deg": e.get("travel_deg"), "travel_deg_naive": e.get("travel_deg_naive"),
             "estimate_material": e.get("material"), "fingerprint": self.fingerprint(),
@@ -482,7 +488,8 @@ def initial_order(placement: Placement, profile: DeviceProfile) -> BatchOrder:
     return order_batch(placement, np.flatnonzero(st.initial), profile.home, profile)
 
 
-def _estimate(placement, algo, n, profile, material: str, progress=None) -> dict:
+def _estimate(placement, algo, n, profile, material: str, progress=None,
+              transform: TransformSpec = TransformSpec()) -> dict:
     """Run the acquisition on a noise-free simulated device of ``material`` and price each
     batch in the optimised and the naive order (seconds, degrees)."""
     from slicejax.runner.acquire import HostSampler
@@ -490,7 +497,7 @@ def _estimate(placement, algo, n, profile, material: str, progress=None) -> dict
 
     dev = SimulatedDevice(material)
     dev.open()
-    sampler = HostSampler(placement, algo, n)
+    sampler = HostSampler(placement, algo, n, transform)
     pos = np.asarray(profile.home, np.float64)
     pos_naive = pos.copy()
     tot = naive = None
@@ -528,7 +535,8 @@ def _estimate(placement, algo, n, profile, material: str, progress=None) -> dict
 
 def make_plan(n: int, placement: Placement, table: str = "",
               algo: AlgorithmParams = AlgorithmParams(), profile: DeviceProfile | None = None,
-              estimate_material: str | None = DEFAULT_ESTIMATE_MATERIAL, progress=None) -> Plan:
+              estimate_material: str | None = DEFAULT_ESTIMATE_MATERIAL, progress=None,
+              transform: TransformSpec = TransformSpec()) -> Plan:
     """Build a plan (and its time estimate unless ``estimate_material`` is None).
 
     Raises:
@@ -543,9 +551,9 @@ def make_plan(n: int, placement: Placement, table: str = "",
     algo = check_algorithm(algo.k, algo.p1, algo.p2)
     sampling.schedule(n, st.n0, algo.k, algo.p1, algo.p2)  # validates n >= n0
     init = initial_order(placement, profile)
-    est = _estimate(placement, algo, n, profile, estimate_material, progress) if estimate_material else {}
+    est = _estimate(placement, algo, n, profile, estimate_material, progress, transform) if estimate_material else {}
     return Plan(
-        n=n, placement=placement, algorithm=algo, n0=st.n0,
+        n=n, placement=placement, algorithm=algo, n0=st.n0, transform=transform,
         initial_directions=init.directions, profile=profile, table=table, estimate=est,
         created=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
     )
@@ -696,7 +704,15 @@ def read_plan(path) -> Plan:
     n0 = d.get("n0", st.n0)
     if n0 != st.n0:
         raise PlanError(f"{path}: n0 = {n0!r} but the placement has {st.n0} intersections")
-    return Plan(n=n, placement=placement, algorithm=algo, n0=st.n0, initial_directions=init,
+    tr = d.get("transform", {"kind": "none"})
+    if not isinstance(tr, dict) or set(tr) - {"kind", "rel"} or isinstance(tr.get("rel"), bool) \
+            or not isinstance(tr.get("rel", 1e-3), (int, float)) or not isinstance(tr.get("kind", "none"), str):
+        raise PlanError(f"{path}: transform = {str(tr)[:60]!r} is not a table {{kind, rel}}")
+    try:
+        transform = TransformSpec.from_dict(tr)
+    except ValueError as e:
+        raise PlanError(f"{path}: transform: {e}") from None
+    return Plan(n=n, placement=placement, algorithm=algo, n0=st.n0, initial_directions=init, transform=transform,
                 profile=profile, table=str(d.get("table", "")), estimate=est, ordering=ordering,
                 created=str(d.get("created", "")),
                 slicejax_version=str(d.get("slicejax_version", "")))
@@ -714,6 +730,9 @@ def describe(plan: Plan) -> str:
         f"device profile: {plan.profile.name} (settle {plan.profile.settle_s:g} s, "
         f"{plan.profile.sample_s:g} s per sample)",
         f"ordering: {plan.ordering}",
+        f"value transform: {plan.transform.kind}"
+        + (f" (offset {plan.transform.rel:g} x the intersections' channel maximum)"
+           if plan.transform.kind != "none" else ""),
     ]
     if e:
         gain = (1 - e["hours"] / e["hours_naive"]) * 100 if e.get("hours_naive") else math.nan

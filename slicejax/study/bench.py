@@ -2,8 +2,10 @@
 
 Measures, in one run and on this machine:
 
-(a) jitted acquisition of n samples after compilation;
-(b) full-grid reconstruction + MRE (3 x 41 x 41 x 180 x 180 values) after compilation;
+(a) jitted acquisition of n samples after compilation, with the default value transform;
+(b) full-grid reconstruction + MRE (3 x 41 x 41 x 180 x 180 values) after compilation:
+    linear and PCHIP without a transform (what the NumPy baseline computes) and the default
+    method (PCHIP, log transform);
 (c) the same reconstruction + MRE vectorised in plain NumPy (the baseline for (b));
 (d) compile times of (a) and (b), cold (the run starts a fresh persistent compilation cache),
     and in a second process that reads that cache;
@@ -28,11 +30,13 @@ import numpy as np
 from slicejax import pipeline, sampling
 from slicejax import reconstruct as rec
 from slicejax.brdf import evaluate
+from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL
 from slicejax.grid import FULL_GRID
 from slicejax.io.reference import reference_grid
 from slicejax.io.sources import resolve
 from slicejax.io.tables import placement_for
 from slicejax.slices import Placement
+from slicejax.transform import TransformSpec
 
 __all__ = ["run_bench", "numpy_reconstruct_mre"]
 
@@ -145,10 +149,12 @@ from slicejax import pipeline, sampling
 from slicejax import reconstruct as rec
 from slicejax.slices import Placement
 from slicejax.grid import FULL_GRID
+from slicejax.transform import TransformSpec, ValueTransform
 e_s, a_s, n = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+spec = TransformSpec(sys.argv[4], float(sys.argv[5]))
 pl = Placement(e_s, a_s)
 st = pipeline.structure_for(pl)
-g, tg = pipeline.sampler_inputs(pl, n)
+g, tg = pipeline.sampler_inputs(pl, n, transform=spec)
 tab = jnp.zeros((st.n_samples, 3), jnp.float32)
 t = time.perf_counter(); sampling.simulate_jit.lower(g, tg, n, tab).compile(); ca = time.perf_counter() - t
 rg = pipeline.recon_geometry(pl, FULL_GRID)
@@ -157,9 +163,10 @@ refp = jax.eval_shape(rec.prepare_reference_jit, rg, ref)
 m = jax.ShapeDtypeStruct((st.n_samples,), bool)
 t = time.perf_counter(); rec.prepare_reference_jit.lower(rg, ref).compile(); cp = time.perf_counter() - t
 out = {"compile_acquisition": ca, "compile_prepare_reference": cp}
-for interp in ("linear", "pchip"):
-    t = time.perf_counter(); rec.grid_mre_jit.lower(rg, m, tab, refp, interp).compile()
-    out["compile_reconstruction_" + interp] = time.perf_counter() - t
+tf = ValueTransform(jnp.ones(3, jnp.float32), spec.kind)
+for name, interp, t_ in (("linear", "linear", None), ("pchip", "pchip", None), ("default", sys.argv[6], tf)):
+    t = time.perf_counter(); rec.grid_mre_jit.lower(rg, m, tab, refp, interp, t_).compile()
+    out["compile_reconstruction_" + name] = time.perf_counter() - t
 print(json.dumps(out))
 """
 
@@ -192,7 +199,8 @@ def run_bench(args) -> int:
                  "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
                  "load_average_1min_start": os.getloadavg()[0]}  # other work on the machine skews timings
 
-    g, targets = pipeline.sampler_inputs(pl, n)  # as `slicejax simulate` runs it
+    spec = TransformSpec(DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL)
+    g, targets = pipeline.sampler_inputs(pl, n, transform=spec)  # as `slicejax simulate` runs it
     table = jnp.asarray(evaluate(src.brdf, st.dirs))
     t = time.perf_counter()
     compiled = sampling.simulate_jit.lower(g, targets, n, table).compile()
@@ -210,16 +218,18 @@ def run_bench(args) -> int:
     res["d_compile_prepare_reference_s"] = time.perf_counter() - t
     res["b_prepare_reference_s"], refp = _best(lambda: prep_c(rg, ref), args.repeat)
     log(f"  (b) reference to cell layout {res['b_prepare_reference_s']:.3f} s (once per reference and placement)")
-    for interp, sfx in (("linear", ""), ("pchip", "_pchip")):
-        # linear: the NumPy baseline's interpolation; PCHIP: the default
+    tf = pipeline.value_transform(spec, state.values, np.asarray(state.step_of) == 0)
+    # linear: the NumPy baseline's interpolation; PCHIP; the default method (transform)
+    for interp, sfx, t_ in (("linear", "", None), ("pchip", "_pchip", None), (DEFAULT_INTERP, "_default", tf)):
         t = time.perf_counter()
-        mre_c = rec.grid_mre_jit.lower(rg, state.measured, state.values, refp, interp).compile()
+        mre_c = rec.grid_mre_jit.lower(rg, state.measured, state.values, refp, interp, t_).compile()
         res[f"d_compile_reconstruction{sfx}_s"] = time.perf_counter() - t
         res[f"b_reconstruction_mre{sfx}_s"], terms = _best(
-            lambda mre_c=mre_c: mre_c(rg, state.measured, state.values, refp), args.repeat)
+            lambda mre_c=mre_c, t_=t_: mre_c(rg, state.measured, state.values, refp, t_), args.repeat)
         res[f"mre{sfx}_percent"] = rec.mre_from_terms(terms)[0]
         res[f"b_total{sfx}_s"] = res[f"b_reconstruction_mre{sfx}_s"] + res["b_prepare_reference_s"]
-        log(f"  (b) {interp}: reconstruction + MRE {res[f'b_reconstruction_mre{sfx}_s']:.3f} s (with the "
+        what = interp + (f" + {spec.kind}" if t_ is not None else "")
+        log(f"  (b) {what}: reconstruction + MRE {res[f'b_reconstruction_mre{sfx}_s']:.3f} s (with the "
             f"reordering {res[f'b_total{sfx}_s']:.3f} s; compile {res[f'd_compile_reconstruction{sfx}_s']:.2f} s), "
             f"MRE {res[f'mre{sfx}_percent']:.3f} %")
 
@@ -236,7 +246,8 @@ def run_bench(args) -> int:
 
     if not args.skip_process:
         env = dict(os.environ, SLICEJAX_JAX_CACHE=jax_cache)  # the cache this process filled
-        probe = [sys.executable, "-c", _COMPILE_PROBE, str(e_s), str(a_s), str(n)]
+        probe = [sys.executable, "-c", _COMPILE_PROBE, str(e_s), str(a_s), str(n), spec.kind, str(spec.rel),
+                 DEFAULT_INTERP]
         _, out = _subprocess_seconds(probe, env)
         res["d_second_process_compile"] = json.loads(out)
         log(f"  (d) second process compile: {res['d_second_process_compile']}")
@@ -255,8 +266,10 @@ def run_bench(args) -> int:
     # b_total_s (with the reference's reordering, once per reference and placement; kept on
     # disk by `slicejax simulate`) is reported without a target: (b) is reconstruction + MRE
     targets_ = {"a_acquisition_s": 0.5, "b_reconstruction_mre_s": 0.3, "b_reconstruction_mre_pchip_s": 0.3,
+                "b_reconstruction_mre_default_s": 0.3,
                 "d_compile_acquisition_s": 2.0, "d_compile_reconstruction_s": 2.0,
-                "d_compile_reconstruction_pchip_s": 2.0, "d_compile_prepare_reference_s": 2.0,
+                "d_compile_reconstruction_pchip_s": 2.0, "d_compile_reconstruction_default_s": 2.0,
+                "d_compile_prepare_reference_s": 2.0,
                 "e_simulate_process_s": 3.0}
     res["load_average_1min_end"] = os.getloadavg()[0]
     res["targets"] = {k: {"target_s": v, "measured_s": res.get(k), "met": res.get(k, 1e9) <= v}
