@@ -13,6 +13,7 @@ NumPy twins for the host-side baselines; the tests check they agree).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -54,11 +55,19 @@ def log_rmse_terms_np(ref: np.ndarray, rec: np.ndarray, cos_theta_i) -> tuple[fl
     return float(np.sum(d.astype(np.float64) ** 2)), int(d.size)
 
 
-def log_rmse(ref: np.ndarray, rec: np.ndarray, theta_i_deg) -> float:
-    """log-RMSE of a reconstruction on a grid [theta_i, ...], slab by slab on the host."""
-    s = n = 0
+@jax.jit
+def _slab_sums(ref, rec, cos):
+    # per theta_i slab in the array's precision; the slabs are added in float64 on the host
+    ref, rec = ref.reshape(ref.shape[0], -1), rec.reshape(rec.shape[0], -1)
+    d = jnp.log1p(jnp.maximum(rec, 0.0) * cos[:, None]) - jnp.log1p(jnp.maximum(ref, 0.0) * cos[:, None])
+    return jnp.sum(d * d, axis=1)
+
+
+def log_rmse(ref, rec, theta_i_deg) -> float:
+    """log-RMSE of a reconstruction on a grid [theta_i, ...] (NumPy or JAX arrays)."""
+    from slicejax._jit import device_array
+
     cos = np.cos(np.radians(np.asarray(theta_i_deg, np.float64)))
-    for g in range(ref.shape[0]):
-        a, b = log_rmse_terms_np(np.asarray(ref[g:g + 1]), np.asarray(rec[g:g + 1]), cos[g:g + 1])
-        s, n = s + a, n + b
-    return float(np.sqrt(s / max(n, 1)))
+    ref, rec = (x if isinstance(x, jax.Array) else device_array(np.asarray(x)) for x in (ref, rec))
+    s = np.asarray(_slab_sums(ref, rec, jnp.asarray(cos, ref.dtype)), np.float64).sum()
+    return float(np.sqrt(s / max(ref.size, 1)))
