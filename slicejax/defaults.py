@@ -12,10 +12,14 @@ INTERPOLATIONS = ("linear", "pchip")
 DEFAULT_INTERP = "pchip"
 
 # Value transform of the sampler's decisions and of the reconstruction (slicejax.transform):
-# kind and offset rel (a fraction of each channel's largest intersection value).
+# kind and offset rel (a fraction of each channel's largest intersection value). Chosen by
+# measurement (studies/compare/): log beats none on every simulated material; on noise-free
+# data the smallest offset tried (1e-6) tuned best in 3 of 4 folds and 1e-4 is within 2-8 %
+# of it, but with a device noise floor of 1e-4 of the peak 1e-6 fails (130 % MRE) where
+# 1e-4 holds (noise_floor.txt): the offset must stay above the noise.
 TRANSFORMS = ("none", "log")
 DEFAULT_TRANSFORM = "log"
-DEFAULT_TRANSFORM_REL = 1e-3
+DEFAULT_TRANSFORM_REL = 1e-4
 
 # Models `slicejax.fit.fit` accepts (CLI `--model`).
 FIT_MODELS = ("kurt", "ward", "ward-duer", "ward-gmd")

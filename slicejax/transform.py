@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from slicejax.defaults import TRANSFORMS
+from slicejax.defaults import DEFAULT_TRANSFORM_REL, TRANSFORMS
 
 __all__ = ["TRANSFORMS", "TransformSpec", "ValueTransform", "offset_from", "identity"]
 
@@ -37,7 +37,7 @@ class TransformSpec:
     configuration of the sampler and of the reconstruction."""
 
     kind: str = "none"
-    rel: float = 1e-3
+    rel: float = DEFAULT_TRANSFORM_REL
 
     def __post_init__(self):
         if self.kind not in TRANSFORMS:
@@ -50,7 +50,7 @@ class TransformSpec:
 
     @classmethod
     def from_dict(cls, d) -> "TransformSpec":
-        return cls(str(d.get("kind", "none")), float(d.get("rel", 1e-3)))
+        return cls(str(d.get("kind", "none")), float(d.get("rel", DEFAULT_TRANSFORM_REL)))
 
 
 def offset_from(values: Float[Array, "U 3"], mask: Bool[Array, " U"], rel: float) -> Float[Array, "3"]:

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_reconstruct_fast import assert_close, grid_dirs, highlight
 
 from slicejax import metrics
 from slicejax import reconstruct as R
@@ -13,8 +14,6 @@ from slicejax import sampling as S
 from slicejax.grid import Grid
 from slicejax.slices import Placement, build_structure
 from slicejax.transform import TransformSpec, ValueTransform, offset_from
-
-from test_reconstruct_fast import assert_close, grid_dirs, highlight
 
 SMALL = Grid(theta_step=10, phi_step=30)
 LOG = TransformSpec("log", 1e-3)

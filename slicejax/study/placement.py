@@ -46,6 +46,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 import slicejax
+from slicejax.defaults import DEFAULT_TRANSFORM_REL
 from slicejax.errors import OneLineError
 from slicejax.io.files import temp_beside
 
@@ -105,7 +106,7 @@ class EvaluationConfig:
     theta_step: float = 2.0
     phi_step: float = 2.0
     transform: str = "none"
-    transform_rel: float = 1e-3
+    transform_rel: float = DEFAULT_TRANSFORM_REL
 
     def spec(self):
         from slicejax.transform import TransformSpec
@@ -340,7 +341,8 @@ def _parse(data: dict, where: str) -> StudyConfig:
     transform = ev.get("transform", "none")
     if transform not in ("none", "log"):
         raise fail(f"evaluation.transform = {transform!r} is not allowed (allowed: none, log)")
-    t_rel = number("evaluation", "transform_rel", ev.get("transform_rel", 1e-3), 0, 1e3, lo_open=True)
+    t_rel = number("evaluation", "transform_rel", ev.get("transform_rel", DEFAULT_TRANSFORM_REL), 0, 1e3,
+                   lo_open=True)
     evaluation = EvaluationConfig(mode=mode, n_points=n_points, seed=seed, interp=interp,
                                   theta_step=t_step, phi_step=p_step, transform=transform,
                                   transform_rel=float(t_rel))
