@@ -37,9 +37,6 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {msg} (see {self.prog} --help)\n")
 
 
-MAX_BATCHES = 100  # p1 + p2: each batch is a pass over every slice (the paper uses 10)
-
-
 def _user_errors() -> tuple[type[BaseException], ...]:
     from slicejax.errors import OneLineError  # MaterialError, StudyConfigError, ...
     from slicejax.io.bsdf import BSDFFormatError
@@ -243,15 +240,14 @@ def _check_n(n: int) -> int:
     return n
 
 
-def _check_algorithm(args) -> None:
+def _check_algorithm(args):
     """Algorithm 1's parameters, bounded so the schedule stays small."""
-    if not 0.0 < args.k <= 1.0:  # NaN fails too
-        raise UserError(f"--k {args.k:g}: must be in (0, 1] (the share of n - n0 given to the p1 batches)")
-    for name, v in (("--p1", args.p1), ("--p2", args.p2)):
-        if not 0 <= v <= MAX_BATCHES:
-            raise UserError(f"{name} {v}: must be in 0..{MAX_BATCHES} (batches of Algorithm 1)")
-    if not 1 <= args.p1 + args.p2 <= MAX_BATCHES:
-        raise UserError(f"--p1 {args.p1} + --p2 {args.p2} must be in 1..{MAX_BATCHES} batches")
+    from slicejax.pipeline import AlgorithmError, check_algorithm
+
+    try:
+        return check_algorithm(args.k, args.p1, args.p2)
+    except AlgorithmError as e:
+        raise UserError(f"--k/--p1/--p2: {e}") from None
 
 
 def _check_capacity(n: int, st) -> None:
@@ -307,7 +303,7 @@ def cmd_simulate(args) -> int:
          f"n0={st.n0}" + (f" (placement from {table})" if table else ""))
     state = pipeline.simulate(src.brdf, n, placement, algo, spec)
     dirs, vals, step = pipeline.samples(st, state)
-    tf = pipeline.value_transform(spec, state.values, np.asarray(state.step_of) == 0)
+    tf = pipeline.value_transform(spec, state)
     t_acq = time.perf_counter() - t0
     _log(f"  acquired {len(dirs)} samples in {int(state.it)} batches ({t_acq:.1f} s)")
     out = {
@@ -361,7 +357,7 @@ def cmd_reconstruct(args) -> int:
         raise UserError(f"{args.run}: {e}") from None
     interp = args.interp or run.attrs.get("interp", DEFAULT_INTERP)
     spec = _run_transform(args, run)
-    tf = pipeline.value_transform(spec, run.values, np.asarray(run.step) == 0)
+    tf = _run_value_transform(spec, run, st, values)
     _log(f"reconstruct {args.run}: {len(run.directions)} samples, interp {interp}, transform {spec.kind}")
     brdf = pipeline.reconstruct_grid(placement, measured, values, grid, interp, tf)
     record = _transform_record(spec, tf)
@@ -380,7 +376,7 @@ def _transform_spec(kind: str, rel: float):
     try:
         return TransformSpec(kind, rel)
     except ValueError as e:
-        raise UserError(str(e)) from None
+        raise UserError(f"--transform {kind} --transform-rel {rel:g}: {e}") from None
 
 
 def _run_transform(args, run):
@@ -396,6 +392,25 @@ def _run_transform(args, run):
     except (TypeError, ValueError):
         raise UserError(f"{args.run}: transform rel {rel!r} is not a number") from None
     return _transform_spec(kind, rel)
+
+
+def _run_value_transform(spec, run, st, values):
+    """The run's transform with the offset its decisions used: the recorded one where the
+    run was made with this kind and rel, else fixed from the run's first batch."""
+    from slicejax import pipeline
+    from slicejax.transform import ValueTransform
+
+    if spec.kind == "none":
+        return None
+    rec = run.attrs.get("transform") or {}
+    off = rec.get("offset") if isinstance(rec, dict) else None
+    if rec.get("kind") == spec.kind and rec.get("rel") == spec.rel and isinstance(off, list) and len(off) == 3:
+        off = np.asarray(off, np.float64)
+        if np.all(np.isfinite(off)) and np.all(off > 0):
+            return ValueTransform(np.asarray(off, np.asarray(values).dtype), spec.kind)
+    first = np.zeros(st.n_samples, bool)
+    first[st.sample_ids(run.directions[np.asarray(run.step) == 0])] = True
+    return pipeline.value_transform(spec, values=values, first=first)
 
 
 def _transform_record(spec, tf) -> dict:

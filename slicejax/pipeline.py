@@ -3,6 +3,7 @@ the CLI and the studies put files around these functions."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -13,12 +14,16 @@ from slicejax import sampling
 from slicejax._jit import device_array, persisted
 from slicejax.brdf import BRDF, evaluate
 from slicejax.defaults import DEFAULT_INTERP
+from slicejax.errors import OneLineError
 from slicejax.grid import FULL_GRID, Grid
 from slicejax.slices import Placement, SliceStructure, build_structure
 from slicejax.transform import TransformSpec, ValueTransform, offset_from
 
 __all__ = [
     "AlgorithmParams",
+    "AlgorithmError",
+    "MAX_BATCHES",
+    "check_algorithm",
     "structure_for",
     "sampler_inputs",
     "simulate",
@@ -41,6 +46,30 @@ class AlgorithmParams:
 
     def to_dict(self) -> dict:
         return {"k": self.k, "p1": self.p1, "p2": self.p2}
+
+
+MAX_BATCHES = 100  # p1 + p2: each batch is a pass over every slice (the paper uses 10)
+
+
+class AlgorithmError(OneLineError):
+    """Algorithm 1's parameters are out of bounds (one line)."""
+
+
+def check_algorithm(k, p1, p2) -> AlgorithmParams:
+    """Algorithm 1's parameters, refused unless k is a number in (0, 1] and p1, p2 are
+    integers >= 0 with 1 <= p1 + p2 <= :data:`MAX_BATCHES` (the schedule stays small)."""
+    if isinstance(k, bool) or not isinstance(k, (int, float, np.integer, np.floating)):
+        raise AlgorithmError(f"k = {str(k)[:40]!r} is not a number")
+    if not (math.isfinite(k) and 0 < k <= 1):
+        raise AlgorithmError(f"k = {k!r} must be in (0, 1] (the share of n - n0 given to the p1 batches)")
+    for name, p in (("p1", p1), ("p2", p2)):
+        if isinstance(p, bool) or not isinstance(p, (int, np.integer)):
+            raise AlgorithmError(f"{name} = {str(p)[:40]!r} is not an integer")
+        if not 0 <= p <= MAX_BATCHES:
+            raise AlgorithmError(f"{name} = {p} must be in 0..{MAX_BATCHES} (batches of Algorithm 1)")
+    if not 1 <= p1 + p2 <= MAX_BATCHES:
+        raise AlgorithmError(f"p1 + p2 = {p1 + p2} must be in 1..{MAX_BATCHES} (batches of Algorithm 1)")
+    return AlgorithmParams(float(k), int(p1), int(p2))
 
 
 @lru_cache(maxsize=8)
@@ -115,13 +144,16 @@ def state_from_samples(structure: SliceStructure, directions, values):
     return device_array(measured), device_array(vals)
 
 
-def value_transform(spec: TransformSpec, values, first) -> ValueTransform | None:
-    """The transform of ``spec`` with its offset fixed from the samples of the first batch
-    (``first``: a mask over ``values``, the intersections), as the sampler fixed it; None
-    for the identity."""
+def value_transform(spec: TransformSpec, state=None, *, values=None, first=None) -> ValueTransform | None:
+    """The transform of ``spec`` with the offset the sampler fixed: a sampler state's own
+    (``state``), or recomputed from a measurement table's first batch (``values`` (U, 3)
+    and ``first``, a mask of the intersections over them), in the values' dtype as the
+    sampler computed it. None for the identity."""
     if spec.kind == "none":
         return None
-    v = np.asarray(values, np.float32)
+    if state is not None:
+        return ValueTransform(state.offset, spec.kind)
+    v = np.asarray(values)
     return ValueTransform(offset_from(device_array(v), device_array(np.asarray(first, bool)), spec.rel),
                           spec.kind)
 

@@ -128,3 +128,47 @@ def test_compare_end_to_end_two_materials(tmp_path, monkeypatch, capsys):
     assert main(argv) == 0
     new = [json.loads(x) for x in (out / "cells.jsonl").read_text().splitlines()][len(cells):]
     assert len(new) == 2 * 3 * 2 and {c["method"] for c in new} == {"slices", "ref2"}
+
+
+@pytest.mark.parametrize("text, msg", [
+    ("schemes = 14", "[tuning] schemes"),
+    ("schemes = [2]\ntheta_step = \"x\"", "[tuning] theta_step"),
+    ("schemes = [2]\ntransform = \"none\"", "[tuning] transform"),
+    ("schemes = [2]\ntransform = [\"log:5000\"]", "rel"),
+    ("schemes = [2]\nfolds = 1", "folds"),
+    ("schemes = [9]", "subset"),
+])
+def test_bad_tuning_section_is_one_line_exit_2(tmp_path, capsys, text, msg):
+    p = _write(tmp_path, TWO + "[tuning]\n" + text + "\n")
+    rc = main(["compare", "--config", str(p), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1
+
+
+def test_folds_keep_rotated_variants_with_their_base():
+    from slicejax.study.tuning import folds_of
+
+    names = ["kurt-a", "kurt-a-rot30", "kurt-b", "kurt-c", "kurt-c-rot67.5", "kurt-d"]
+    f = folds_of(names)
+    assert f["kurt-a"] == f["kurt-a-rot30"] and f["kurt-c"] == f["kurt-c-rot67.5"]
+    assert sorted(set(f.values())) == [0, 1]
+
+
+def test_tuned_settings_come_from_the_other_fold(tmp_path):
+    """A material's setting is the best of its candidates on the *other* fold: give the
+    candidates scores that differ per fold and check each fold gets the other's winner."""
+    from slicejax.study import tuning
+
+    cfg = compare.load_config(_write(tmp_path, TWO + "[tuning]\nschemes = [2]\ntransform = [\"none\", \"log:1e-4\"]\n"
+                                     "interp = [\"pchip\"]\n"))
+    kinds = {"kurt-red-velvet": "simulated", "kurt-fabric-beige-linen": "simulated"}
+    fold = tuning.folds_of(sorted(kinds))
+    cells = []
+    for m in kinds:
+        for s in tuning.settings("slices", cfg.tuning):
+            good = (s["transform"] == "log") == (fold[m] == 0)  # fold 0 likes log, fold 1 none
+            cells.append({"material": m, "method": "slices", "scheme": 2, "setting": tuning.setting_key(s),
+                          "mre_percent": 1.0 if good else 2.0})
+    ch = tuning.choose(cfg, cells, kinds)["simulated"]
+    assert ch[1]["slices"]["setting"]["transform"] == "log"  # chosen on fold 0
+    assert ch[0]["slices"]["setting"]["transform"] == "none"  # chosen on fold 1

@@ -228,9 +228,9 @@ def _plan_variants(plan, tmp_path):
     yield "p1 string", json.dumps({**good, "algorithm": {**al, "p1": "5"}}), "p1 = '5' is not an integer"
     yield "p2 bool", json.dumps({**good, "algorithm": {**al, "p2": True}}), "p2 = 'True' is not an integer"
     yield "p1 float", json.dumps({**good, "algorithm": {**al, "p1": 5.0}}), "p1 = '5.0' is not an integer"
-    yield "p1 negative", json.dumps({**good, "algorithm": {**al, "p1": -1}}), "p1 = -1 must be in 0..1000"
-    yield "p2 huge", json.dumps({**good, "algorithm": {**al, "p2": 1000000}}), "p2 = 1000000 must be in 0..1000"
-    yield "p none", json.dumps({**good, "algorithm": {**al, "p1": 0, "p2": 0}}), "p1 + p2 = 0 must be in 1..1000"
+    yield "p1 negative", json.dumps({**good, "algorithm": {**al, "p1": -1}}), "p1 = -1 must be in 0..100"
+    yield "p2 huge", json.dumps({**good, "algorithm": {**al, "p2": 1000000}}), "p2 = 1000000 must be in 0..100"
+    yield "p none", json.dumps({**good, "algorithm": {**al, "p1": 0, "p2": 0}}), "p1 + p2 = 0 must be in 1..100"
     yield "k nan", json.dumps({**good, "algorithm": {**al, "k": float("nan")}}), "k = nan must be in (0, 1]"
     yield "k inf", json.dumps({**good, "algorithm": {**al, "k": float("inf")}}), "k = inf must be in (0, 1]"
     yield "k zero", json.dumps({**good, "algorithm": {**al, "k": 0}}), "k = 0 must be in (0, 1]"
@@ -271,8 +271,8 @@ def test_malformed_plans_are_one_line_exit_2(capsys, tmp_path, plan):
     (["--n", 4000, "--e-s", 80, "--a-s", 360], "n = 4000 is more than the 3580 distinct samples"),
     (["--n", 200, "--k", "nan"], "k = nan must be in (0, 1]"),
     (["--n", 200, "--k", 0], "k = 0.0 must be in (0, 1]"),
-    (["--n", 200, "--p2", 1000000], "p2 = 1000000 must be in 0..1000"),
-    (["--n", 200, "--p1", -1], "p1 = -1 must be in 0..1000"),
+    (["--n", 200, "--p2", 1000000], "p2 = 1000000 must be in 0..100"),
+    (["--n", 200, "--p1", -1], "p1 = -1 must be in 0..100"),
 ])
 def test_plan_cli_bounds_are_one_line_exit_2(capsys, tmp_path, argv, msg):
     rc, out, err = run_cli(capsys, "plan", *argv, "--no-estimate", "--out", tmp_path / "p.json")
@@ -835,7 +835,8 @@ def test_plan_transform_is_checked(tmp_path, plan):
     pf = P.write_plan(plan, tmp_path / "p.json")
     d = json.loads(pf.read_text())
     assert d["transform"]["kind"] == "none"
-    for bad, msg in (({"kind": "sqrt"}, "'sqrt'"), ({"kind": "log", "rel": -1}, "rel"),
+    for bad, msg in (({"kind": "sqrt", "rel": 1e-4}, "'sqrt'"), ({"kind": "log", "rel": -1}, "rel"),
+                     ({"kind": "log"}, "not a table"),
                      ("log", "not a table"), ({"kind": "log", "rel": True}, "not a table"),
                      ({"kind": "log", "d": 1}, "not a table")):
         d["transform"] = bad

@@ -47,7 +47,8 @@ import numpy as np
 
 import slicejax
 from slicejax.io.files import temp_beside
-from slicejax.pipeline import AlgorithmParams, structure_for
+from slicejax.pipeline import MAX_BATCHES, AlgorithmError, AlgorithmParams, structure_for
+from slicejax.pipeline import check_algorithm as _check_algorithm
 from slicejax.runner.profile import (
     DeviceProfile,
     ProfileError,
@@ -90,7 +91,6 @@ class PlanError(ValueError):
     parameter is out of bounds (one-line message)."""
 
 
-MAX_BATCHES = 1000  # p1 + p2: each batch is a sampler step and an ordering; the paper uses 10
 
 
 def check_budget(n, placement: Placement) -> int:
@@ -107,20 +107,11 @@ def check_budget(n, placement: Placement) -> int:
 
 
 def check_algorithm(k, p1, p2) -> AlgorithmParams:
-    """Algorithm 1's parameters, refused (one line) unless k is a number in (0, 1] and p1,
-    p2 are integers >= 0 with 1 <= p1 + p2 <= :data:`MAX_BATCHES`."""
-    if isinstance(k, bool) or not isinstance(k, (int, float, np.integer, np.floating)):
-        raise PlanError(f"k = {str(k)[:40]!r} is not a number")
-    if not (math.isfinite(k) and 0 < k <= 1):
-        raise PlanError(f"k = {k!r} must be in (0, 1]")
-    for name, p in (("p1", p1), ("p2", p2)):
-        if isinstance(p, bool) or not isinstance(p, (int, np.integer)):
-            raise PlanError(f"{name} = {str(p)[:40]!r} is not an integer")
-        if not 0 <= p <= MAX_BATCHES:
-            raise PlanError(f"{name} = {p} must be in 0..{MAX_BATCHES}")
-    if not 1 <= p1 + p2 <= MAX_BATCHES:
-        raise PlanError(f"p1 + p2 = {p1 + p2} must be in 1..{MAX_BATCHES} (batches of the schedule)")
-    return AlgorithmParams(float(k), int(p1), int(p2))
+    """:func:`slicejax.pipeline.check_algorithm` as a PlanError."""
+    try:
+        return _check_algorithm(k, p1, p2)
+    except AlgorithmError as e:
+        raise PlanError(str(e)) from None
 
 
 # --------------------------------------------------------------------------- ordering
@@ -704,9 +695,9 @@ def read_plan(path) -> Plan:
     n0 = d.get("n0", st.n0)
     if n0 != st.n0:
         raise PlanError(f"{path}: n0 = {n0!r} but the placement has {st.n0} intersections")
-    tr = d.get("transform", {"kind": "none"})
-    if not isinstance(tr, dict) or set(tr) - {"kind", "rel"} or isinstance(tr.get("rel"), bool) \
-            or not isinstance(tr.get("rel", 1e-3), (int, float)) or not isinstance(tr.get("kind", "none"), str):
+    tr = d.get("transform", {"kind": "none", "rel": TransformSpec().rel})
+    if not isinstance(tr, dict) or set(tr) != {"kind", "rel"} or isinstance(tr["rel"], bool) \
+            or not isinstance(tr["rel"], (int, float)) or not isinstance(tr["kind"], str):
         raise PlanError(f"{path}: transform = {str(tr)[:60]!r} is not a table {{kind, rel}}")
     try:
         transform = TransformSpec.from_dict(tr)

@@ -55,7 +55,7 @@ def run(args) -> int:
                 refp = pipeline.prepare_reference(pl, ref)  # once for all interpolations
                 for tname, spec in specs:
                     state = pipeline.simulate(src.brdf, n, pl, transform=spec)
-                    tf = pipeline.value_transform(spec, state.values, np.asarray(state.step_of) == 0)
+                    tf = pipeline.value_transform(spec, state)
                     for interp in args.interp:
                         mre, left = pipeline.grid_mre(pl, state.measured, state.values, refp, interp=interp,
                                                       transform=tf)

@@ -218,7 +218,7 @@ def run_bench(args) -> int:
     res["d_compile_prepare_reference_s"] = time.perf_counter() - t
     res["b_prepare_reference_s"], refp = _best(lambda: prep_c(rg, ref), args.repeat)
     log(f"  (b) reference to cell layout {res['b_prepare_reference_s']:.3f} s (once per reference and placement)")
-    tf = pipeline.value_transform(spec, state.values, np.asarray(state.step_of) == 0)
+    tf = pipeline.value_transform(spec, state)
     # linear: the NumPy baseline's interpolation; PCHIP; the default method (transform)
     for interp, sfx, t_ in (("linear", "", None), ("pchip", "_pchip", None), (DEFAULT_INTERP, "_default", tf)):
         t = time.perf_counter()

@@ -122,8 +122,10 @@ class CompareConfig:
     def fingerprint(self, method: str, setting: dict | None = None) -> str:
         """Hash of what one method's cells depend on: the evaluation grid, the metrics, the
         method's setting, and for slices / Ref. [2] Algorithm 1's parameters and the
-        placement table's content (with its paper fallback). Adding materials or budgets,
-        or changing another method's settings, recomputes nothing."""
+        placement table's content (with its paper fallback). Adding budgets, or changing
+        another method's settings, recomputes nothing; with [tuning], adding a material
+        changes the folds, and with them the settings of the materials whose fold's choice
+        changes."""
         from slicejax.io.tables import PAPER_TABLE, default_table_path
 
         setting = self.fixed_setting(method) if setting is None else setting
@@ -225,8 +227,9 @@ def load_config(path: str | os.PathLike) -> CompareConfig:
     if transform not in ("none", "log"):
         bad(f"[slices] transform = {transform!r}; allowed: none, log")
     t_rel = s.get("transform_rel", DEFAULT_TRANSFORM_REL)
-    if not (isinstance(t_rel, (int, float)) and not isinstance(t_rel, bool) and math.isfinite(t_rel) and t_rel > 0):
-        bad(f"[slices] transform_rel = {t_rel!r} must be a number > 0")
+    if not (isinstance(t_rel, (int, float)) and not isinstance(t_rel, bool) and math.isfinite(t_rel)
+            and 0 < t_rel <= 1e3):
+        bad(f"[slices] transform_rel = {t_rel!r} must be a number in (0, 1000]")
     tuning = _load_tuning(raw.get("tuning"), set(curve) | set(table), bad)
     r = dict(raw.get("rbf", {}))
     if r.get("kernel", RBF_KERNELS[0]) not in RBF_KERNELS:
@@ -268,20 +271,37 @@ def _load_tuning(t, schemes, bad) -> dict | None:
     from slicejax.baselines import RBF_KERNELS
     from slicejax.grid import Grid
     from slicejax.study.tuning import parse_transform
+    from slicejax.transform import TransformSpec
 
-    out = {"folds": t.get("folds", 2), "schemes": list(t.get("schemes", [])),
-           "theta_step": float(t.get("theta_step", 4.0)), "phi_step": float(t.get("phi_step", 6.0)),
-           "transform": list(t.get("transform", ["none"])), "interp": list(t.get("interp", [DEFAULT_INTERP])),
-           "rbf_kernel": list(t.get("rbf_kernel", ["matern32"])), "rbf_shape": list(t.get("rbf_shape", [0.3])),
-           "rbf_transform": list(t.get("rbf_transform", ["log:1e-3"]))}
-    if not (isinstance(out["folds"], int) and out["folds"] >= 2):
+    def items(key, default, kind, what):
+        v = t.get(key, default)
+        if not isinstance(v, list) or not v or not all(isinstance(x, kind) and not isinstance(x, bool) for x in v):
+            bad(f"[tuning] {key} = {str(v)[:60]}: expected a non-empty list of {what}")
+        return list(v)
+
+    def number(key, default):
+        v = t.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            bad(f"[tuning] {key} = {v!r}: expected a number")
+        return float(v)
+
+    out = {"folds": t.get("folds", 2), "schemes": items("schemes", None, int, "scheme numbers"),
+           "theta_step": number("theta_step", 4.0), "phi_step": number("phi_step", 6.0),
+           "transform": items("transform", ["none"], str, "'none' / 'log:REL' strings"),
+           "interp": items("interp", [DEFAULT_INTERP], str, "interpolations"),
+           "rbf_kernel": items("rbf_kernel", ["matern32"], str, "kernel names"),
+           "rbf_shape": items("rbf_shape", [0.3], (int, float), "numbers"),
+           "rbf_transform": items("rbf_transform", ["log:1e-3"], str, "'none' / 'log:REL' strings")}
+    if isinstance(out["folds"], bool) or not isinstance(out["folds"], int) or out["folds"] < 2:
         bad(f"[tuning] folds = {out['folds']!r} must be an integer >= 2")
-    if not out["schemes"] or not set(out["schemes"]) <= schemes:
-        bad(f"[tuning] schemes = {out['schemes']} must be a non-empty subset of the budgets' schemes")
+    if not set(out["schemes"]) <= schemes:
+        bad(f"[tuning] schemes = {out['schemes']} must be a subset of the budgets' schemes")
     try:
         Grid(out["theta_step"], out["phi_step"], 80.0)
         for x in out["transform"] + out["rbf_transform"]:
-            parse_transform(x)
+            kind, rel = parse_transform(x)
+            if rel is not None:
+                TransformSpec(kind, rel)
     except ValueError as e:
         bad(f"[tuning] {e}")
     for i in out["interp"]:
@@ -291,7 +311,7 @@ def _load_tuning(t, schemes, bad) -> dict | None:
         if k not in RBF_KERNELS:
             bad(f"[tuning] rbf_kernel {k!r}; allowed: {list(RBF_KERNELS)}")
     for x in out["rbf_shape"]:
-        if not (isinstance(x, (int, float)) and x > 0):
+        if not (math.isfinite(x) and x > 0):
             bad(f"[tuning] rbf_shape {x!r} must be > 0")
     return out
 
@@ -326,7 +346,7 @@ def _slices_state(cfg, src, n, hv, transform: str, rel):
         return None
     spec = TransformSpec(transform, rel if rel is not None else DEFAULT_TRANSFORM_REL)
     state = pipeline.simulate(src.brdf, n, pl, pipeline.AlgorithmParams(**cfg.algorithm), spec)
-    return pl, state, pipeline.value_transform(spec, state.values, np.asarray(state.step_of) == 0)
+    return pl, state, pipeline.value_transform(spec, state)
 
 
 def _slices_cell(cfg, src, n, hv, ref, grid, setting: dict):
@@ -385,6 +405,9 @@ def material_settings(cfg: CompareConfig, choice: dict | None, kinds: dict[str, 
             row = {}
             for meth in cfg.methods:
                 ch = choice[kind][fold[m]].get(meth) if choice else None
+                if choice and ch is None and meth in ("slices", "ref2", "rbf"):
+                    _log(f"  note: {m}: no {meth} setting could be tuned on the other fold; the "
+                         f"configuration's is used")
                 row[meth] = ch["setting"] if ch else cfg.fixed_setting(meth)
             out[m] = row
     return out

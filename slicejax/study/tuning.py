@@ -211,6 +211,10 @@ def choose(cfg, cells, kinds: dict[str, str]) -> dict:
                 if not sc:
                     continue
                 best = min(sc, key=lambda k: (sc[k], k))
+                if not math.isfinite(sc[best]):  # no candidate scored on every tuning case
+                    _log(f"  note: {kind} fold {f}: no {method} candidate has a finite score on the "
+                         f"other fold; the configuration's setting is used")
+                    continue
                 out[kind][f][method] = {"setting": json.loads(best), "score": sc[best], "tuned_on": train,
                                         "scores": dict(sorted(sc.items(), key=lambda kv: kv[1]))}
     return out
