@@ -413,14 +413,36 @@ def material_settings(cfg: CompareConfig, choice: dict | None, kinds: dict[str, 
     return out
 
 
+def _cell(cfg: CompareConfig, src, kind: str, method: str, k: int, setting: dict, ref, grid) -> dict:
+    """One (material, method, scheme) cell: MRE and log-RMSE on the grid."""
+    from slicejax.baselines.schemes import scheme
+    from slicejax.metrics import log_rmse
+
+    n = scheme(k).n
+    t0 = time.perf_counter()
+    extra = {}
+    if method in ("slices", "ref2"):
+        r = _slices_cell(cfg, src, n, method == "slices", ref, grid, setting)
+        if r is None:
+            mre, lr, left = math.nan, math.nan, 0
+            extra = {"note": "n < n0 of the placement"}
+        else:
+            mre, lr, left, extra = r
+    else:
+        model = _baseline_model(cfg, method, src, k, setting)
+        mre, left = model.grid_mre(ref, grid)
+        lr = log_rmse(ref, model.grid(grid), grid.theta)
+    return {"material": src.name, "kind": kind, "method": method, "scheme": k, "n": n, "mre_percent": float(mre),
+            "log_rmse": float(lr), "left_out": int(left), "seconds": time.perf_counter() - t0, "setting": setting,
+            **extra}
+
+
 def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[list[dict], dict | None]:
     """Compute every (material, method, scheme) cell not already in ``out/cells.jsonl``,
     after the tuning cells (``tuning.jsonl``) when the configuration has [tuning]. Returns
     (cells, choice) with choice the tuning's per-fold settings (None without tuning)."""
-    from slicejax.baselines.schemes import scheme
     from slicejax.grid import Grid
     from slicejax.io.reference import reference_grid
-    from slicejax.metrics import log_rmse
     from slicejax.study.placement import git_commit
 
     out.mkdir(parents=True, exist_ok=True)
@@ -442,43 +464,28 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[l
     cells = _journal(path, lambda c: c.get("config") == fps.get(c.get("material"), {}).get(c.get("method")))
     done = {(c["material"], c["method"], c["scheme"]) for c in cells}
     renders = {}
-    # the table budgets first: an interrupted run has its headline cells
-    order = list(cfg.table_schemes) + [k for k in cfg.schemes if k not in cfg.table_schemes]
+    # every material's table budgets first, then the curves: an interrupted run has its headline cells
+    phases = [list(cfg.table_schemes), [k for k in cfg.schemes if k not in cfg.table_schemes]]
     with open(path, "a") as fh:
-        for kind, src in sources:
-            todo = [(m, k) for k in order for m in cfg.methods if (src.name, m, k) not in done]
-            want_render = src.name in cfg.render_materials
-            if not todo and not want_render:
-                continue
-            ref = reference_grid(src, grid, progress=progress)
-            for method, k in todo:
-                n = scheme(k).n
-                setting = settings[src.name][method]
-                t0 = time.perf_counter()
-                extra = {}
-                if method in ("slices", "ref2"):
-                    r = _slices_cell(cfg, src, n, method == "slices", ref, grid, setting)
-                    if r is None:
-                        mre, lr, left = math.nan, math.nan, 0
-                        extra = {"note": "n < n0 of the placement"}
-                    else:
-                        mre, lr, left, extra = r
-                else:
-                    model = _baseline_model(cfg, method, src, k, setting)
-                    mre, left = model.grid_mre(ref, grid)
-                    lr = log_rmse(ref, model.grid(grid), grid.theta)
-                cell = {"config": fps[src.name][method], "material": src.name, "kind": kind, "method": method,
-                        "scheme": k, "n": n, "mre_percent": float(mre), "log_rmse": float(lr), "left_out": int(left),
-                        "seconds": time.perf_counter() - t0, "commit": commit, "setting": setting, **extra}
-                fh.write(json.dumps(cell) + "\n")
-                fh.flush()
-                cells.append(cell)
-                if progress:
-                    _log(f"  {src.name}: {method} n={n}: MRE {mre:.3f} %, log-RMSE {lr:.4f} "
-                         f"({cell['seconds']:.1f} s)")
-            if want_render:
-                renders[src.name] = _render(cfg, src, settings[src.name])
-            del ref
+        for phase, schemes in enumerate(phases):
+            for kind, src in sources:
+                todo = [(m, k) for k in schemes for m in cfg.methods if (src.name, m, k) not in done]
+                want_render = phase == 0 and src.name in cfg.render_materials
+                if not todo and not want_render:
+                    continue
+                ref = reference_grid(src, grid, progress=progress)
+                for method, k in todo:
+                    cell = _cell(cfg, src, kind, method, k, settings[src.name][method], ref, grid)
+                    cell.update(config=fps[src.name][method], commit=commit)
+                    fh.write(json.dumps(cell) + "\n")
+                    fh.flush()
+                    cells.append(cell)
+                    if progress:
+                        _log(f"  {src.name}: {method} n={cell['n']}: MRE {cell['mre_percent']:.3f} %, log-RMSE "
+                             f"{cell['log_rmse']:.4f} ({cell['seconds']:.1f} s)")
+                if want_render:
+                    renders[src.name] = _render(cfg, src, settings[src.name])
+                del ref
     # the journal may hold cells of materials, schemes or methods this config no longer has
     names = set(kinds)
     cells = [c for c in cells if c["material"] in names and c["scheme"] in cfg.schemes and c["method"] in cfg.methods]
