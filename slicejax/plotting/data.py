@@ -68,9 +68,10 @@ def evaluate_dirs(brdf, dirs_deg, chunk: int = 1 << 18) -> np.ndarray:
 
 
 def reconstruct_dirs(structure: SliceStructure, measured, values, dirs_deg, interp: str = DEFAULT_INTERP,
-                     chunk: int = 1 << 18) -> np.ndarray:
+                     chunk: int = 1 << 18, transform=None) -> np.ndarray:
     """Reconstruction (N, 3) at direction pairs (N, 4) in degrees, in chunks of a bucket
-    size (padded, so every chunk reuses one compilation)."""
+    size (padded, so every chunk reuses one compilation); ``transform`` as the sampler's
+    (:func:`slicejax.pipeline.value_transform`)."""
     d = np.asarray(dirs_deg, np.float64).reshape(-1, 4)
     out = np.empty((len(d), 3), np.float32)
     m, v = jnp.asarray(measured), jnp.asarray(values)
@@ -81,7 +82,7 @@ def reconstruct_dirs(structure: SliceStructure, measured, values, dirs_deg, inte
         if n < size:
             block = np.concatenate([block, np.zeros((size - n, 4))])
         pg = point_geometry(structure, block)
-        out[s : s + n] = np.asarray(reconstruct_at_jit(pg, m, v, interp))[:n]
+        out[s : s + n] = np.asarray(reconstruct_at_jit(pg, m, v, interp, transform))[:n]
     return out
 
 
@@ -109,7 +110,8 @@ def _subspace_dirs(theta_i, theta_v, phi):
 
 
 def subspace_images(theta_i: float, theta_v: float, *, brdf=None, structure=None, measured=None,
-                    values=None, phi_step: float = 2.0, interp: str = DEFAULT_INTERP) -> SubspaceImages:
+                    values=None, phi_step: float = 2.0, interp: str = DEFAULT_INTERP,
+                    transform=None) -> SubspaceImages:
     """Reference (from ``brdf``) and reconstruction (from a sample set on ``structure``) of
     one subspace, on a phi grid of ``phi_step`` degrees. Either may be left out."""
     phi = Grid(phi_step=phi_step).phi
@@ -118,7 +120,7 @@ def subspace_images(theta_i: float, theta_v: float, *, brdf=None, structure=None
     ref = None if brdf is None else evaluate_dirs(brdf, d).reshape(P, P, 3)
     rec = None
     if structure is not None and measured is not None:
-        rec = reconstruct_dirs(structure, measured, values, d, interp).reshape(P, P, 3)
+        rec = reconstruct_dirs(structure, measured, values, d, interp, transform=transform).reshape(P, P, 3)
     return SubspaceImages(float(theta_i), float(theta_v), phi, ref, rec)
 
 
