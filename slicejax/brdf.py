@@ -66,6 +66,10 @@ def evaluate(brdf: BRDF, dirs_deg, chunk: int = 1 << 20) -> np.ndarray:
     """
     dtype = np.dtype(jnp.zeros(()).dtype)  # float64 when x64 is enabled, else float32
     dirs = np.asarray(dirs_deg).reshape(-1, 4)
+    if dirs.dtype == np.float64 and dtype != np.float64 and np.abs(dirs[:, [1, 3]]).max(initial=0) >= 360.0:
+        # azimuths folded in float64 first: float32 keeps no digit of 1e10 mod 360
+        dirs = dirs.copy()
+        dirs[:, [1, 3]] = np.mod(dirs[:, [1, 3]], 360.0)
     if dirs.dtype != dtype:
         dirs = dirs.astype(dtype)
     n = dirs.shape[0]

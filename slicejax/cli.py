@@ -28,13 +28,20 @@ class UserError(Exception):
     """Bad input: reported as one line, exit status 2."""
 
 
+def error_line(prog: str, e) -> str:
+    """The one stderr line of a user error: whitespace folded, at most 300 characters (a
+    message quoting file bytes or values is cut, not wrapped)."""
+    msg = " ".join(str(e).split())
+    line = f"{prog}: error: {msg}"
+    return line if len(line) <= 300 else line[:297] + "..."
+
+
 class OneLineParser(argparse.ArgumentParser):
     """An argument parser whose errors are one line on stderr (exit status 2), like every
     other bad input, instead of a usage block; ``--help`` still prints the usage."""
 
     def error(self, message: str):
-        msg = " ".join(str(message).split())
-        self.exit(2, f"{self.prog}: error: {msg} (see {self.prog} --help)\n")
+        self.exit(2, error_line(self.prog, f"{message} (see {self.prog} --help)") + "\n")
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -545,8 +552,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except errors as e:
-        msg = " ".join(str(e).split())
-        print(f"slicejax {args.command}: error: {msg}", file=sys.stderr)
+        print(error_line(f"slicejax {args.command}", e), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"slicejax {args.command}: interrupted", file=sys.stderr)

@@ -38,9 +38,9 @@ class Grid:
             raise ValueError(f"theta_max = {self.theta_max:g} must be at most 90 degrees")
         nt = self.theta_max / self.theta_step
         nphi = 360.0 / self.phi_step
-        if self.theta_step <= 0 or abs(nt - round(nt)) > 1e-9:
+        if self.theta_step <= 0 or nt < 1 - 1e-9 or abs(nt - round(nt)) > 1e-9:
             raise ValueError(f"theta_step = {self.theta_step:g} must divide theta_max = {self.theta_max:g}")
-        if self.phi_step <= 0 or abs(nphi - round(nphi)) > 1e-9:
+        if self.phi_step <= 0 or nphi < 1 - 1e-9 or abs(nphi - round(nphi)) > 1e-9:
             raise ValueError(f"phi_step = {self.phi_step:g} must divide 360")
         # the table, its reference and a working copy, float32: refused before any allocation
         n_values = (nt + 1.0) * (nt + 1.0) * nphi * nphi * 3.0  # float products overflow to inf, not an error

@@ -65,6 +65,8 @@ class Placement:
             raise PlacementError(f"e_s = {self.e_s:g} must be > 0 degrees")
         if not 0 < self.theta_max < 90:
             raise PlacementError(f"theta_max = {self.theta_max:g} must be in (0, 90) degrees")
+        if self.e_s > self.theta_max:
+            raise PlacementError(f"e_s = {self.e_s:g} must be at most theta_max = {self.theta_max:g} degrees")
         if self.a_s <= 0 or self.a_s > 360:
             raise PlacementError(f"a_s = {self.a_s:g} must be in (0, 360] degrees")
         a_n = 360.0 / self.a_s

@@ -117,3 +117,66 @@ def test_console_entry_point_runs_as_a_process():
     p = subprocess.run([sys.executable, "-m", "slicejax", "slices", "--e-s", "28", "--a-s", "7"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "must divide 360" in p.stderr
+
+
+def _small_run(capsys, tmp_path):
+    run = tmp_path / "run.h5"
+    rc, _, err = run_cli(capsys, "simulate", "--material", "lambert-grey", "--n", "100", "--e-s", "28",
+                         "--a-s", "180", "--no-mre", "--out", str(run))
+    assert rc == 0, err
+    return run
+
+
+def _edited(src, dst, **datasets):
+    import shutil
+
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        for name, fn in datasets.items():
+            d = f["samples"][name]
+            data = fn(d[...])
+            del f["samples"][name]
+            f["samples"].create_dataset(name, data=data)
+    return dst
+
+
+@pytest.mark.parametrize("edit, msg", [
+    (dict(values=lambda v: np.where(np.arange(v.size).reshape(v.shape) == 4, 1e300, v)), "beyond float32"),
+    (dict(values=lambda v: v[:0], directions=lambda d: d[:0], step=lambda s: s[:0]), "holds no sample"),
+    (dict(step=lambda s: np.where(np.arange(s.size) == 3, -4, s)), "step[3] = -4 is negative"),
+])
+def test_reconstruct_refuses_invalid_tables(capsys, tmp_path, edit, msg):
+    bad = _edited(_small_run(capsys, tmp_path), tmp_path / "bad.h5", **edit)
+    before = bad.read_bytes()
+    rc, _, err = run_cli(capsys, "reconstruct", str(bad), "--out", str(tmp_path / "b.h5"),
+                         "--theta-step", "10", "--phi-step", "30")
+    assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1, err
+    assert bad.read_bytes() == before and not (tmp_path / "b.h5").exists()
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["slices", "--e-s", "1e308", "--a-s", "180"], "at most theta_max"),
+    (["simulate", "--material", "lambert-grey", "--n", "100", "--e-s", "28", "--a-s", "180",
+      "--theta-step", "1e308"], "must divide theta_max"),
+    (["simulate", "--material", "lambert-grey", "--n", "100", "--e-s", "28", "--a-s", "180",
+      "--phi-step", "720"], "must divide 360"),
+])
+def test_oversized_steps_are_one_line_exit_2(capsys, argv, msg):
+    rc, _, err = run_cli(capsys, *argv)
+    assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_eval_folds_huge_azimuths_before_float32(capsys, tmp_path):
+    p = tmp_path / "d.csv"
+    p.write_text("30,280,30,180\n30,1e10,30,180\n")  # 1e10 = 280 (mod 360)
+    rc, out, err = run_cli(capsys, "eval", str(p), "--material", "kurt-brushed-aluminium", "--json")
+    assert rc == 0, err
+    v = np.asarray(json.loads(out)["values"])
+    np.testing.assert_allclose(v[1], v[0], rtol=1e-5)
+
+
+def test_error_lines_are_cut_at_300_characters():
+    from slicejax.cli import error_line
+
+    line = error_line("slicejax simulate", "x" * 5000)
+    assert len(line) == 300 and line.endswith("...") and "\n" not in line

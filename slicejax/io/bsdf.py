@@ -94,7 +94,7 @@ def read_tensor_file(path: str | os.PathLike) -> dict[str, np.ndarray]:
         try:
             name = raw_name.decode("utf-8")
         except UnicodeDecodeError:
-            raise BSDFFormatError(f"{path}: {where} has a non-UTF-8 name {raw_name!r}") from None
+            raise BSDFFormatError(f"{path}: {where} has a non-UTF-8 name {raw_name[:40]!r}") from None
         ndim, code, offset = reader.unpack("<HBQ", f"the header of field '{name}'")
         shape = reader.unpack(f"<{ndim}Q", f"the shape of field '{name}'") if ndim else ()
         if code not in _DTYPES:

@@ -129,13 +129,14 @@ def open_format(path, fmt: str, version: int = FORMAT_VERSION, error: type[Excep
 
 
 def _first_bad(path, name: str, a: np.ndarray, negative: bool) -> None:
-    """RunFormatError naming the first NaN / inf (or, with ``negative``, negative) entry."""
-    bad = ~np.isfinite(a)
+    """RunFormatError naming the first NaN / inf / beyond-float32 (or, with ``negative``,
+    negative) entry: the reconstruction computes in float32."""
+    bad = ~np.isfinite(a) | (np.abs(a) > np.finfo(np.float32).max)
     if negative:
         bad |= a < 0
     if bad.any():
         idx = tuple(int(i) for i in np.unravel_index(int(np.flatnonzero(bad)[0]), a.shape))
-        what = "non-finite or negative" if negative else "non-finite"
+        what = "non-finite, beyond float32 or negative" if negative else "non-finite or beyond float32"
         raise RunFormatError(f"{path}: {name}{list(idx)} = {float(a[idx])!r} is {what} "
                              f"({int(bad.sum())} such entries)")
 
@@ -206,8 +207,13 @@ def read_run(path) -> Run:
         raise RunFormatError(
             f"{path}: /samples shapes {d.shape}, {v.shape}, {s.shape}; expected (N,4), (N,3), (N,)"
         )
+    if len(d) == 0:
+        raise RunFormatError(f"{path}: /samples holds no sample")
     _first_bad(path, "/samples/directions", d, negative=False)
     _first_bad(path, "/samples/values", v, negative=True)
+    if np.any(s < 0):
+        i = int(np.flatnonzero(s < 0)[0])
+        raise RunFormatError(f"{path}: /samples/step[{i}] = {int(s[i])} is negative (batches count from 0)")
     placement = run_placement(path, attrs)
     return Run(d, v, s, attrs, placement)
 

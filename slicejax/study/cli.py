@@ -162,12 +162,12 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         ap.print_help(sys.stderr)
         return 2
-    from slicejax.cli import _setup_jax, _user_errors
+    from slicejax.cli import _setup_jax, _user_errors, error_line
 
     try:
         _check_args(args)
         _setup_jax()
         return int(args.func(args) or 0)
     except (_ArgError, *_user_errors()) as e:  # StudyConfigError is a OneLineError
-        print(f"slicejax.study {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)
+        print(error_line(f"slicejax.study {args.command}", e), file=sys.stderr)
         return 2
