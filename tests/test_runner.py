@@ -571,6 +571,30 @@ def test_lock_refuses_a_second_user_and_names_the_holder(tmp_path):
     r.close()
 
 
+def test_a_symlink_to_a_journal_in_use_is_refused(capsys, tmp_path, plan):
+    """The lock is named after the real file: a second acquire through a symlink is refused."""
+    (tmp_path / "real").mkdir()
+    path = tmp_path / "real" / "run.h5"
+    link = tmp_path / "link.h5"
+    link.symlink_to(path)
+    assert J.lock_path(link) == J.lock_path(path) and J.wal_path(link) == J.wal_path(path)
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    with J.JournalLock(path):  # an acquisition holding the journal (not created yet)
+        rc, _, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}", "--journal", link,
+                             "--resume", "--no-fsync")
+        assert "in use by another acquisition" in _one_line(rc, err)
+        assert not path.exists() and sorted(os.listdir(tmp_path / "real")) == ["run.h5.lock"]
+    j = J.Journal.create(path, {}, fsync=False)
+    with pytest.raises(J.JournalError, match="in use by another acquisition"):
+        J.Journal.resume(link, fsync=False)
+    j.append(*_rows(2)[:2], 0, [0, 0])
+    j.close()
+    r = J.Journal.resume(link, fsync=False)  # through the link: the journal's own WAL, not a new one
+    assert len(r) == 2 and not r.notes
+    r.close()
+    assert link.is_symlink() and sorted(os.listdir(tmp_path)) == ["link.h5", "p.json", "real"]
+
+
 def test_a_stale_lock_file_of_a_killed_process_does_not_block(tmp_path):
     path = tmp_path / "run.h5"
     j = J.Journal.create(path, {}, fsync=False)

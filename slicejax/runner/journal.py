@@ -49,7 +49,7 @@ import slicejax
 from slicejax.io.files import temp_beside
 from slicejax.io.runs import FORMAT_VERSION, RUN_FORMAT, _attrs_out, decode_attrs
 
-__all__ = ["JournalError", "JournalRows", "Journal", "JournalLock", "wal_path", "lock_path",
+__all__ = ["JournalError", "JournalRows", "Journal", "JournalLock", "wal_path", "lock_path", "real_path",
            "check_journal_path", "FLAG_OK", "FLAG_REMEASURED", "FLAG_INVALID"]
 
 WAL_FORMAT = "slicejax-journal-wal"
@@ -93,13 +93,23 @@ class JournalRows:
                 and np.array_equal(self.step, other.step) and np.array_equal(self.flag, other.flag))
 
 
-def wal_path(path) -> Path:
+def real_path(path) -> Path:
+    """The journal's own file: symlinks resolved (the parent's, for a journal not created yet)."""
     p = Path(path)
+    if p.exists() or p.is_symlink():
+        return Path(os.path.realpath(p))
+    return Path(os.path.realpath(p.parent)) / p.name
+
+
+def wal_path(path) -> Path:
+    # named after the real file, so a symlink to a journal finds the journal's own WAL
+    p = real_path(path)
     return p.with_name(p.name + ".wal")
 
 
 def lock_path(path) -> Path:
-    p = Path(path)
+    # named after the real file, so a symlink to a journal in use cannot take a second lock
+    p = real_path(path)
     return p.with_name(p.name + ".lock")
 
 
@@ -356,7 +366,8 @@ class Journal:
     @classmethod
     def create(cls, path, attrs: dict, fsync: bool = True, lock: JournalLock | None = None) -> "Journal":
         """Start a new journal; refuses to overwrite an existing one."""
-        path = check_journal_path(path)
+        # the real file: a rename onto a symlink would replace the link, not the journal
+        path = real_path(check_journal_path(path))
         own = lock is None
         lock = lock or JournalLock(path)
         try:
@@ -375,7 +386,7 @@ class Journal:
     @classmethod
     def resume(cls, path, fsync: bool = True, lock: JournalLock | None = None) -> "Journal":
         """Reopen a journal, reconciling the WAL and the HDF5 file (module docstring)."""
-        path = check_journal_path(path)
+        path = real_path(check_journal_path(path))  # as in create
         own = lock is None
         lock = lock or JournalLock(path)
         try:
