@@ -204,6 +204,23 @@ def test_plan_cli_json_h5_roundtrip_and_show(capsys, tmp_path):
     assert json.loads(out)["fingerprint"] == p.fingerprint()
 
 
+def test_plan_cli_h5_without_table_reads_back(capsys, tmp_path):
+    """`plan --out p.h5` with the placement given (table "") and with a table path starting
+    with "[": both read back (the empty string was parsed as JSON)."""
+    for name, extra in (("p.h5", ["--e-s", 28, "--a-s", 180]), ("q.h5", [])):
+        rc, out, err = run_cli(capsys, "plan", "--n", 120, *extra, "--no-estimate", "--out", tmp_path / name,
+                               "--json")
+        assert rc == 0, err
+        fp = json.loads(out)["fingerprint"]
+        rc, out, err = run_cli(capsys, "plan", "--show", tmp_path / name, "--json")
+        assert rc == 0, err
+        assert json.loads(out)["fingerprint"] == fp and P.read_plan(tmp_path / name).fingerprint() == fp
+    p = P.read_plan(tmp_path / "p.h5")
+    assert p.table == ""
+    q = P.write_plan(dataclasses.replace(p, table="[tables]/t.csv"), tmp_path / "r.h5")
+    assert P.read_plan(q).table == "[tables]/t.csv"
+
+
 def _plan_variants(plan, tmp_path):
     good = json.loads(P.write_plan(plan, tmp_path / "good.json").read_text())
     yield "not json", "{oops", "not a JSON plan"

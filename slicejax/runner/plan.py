@@ -583,6 +583,10 @@ def write_plan(plan: Plan, path) -> Path:
     return path
 
 
+# written as they are by write_plan, never as JSON (a table path may start with "[")
+_STRING_ATTRS = ("format", "slicejax_version", "created", "table", "ordering")
+
+
 def _load_raw(path: Path) -> dict:
     if not path.is_file():
         raise PlanError(f"{path}: no such plan file")
@@ -604,7 +608,8 @@ def _load_raw(path: Path) -> dict:
         d = {}
         for k, v in f.attrs.items():
             v = v.decode() if isinstance(v, bytes) else v
-            if isinstance(v, str) and v[:1] in "{[":
+            # startswith, not v[:1] in "{[": "" is in every string, and the table is often ""
+            if isinstance(v, str) and k not in _STRING_ATTRS and v.startswith(("{", "[")):
                 try:
                     v = json.loads(v)
                 except json.JSONDecodeError:
