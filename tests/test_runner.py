@@ -827,6 +827,68 @@ def test_resume_with_another_device_is_refused_or_recorded(capsys, tmp_path, pla
     assert "was measured with --device sim:kurt-wood" in _one_line(rc, err)
 
 
+def _snapshot(folder):
+    """Every file of the folder and its bytes' hash (a refusal must change neither)."""
+    import hashlib
+
+    return {n: hashlib.sha256((folder / n).read_bytes()).hexdigest() for n in sorted(os.listdir(folder))}
+
+
+def test_refused_resumes_leave_the_journal_untouched(capsys, tmp_path, plan):
+    """Another plan, another device (URI or self-description), or invalid rows: refused in one
+    line on a read-only look, before anything is written (no .wal, same bytes)."""
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    other = P.write_plan(P.make_plan(N + 1, PL, profile=plan.profile, estimate_material=None), tmp_path / "p2.json")
+    uri = f"sim:{MATERIAL}?noise=0.01&seed=2"
+    done, stopped = tmp_path / "done.h5", tmp_path / "stopped.h5"
+    assert acquire(plan, D.SimulatedDevice(MATERIAL, noise=0.01, seed=2), done, uri=uri, options=FAST,
+                   log=lambda m: None).complete
+    assert acquire(plan, _Interrupting(MATERIAL, noise=0.01, seed=2, at=80), stopped, uri=uri, options=FAST,
+                   log=lambda m: None).interrupted
+    opts = ["--resume", "--no-fsync", "--progress-interval", "1000"]
+    cases = [(pf2, run, dev, msg) for run in (done, stopped) for pf2, dev, msg in (
+        (other, uri, "was written for another plan"),
+        (pf, "sim:kurt-wood", "was measured with --device sim:kurt-red-velvet"))]
+    cases.append((pf, stopped, f"sim:{MATERIAL}?noise=0.01&seed=3", "describes itself otherwise"))
+    for pf2, run, dev, msg in cases:
+        before = _snapshot(tmp_path)
+        rc, _, err = run_cli(capsys, "acquire", pf2, "--device", dev, "--journal", run, *opts)
+        assert msg in _one_line(rc, err), (run, dev)
+        assert _snapshot(tmp_path) == before, (run, dev, msg)
+    with h5py.File(done) as f:
+        assert f.attrs["journal_state"] == "complete" and not J.wal_path(done).exists()
+    # rows acquire never journals, in a completed journal (row 57, flag 0)
+    edits = [("values", [np.nan, 0.1, 0.1], "row 57 has value [NaN, 0.1, 0.1]"),
+             ("values", [-1.0, 0.1, 0.1], "row 57 has value [-1.0, 0.1, 0.1]"),
+             ("values", [np.inf, 0.1, 0.1], "row 57 has value [Infinity, 0.1, 0.1]"),
+             ("values", [1e39, 0.1, 0.1], "row 57 has value [1e+39, 0.1, 0.1]"),
+             ("flag", 5, "row 57 has flag 5"), ("step", -1, "row 57 has step -1"),
+             ("journal_state", "paused", "journal_state 'paused' is not running, stopped or complete")]
+    good = done.read_bytes()
+    for key, val, msg in edits:
+        done.write_bytes(good)
+        with h5py.File(done, "a") as f:
+            if key == "journal_state":
+                f.attrs[key] = val
+            else:
+                f["samples"][key][57] = val
+        before = _snapshot(tmp_path)
+        rc, _, err = run_cli(capsys, "acquire", pf, "--device", uri, "--journal", done, *opts)
+        line = _one_line(rc, err)
+        assert msg in line and "done.h5" in line and "unchanged" in line, (key, val, line)
+        assert _snapshot(tmp_path) == before, (key, val)
+        with pytest.raises(J.JournalError, match="unchanged"):
+            J.Journal.resume(done, fsync=False)
+        assert _snapshot(tmp_path) == before, (key, val)
+    # the untouched journals still resume
+    done.write_bytes(good)
+    rc, out, err = run_cli(capsys, "acquire", pf, "--device", uri, "--journal", done, *opts, "--json")
+    assert rc == 0 and json.loads(out)["replayed"] == N, err
+    rc, out, err = run_cli(capsys, "acquire", pf, "--device", uri, "--journal", stopped, *opts, "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["complete"] and d["replayed"] == 81, err
+
+
 # --------------------------------------------------------------------------- value transform
 
 

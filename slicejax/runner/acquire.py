@@ -426,21 +426,22 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
     exists = journal_path.exists() or wal_path(journal_path).exists()
     uri_changed = False
     if resume and exists:
-        journal = Journal.resume(journal_path, fsync=options.fsync, lock=lock)
-        try:
-            jp = journal.attrs.get("plan")
+        def check(jattrs: dict, jrows) -> None:
+            """Refuse another plan's or another device's journal on the read-only look,
+            before anything is written (a refused resume leaves the files as they were)."""
+            nonlocal uri_changed
+            jp = jattrs.get("plan")
             fp = jp.get("fingerprint") if isinstance(jp, dict) else None
             if fp != plan.fingerprint():
                 raise JournalError(f"--journal {journal_path} was written for another plan "
                                    f"(fingerprint {str(fp)[:12]}, this plan {plan.fingerprint()[:12]})")
-            old_uri, _ = _current_identity(journal.attrs)
+            old_uri, _ = _current_identity(jattrs)
             uri_changed = isinstance(old_uri, str) and device_key(old_uri) != device_key(uri)
             if uri_changed and not options.allow_device_change:
                 raise JournalError(f"--journal {journal_path} was measured with --device {old_uri[:60]}, "
                                    f"not {uri[:60]}; --allow-device-change continues it, recording the change")
-        except BaseException:
-            journal.close(journal.attrs.get("journal_state", "stopped"))
-            raise
+
+        journal = Journal.resume(journal_path, fsync=options.fsync, lock=lock, check=check)
         old = journal.attrs.get("sampler", {})
         if isinstance(old, dict) and (old.get("dtype"), old.get("x64")) != (sampler.dtype, attrs["sampler"]["x64"]):
             log(f"acquire: warning: the journal was written with sampler dtype {old.get('dtype')}, "
@@ -521,6 +522,7 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
     last_progress = time.monotonic()
     measured_at_start = len(journal)
     state = "stopped"
+    refused = False
     try:
         for _ in range(sampler.max_batches):
             if sampler.done:
@@ -600,6 +602,7 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
             f"(continue with --resume)")
     except JournalError as e:
         res.stopped = str(e)
+        refused = True
         raise
     finally:
         if old_handler is not None:
@@ -630,8 +633,11 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
         # the offset the decisions used (fixed by the first batch; zeros before it or without one)
         tr = {**plan.transform.to_dict(), "offset": [float(x) for x in np.asarray(sampler.state.offset)]
               if plan.transform.kind != "none" and sampler.batch > 0 else []}
-        journal.close(state, stop_reason=res.stopped or "", transform=tr,
-                      invalid={"remeasured": res.remeasured, "still_invalid": res.still_invalid})
+        if refused and not journal.opened:
+            journal.release()  # refused before this session wrote anything: the files stay as they were
+        else:
+            journal.close(state, stop_reason=res.stopped or "", transform=tr,
+                          invalid={"remeasured": res.remeasured, "still_invalid": res.still_invalid})
         res.seconds = time.monotonic() - t0
     return res
 

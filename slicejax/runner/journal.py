@@ -50,7 +50,7 @@ from slicejax.io.files import temp_beside
 from slicejax.io.runs import FORMAT_VERSION, RUN_FORMAT, _attrs_out, decode_attrs
 
 __all__ = ["JournalError", "JournalRows", "Journal", "JournalLock", "wal_path", "lock_path", "real_path",
-           "check_journal_path", "FLAG_OK", "FLAG_REMEASURED", "FLAG_INVALID"]
+           "check_journal_path", "check_rows", "FLAG_OK", "FLAG_REMEASURED", "FLAG_INVALID"]
 
 WAL_FORMAT = "slicejax-journal-wal"
 WAL_VERSION = 1
@@ -330,8 +330,51 @@ def _wal_attrs(attrs: dict) -> dict:
     return {k: v for k, v in attrs.items() if k not in _FILE_KEYS}
 
 
+_STATES = ("running", "stopped", "complete")
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def check_rows(path, attrs: dict, rows: JournalRows) -> None:
+    """Refuse (one line naming the journal, the first bad row and its value) a journal that
+    acquire cannot have written: a state other than running/stopped/complete, or a row whose
+    value is non-finite, negative or beyond float32 range (invalid readings are journaled as
+    0), whose flag is not 0/1/2, whose step is negative or out of order, or whose direction is
+    not finite. Read-only: called before anything is written."""
+    state = attrs.get("journal_state")
+    if state not in _STATES:
+        raise JournalError(f"--journal {path}: journal_state {str(state)[:40]!r} is not running, stopped "
+                           f"or complete; refused, the file is unchanged")
+    with np.errstate(invalid="ignore"):
+        bad = {"value": ~np.all(np.isfinite(rows.values) & (rows.values >= 0) & (rows.values <= _F32_MAX), axis=1),
+               "flag": ~np.isin(rows.flag, (FLAG_OK, FLAG_REMEASURED, FLAG_INVALID)),
+               "step": (rows.step < 0) | np.r_[False, np.diff(rows.step) < 0],
+               "direction": ~np.all(np.isfinite(rows.directions), axis=1)}
+    first = {k: int(np.argmax(b)) for k, b in bad.items() if b.any()}
+    if not first:
+        return
+    what = min(first, key=first.get)
+    i = first[what]
+    val = {"value": rows.values, "flag": rows.flag, "step": rows.step, "direction": rows.directions}[what][i]
+    shown = json.dumps(np.asarray(val).tolist())[:80]
+    raise JournalError(f"--journal {path}: row {i} has {what} {shown}, which acquire never journals "
+                       f"(edited or damaged?); refused, the file is unchanged")
+
+
+@dataclass
+class _Look:
+    """A read-only look at a journal: what resume will hold, and what it has to repair."""
+
+    attrs: dict
+    rows: JournalRows
+    h5: tuple[dict, JournalRows] | None
+    wal: tuple[dict, JournalRows, int] | None  # header attrs, rows, valid byte length
+
+
 class Journal:
     """An open journal (append-only). Use :meth:`create` or :meth:`resume`.
+
+    Nothing is written to a resumed journal before the first append, attribute update or
+    :meth:`close` that changes it: a resume refused at any point leaves the files as they were.
 
     Args:
         fsync: fsync the WAL after every append (survives power loss, not only a killed
@@ -341,7 +384,7 @@ class Journal:
     """
 
     def __init__(self, path: Path, attrs: dict, rows: JournalRows, fsync: bool, notes: list[str],
-                 lock: JournalLock, owns_lock: bool):
+                 lock: JournalLock, owns_lock: bool, wal_missing: bool = False):
         self.path = Path(path)
         self.wal = wal_path(path)
         self.attrs = attrs
@@ -350,17 +393,36 @@ class Journal:
         self._lock, self._owns_lock = lock, owns_lock
         self._rows = [rows]
         self._n = len(rows)
-        self._fd = os.open(self.wal, os.O_WRONLY | os.O_APPEND)
+        self._wal_missing = wal_missing  # a completed journal's WAL, recreated at the first write
+        self._h5, self._fd, self._ds = None, None, {}
+        self._closed = False
+
+    @property
+    def opened(self) -> bool:
+        """Whether this session has opened the files for writing."""
+        return self._h5 is not None
+
+    def _open(self) -> None:
+        """Open both files for writing (first write of the session): the journal is running."""
+        if self._h5 is not None:
+            return
+        if self._closed:
+            raise JournalError(f"--journal {self.path}: the journal is closed")
+        if self._wal_missing:
+            _create_wal(self.wal, _wal_attrs(self.attrs), self.rows(), self.fsync)
+            self._wal_missing = False
+        fd = os.open(self.wal, os.O_WRONLY | os.O_APPEND)
         try:
-            self._h5 = h5py.File(self.path, "a")
+            h5 = h5py.File(self.path, "a")
         except OSError as e:
-            os.close(self._fd)
+            os.close(fd)
             raise JournalError(f"--journal {self.path}: cannot open it for writing "
                                f"({' '.join(str(e).split())[:120]})") from None
+        self._fd, self._h5 = fd, h5
         # dataset handles kept open: looking them up per append costs more than the write
-        self._ds = {k: self._h5["samples"][k] for k in ("directions", "values", "step", "flag")}
-        self._h5.attrs["journal_state"] = "running"
-        self._h5.flush()
+        self._ds = {k: h5["samples"][k] for k in ("directions", "values", "step", "flag")}
+        h5.attrs["journal_state"] = "running"
+        h5.flush()
 
     # -- opening
     @classmethod
@@ -377,84 +439,102 @@ class Journal:
             rows = JournalRows.empty()
             _create_wal(wal_path(path), attrs, rows, fsync)
             _create_h5(path, attrs, rows)
-            return cls(path, attrs, rows, fsync, [], lock, own)
+            j = cls(path, attrs, rows, fsync, [], lock, own)
+            j._open()
+            return j
         except BaseException:
             if own:
                 lock.release()
             raise
 
     @classmethod
-    def resume(cls, path, fsync: bool = True, lock: JournalLock | None = None) -> "Journal":
-        """Reopen a journal, reconciling the WAL and the HDF5 file (module docstring)."""
+    def resume(cls, path, fsync: bool = True, lock: JournalLock | None = None, check=None) -> "Journal":
+        """Reopen a journal, reconciling the WAL and the HDF5 file (module docstring).
+
+        ``check(attrs, rows)`` may refuse the journal (raise); it runs, like
+        :func:`check_rows`, on a read-only look, before any repair is written."""
         path = real_path(check_journal_path(path))  # as in create
         own = lock is None
         lock = lock or JournalLock(path)
         try:
-            attrs, rows, notes = cls._reconcile(path, fsync)
-            return cls(path, attrs, rows, fsync, notes, lock, own)
+            look = cls._inspect(path)
+            check_rows(path, look.attrs, look.rows)
+            if check is not None:
+                check(look.attrs, look.rows)
+            notes = cls._repair(path, look, fsync)
+            return cls(path, look.attrs, look.rows, fsync, notes, lock, own, wal_missing=look.wal is None)
         except BaseException:
             if own:
                 lock.release()
             raise
 
     @staticmethod
-    def _reconcile(path: Path, fsync: bool) -> tuple[dict, JournalRows, list[str]]:
+    def _inspect(path: Path) -> _Look:
+        """Read both files and check that they agree; writes nothing."""
         wal = wal_path(path)
-        notes: list[str] = []
         h5 = _read_h5(path) if path.exists() else None
         if h5 is not None:
-            _journal_kind(path, h5[0])  # before anything is written beside the user's file
+            _journal_kind(path, h5[0])
         if wal.exists():
             wattrs, wrows, good_end = _read_wal(wal)
-            if h5 is not None:
-                hrows = h5[1]
-                if not (hrows.head(len(wrows)).equals(wrows) if len(hrows) >= len(wrows)
-                        else wrows.head(len(hrows)).equals(hrows)):
-                    raise JournalError(f"{path}: the HDF5 file and its write-ahead log disagree "
-                                       f"({len(hrows)} vs {len(wrows)} samples)")
-                if len(hrows) > len(wrows) and not _sane(hrows):
-                    raise JournalError(f"{path}: the HDF5 file holds {len(hrows) - len(wrows)} rows beyond "
-                                       f"its write-ahead log that are not valid journal rows")
-            if good_end < wal.stat().st_size:
-                os.truncate(wal, good_end)
-                notes.append("dropped a torn last line of the write-ahead log")
             if h5 is None:
-                _create_h5(path, wattrs, wrows)
-                notes.append(f"rebuilt {path.name} from the write-ahead log ({len(wrows)} samples)")
-                return wattrs, wrows, notes
-            attrs, hrows = h5
-            if len(wrows) > len(hrows):
-                with h5py.File(path, "a") as f:
-                    _append_h5(f["samples"], wrows.directions[len(hrows):], wrows.values[len(hrows):],
-                               wrows.step[len(hrows):], wrows.flag[len(hrows):])
-                notes.append(f"recovered {len(wrows) - len(hrows)} samples from the write-ahead log")
-                return attrs, wrows, notes
-            if len(hrows) > len(wrows):
-                # the WAL lost its last lines (torn, or not yet on disk at a power cut) while
-                # the HDF5 file kept the rows, which are written after their WAL lines
-                k = len(wrows)
-                data = b"".join(_wal_line(k + i, hrows.directions[k + i], hrows.values[k + i],
-                                          hrows.step[k + i], hrows.flag[k + i]) for i in range(len(hrows) - k))
-                fd = os.open(wal, os.O_WRONLY | os.O_APPEND)
-                try:
-                    _write_all(fd, data)
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
-                notes.append(f"recovered {len(hrows) - k} samples from {path.name} into the write-ahead log "
-                             f"(its last lines were lost)")
-            return attrs, hrows, notes
+                return _Look(wattrs, wrows, None, (wattrs, wrows, good_end))
+            hrows = h5[1]
+            if not (hrows.head(len(wrows)).equals(wrows) if len(hrows) >= len(wrows)
+                    else wrows.head(len(hrows)).equals(hrows)):
+                raise JournalError(f"{path}: the HDF5 file and its write-ahead log disagree "
+                                   f"({len(hrows)} vs {len(wrows)} samples)")
+            if len(hrows) > len(wrows) and not _sane(hrows):
+                raise JournalError(f"{path}: the HDF5 file holds {len(hrows) - len(wrows)} rows beyond "
+                                   f"its write-ahead log that are not valid journal rows")
+            return _Look(h5[0], wrows if len(wrows) > len(hrows) else hrows, h5, (wattrs, wrows, good_end))
         if h5 is None:
             if path.exists():
                 raise JournalError(f"--journal {path}: not a readable journal and no {wal.name} to rebuild it from")
             raise JournalError(f"--journal {path}: no such journal")
-        attrs, rows = h5
-        _create_wal(wal, _wal_attrs(attrs), rows, fsync)
-        return attrs, rows, notes
+        return _Look(h5[0], h5[1], h5, None)
+
+    @staticmethod
+    def _repair(path: Path, look: _Look, fsync: bool) -> list[str]:
+        """Bring the two files into agreement (after the checks); the notes say what was done."""
+        notes: list[str] = []
+        if look.wal is None:
+            return notes  # a completed journal: its WAL is recreated at the first write
+        wal = wal_path(path)
+        wattrs, wrows, good_end = look.wal
+        if good_end < wal.stat().st_size:
+            os.truncate(wal, good_end)
+            notes.append("dropped a torn last line of the write-ahead log")
+        if look.h5 is None:
+            _create_h5(path, wattrs, wrows)
+            notes.append(f"rebuilt {path.name} from the write-ahead log ({len(wrows)} samples)")
+            return notes
+        hrows = look.h5[1]
+        if len(wrows) > len(hrows):
+            with h5py.File(path, "a") as f:
+                _append_h5(f["samples"], wrows.directions[len(hrows):], wrows.values[len(hrows):],
+                           wrows.step[len(hrows):], wrows.flag[len(hrows):])
+            notes.append(f"recovered {len(wrows) - len(hrows)} samples from the write-ahead log")
+        elif len(hrows) > len(wrows):
+            # the WAL lost its last lines (torn, or not yet on disk at a power cut) while
+            # the HDF5 file kept the rows, which are written after their WAL lines
+            k = len(wrows)
+            data = b"".join(_wal_line(k + i, hrows.directions[k + i], hrows.values[k + i],
+                                      hrows.step[k + i], hrows.flag[k + i]) for i in range(len(hrows) - k))
+            fd = os.open(wal, os.O_WRONLY | os.O_APPEND)
+            try:
+                _write_all(fd, data)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            notes.append(f"recovered {len(hrows) - k} samples from {path.name} into the write-ahead log "
+                         f"(its last lines were lost)")
+        return notes
 
     def update_attrs(self, **attrs) -> None:
         """Record attributes in both files: the HDF5 file, then the WAL's header (the WAL
         is rewritten atomically, so a rebuild from it keeps them)."""
+        self._open()
         _attrs_out(self._h5, attrs)
         self._h5.flush()
         self.attrs.update(attrs)
@@ -478,6 +558,7 @@ class Journal:
     def append(self, directions, values, step: int, flags) -> None:
         """Journal measured samples: WAL (then fsync if asked), then HDF5 (flushed). When
         this returns the samples are safe."""
+        self._open()
         d = np.asarray(directions, np.float64).reshape(-1, 4)
         v = np.asarray(values, np.float64).reshape(-1, 3)
         f = np.asarray(flags, np.int64).reshape(-1)
@@ -494,15 +575,29 @@ class Journal:
     def close(self, state: str = "stopped", **attrs) -> None:
         """Close both files; ``state="complete"`` also deletes the WAL (the HDF5 file is
         then the whole record)."""
-        if self._h5 is None:
+        if self._closed:
             return
+        self._open()
         _attrs_out(self._h5, {"journal_state": state, **attrs})
         self._h5.flush()
         self._h5.close()
         self._h5, self._ds = None, {}
         os.close(self._fd)
+        self._closed = True
         if state == "complete":
             self.wal.unlink(missing_ok=True)
+        if self._owns_lock:
+            self._lock.release()
+
+    def release(self) -> None:
+        """Let go without writing anything more (a refused resume: the files stay as they were)."""
+        if self._closed:
+            return
+        if self._h5 is not None:
+            self._h5.close()
+            os.close(self._fd)
+            self._h5, self._ds = None, {}
+        self._closed = True
         if self._owns_lock:
             self._lock.release()
 
