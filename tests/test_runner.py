@@ -204,6 +204,23 @@ def test_plan_cli_json_h5_roundtrip_and_show(capsys, tmp_path):
     assert json.loads(out)["fingerprint"] == p.fingerprint()
 
 
+def test_plan_cli_h5_without_table_reads_back(capsys, tmp_path):
+    """`plan --out p.h5` with the placement given (table "") and with a table path starting
+    with "[": both read back (the empty string was parsed as JSON)."""
+    for name, extra in (("p.h5", ["--e-s", 28, "--a-s", 180]), ("q.h5", [])):
+        rc, out, err = run_cli(capsys, "plan", "--n", 120, *extra, "--no-estimate", "--out", tmp_path / name,
+                               "--json")
+        assert rc == 0, err
+        fp = json.loads(out)["fingerprint"]
+        rc, out, err = run_cli(capsys, "plan", "--show", tmp_path / name, "--json")
+        assert rc == 0, err
+        assert json.loads(out)["fingerprint"] == fp and P.read_plan(tmp_path / name).fingerprint() == fp
+    p = P.read_plan(tmp_path / "p.h5")
+    assert p.table == ""
+    q = P.write_plan(dataclasses.replace(p, table="[tables]/t.csv"), tmp_path / "r.h5")
+    assert P.read_plan(q).table == "[tables]/t.csv"
+
+
 def _plan_variants(plan, tmp_path):
     good = json.loads(P.write_plan(plan, tmp_path / "good.json").read_text())
     yield "not json", "{oops", "not a JSON plan"
@@ -571,6 +588,30 @@ def test_lock_refuses_a_second_user_and_names_the_holder(tmp_path):
     r.close()
 
 
+def test_a_symlink_to_a_journal_in_use_is_refused(capsys, tmp_path, plan):
+    """The lock is named after the real file: a second acquire through a symlink is refused."""
+    (tmp_path / "real").mkdir()
+    path = tmp_path / "real" / "run.h5"
+    link = tmp_path / "link.h5"
+    link.symlink_to(path)
+    assert J.lock_path(link) == J.lock_path(path) and J.wal_path(link) == J.wal_path(path)
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    with J.JournalLock(path):  # an acquisition holding the journal (not created yet)
+        rc, _, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}", "--journal", link,
+                             "--resume", "--no-fsync")
+        assert "in use by another acquisition" in _one_line(rc, err)
+        assert not path.exists() and sorted(os.listdir(tmp_path / "real")) == ["run.h5.lock"]
+    j = J.Journal.create(path, {}, fsync=False)
+    with pytest.raises(J.JournalError, match="in use by another acquisition"):
+        J.Journal.resume(link, fsync=False)
+    j.append(*_rows(2)[:2], 0, [0, 0])
+    j.close()
+    r = J.Journal.resume(link, fsync=False)  # through the link: the journal's own WAL, not a new one
+    assert len(r) == 2 and not r.notes
+    r.close()
+    assert link.is_symlink() and sorted(os.listdir(tmp_path)) == ["link.h5", "p.json", "real"]
+
+
 def test_a_stale_lock_file_of_a_killed_process_does_not_block(tmp_path):
     path = tmp_path / "run.h5"
     j = J.Journal.create(path, {}, fsync=False)
@@ -784,6 +825,68 @@ def test_resume_with_another_device_is_refused_or_recorded(capsys, tmp_path, pla
     # and the new device is now the one a further resume is compared with
     rc, _, err = run_cli(capsys, *base, "--device", f"sim:{MATERIAL}?noise=0.01&seed=2")
     assert "was measured with --device sim:kurt-wood" in _one_line(rc, err)
+
+
+def _snapshot(folder):
+    """Every file of the folder and its bytes' hash (a refusal must change neither)."""
+    import hashlib
+
+    return {n: hashlib.sha256((folder / n).read_bytes()).hexdigest() for n in sorted(os.listdir(folder))}
+
+
+def test_refused_resumes_leave_the_journal_untouched(capsys, tmp_path, plan):
+    """Another plan, another device (URI or self-description), or invalid rows: refused in one
+    line on a read-only look, before anything is written (no .wal, same bytes)."""
+    pf = P.write_plan(plan, tmp_path / "p.json")
+    other = P.write_plan(P.make_plan(N + 1, PL, profile=plan.profile, estimate_material=None), tmp_path / "p2.json")
+    uri = f"sim:{MATERIAL}?noise=0.01&seed=2"
+    done, stopped = tmp_path / "done.h5", tmp_path / "stopped.h5"
+    assert acquire(plan, D.SimulatedDevice(MATERIAL, noise=0.01, seed=2), done, uri=uri, options=FAST,
+                   log=lambda m: None).complete
+    assert acquire(plan, _Interrupting(MATERIAL, noise=0.01, seed=2, at=80), stopped, uri=uri, options=FAST,
+                   log=lambda m: None).interrupted
+    opts = ["--resume", "--no-fsync", "--progress-interval", "1000"]
+    cases = [(pf2, run, dev, msg) for run in (done, stopped) for pf2, dev, msg in (
+        (other, uri, "was written for another plan"),
+        (pf, "sim:kurt-wood", "was measured with --device sim:kurt-red-velvet"))]
+    cases.append((pf, stopped, f"sim:{MATERIAL}?noise=0.01&seed=3", "describes itself otherwise"))
+    for pf2, run, dev, msg in cases:
+        before = _snapshot(tmp_path)
+        rc, _, err = run_cli(capsys, "acquire", pf2, "--device", dev, "--journal", run, *opts)
+        assert msg in _one_line(rc, err), (run, dev)
+        assert _snapshot(tmp_path) == before, (run, dev, msg)
+    with h5py.File(done) as f:
+        assert f.attrs["journal_state"] == "complete" and not J.wal_path(done).exists()
+    # rows acquire never journals, in a completed journal (row 57, flag 0)
+    edits = [("values", [np.nan, 0.1, 0.1], "row 57 has value [NaN, 0.1, 0.1]"),
+             ("values", [-1.0, 0.1, 0.1], "row 57 has value [-1.0, 0.1, 0.1]"),
+             ("values", [np.inf, 0.1, 0.1], "row 57 has value [Infinity, 0.1, 0.1]"),
+             ("values", [1e39, 0.1, 0.1], "row 57 has value [1e+39, 0.1, 0.1]"),
+             ("flag", 5, "row 57 has flag 5"), ("step", -1, "row 57 has step -1"),
+             ("journal_state", "paused", "journal_state 'paused' is not running, stopped or complete")]
+    good = done.read_bytes()
+    for key, val, msg in edits:
+        done.write_bytes(good)
+        with h5py.File(done, "a") as f:
+            if key == "journal_state":
+                f.attrs[key] = val
+            else:
+                f["samples"][key][57] = val
+        before = _snapshot(tmp_path)
+        rc, _, err = run_cli(capsys, "acquire", pf, "--device", uri, "--journal", done, *opts)
+        line = _one_line(rc, err)
+        assert msg in line and "done.h5" in line and "unchanged" in line, (key, val, line)
+        assert _snapshot(tmp_path) == before, (key, val)
+        with pytest.raises(J.JournalError, match="unchanged"):
+            J.Journal.resume(done, fsync=False)
+        assert _snapshot(tmp_path) == before, (key, val)
+    # the untouched journals still resume
+    done.write_bytes(good)
+    rc, out, err = run_cli(capsys, "acquire", pf, "--device", uri, "--journal", done, *opts, "--json")
+    assert rc == 0 and json.loads(out)["replayed"] == N, err
+    rc, out, err = run_cli(capsys, "acquire", pf, "--device", uri, "--journal", stopped, *opts, "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["complete"] and d["replayed"] == 81, err
 
 
 # --------------------------------------------------------------------------- value transform
