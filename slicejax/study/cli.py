@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="study TOML (default configs/compare.toml)")
     p.add_argument("--out", help="output folder (default studies/compare/); finished cells there "
                    "are reused")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite the tables, figures and summary from the cells already in --out, computing none")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_compare)

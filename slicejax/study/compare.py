@@ -437,6 +437,30 @@ def _cell(cfg: CompareConfig, src, kind: str, method: str, k: int, setting: dict
             **extra}
 
 
+def journaled(cfg: CompareConfig, out: Path) -> tuple[list[dict], dict | None]:
+    """(cells, choice) as :func:`run_compare` would return them from what ``out`` already
+    holds, computing nothing: the reports of an interrupted or finished run."""
+    sources = list(_sources(cfg))
+    kinds = {src.name: kind for kind, src in sources}
+    choice = None
+    if cfg.tuning:
+        from slicejax.study.tuning import choose, journaled_cells
+
+        choice = choose(cfg, journaled_cells(cfg, out), kinds)
+    _, _, cells = _journaled_cells(cfg, out, choice, kinds)
+    return [c for c in cells if c["scheme"] in cfg.schemes and c["method"] in cfg.methods], choice
+
+
+def _journaled_cells(cfg: CompareConfig, out: Path, choice, kinds):
+    """(settings per material, their fingerprints, the cells of ``out/cells.jsonl`` computed
+    with them)."""
+    settings = material_settings(cfg, choice, kinds)
+    fps = {m: {meth: cfg.fingerprint(meth, st) for meth, st in row.items()} for m, row in settings.items()}
+    cells = _journal(out / "cells.jsonl",
+                     lambda c: c.get("config") == fps.get(c.get("material"), {}).get(c.get("method")))
+    return settings, fps, cells
+
+
 def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[list[dict], dict | None]:
     """Compute every (material, method, scheme) cell not already in ``out/cells.jsonl``,
     after the tuning cells (``tuning.jsonl``) when the configuration has [tuning]. Returns
@@ -457,11 +481,9 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[l
             _log(f"tuning: {len(sources)} materials, schemes {cfg.tuning['schemes']}, grid "
                  f"{cfg.tuning['theta_step']:g}/{cfg.tuning['phi_step']:g} deg")
         choice = choose(cfg, run_tuning(cfg, out, sources, progress), kinds)
-    settings = material_settings(cfg, choice, kinds)
+    settings, fps, cells = _journaled_cells(cfg, out, choice, kinds)
     commit = git_commit()  # the code computing this run's cells (each cell says which)
     path = out / "cells.jsonl"
-    fps = {m: {meth: cfg.fingerprint(meth, st) for meth, st in row.items()} for m, row in settings.items()}
-    cells = _journal(path, lambda c: c.get("config") == fps.get(c.get("material"), {}).get(c.get("method")))
     done = {(c["material"], c["method"], c["scheme"]) for c in cells}
     renders = {}
     # every material's table budgets first, then the curves: an interrupted run has its headline cells
@@ -769,7 +791,11 @@ def cmd_compare(args) -> int:
     t0 = time.perf_counter()
     _log(f"compare {cfg.name}: {len(cfg.materials)} simulated + {len(cfg.bsdf)} measured materials, "
          f"schemes {list(cfg.schemes)}, methods {list(cfg.methods)} -> {out}")
-    cells, choice = run_compare(cfg, out, progress=not getattr(args, "quiet", False))
+    if getattr(args, "report_only", False):
+        cells, choice = journaled(cfg, out)
+        _log(f"  reports from {len(cells)} journaled cells (nothing computed)")
+    else:
+        cells, choice = run_compare(cfg, out, progress=not getattr(args, "quiet", False))
     summary = write_outputs(cfg, cells, out, command, choice)
     summary["seconds"] = time.perf_counter() - t0
     if getattr(args, "json", False):

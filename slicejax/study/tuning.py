@@ -94,6 +94,16 @@ def _fingerprint(cfg, method: str, grid) -> str:
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def journaled_cells(cfg, out: Path) -> list[dict]:
+    """The tuning cells ``out/tuning.jsonl`` holds for this configuration."""
+    from slicejax.grid import Grid
+    from slicejax.study.compare import _journal
+
+    grid = Grid(cfg.tuning["theta_step"], cfg.tuning["phi_step"], 80.0)
+    fp = {m: _fingerprint(cfg, m, grid) for m in cfg.methods if m in TUNED}
+    return _journal(out / "tuning.jsonl", lambda c: c.get("config") == fp.get(c.get("method")))
+
+
 def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
     """Every (material, method, candidate, tuning scheme) cell not yet in ``out/tuning.jsonl``."""
     from slicejax import pipeline
@@ -110,15 +120,7 @@ def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
     methods = [m for m in cfg.methods if m in TUNED]
     fp = {m: _fingerprint(cfg, m, grid) for m in methods}
     path = out / "tuning.jsonl"
-    cells = []
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                c = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by a kill: recomputed
-            if c.get("config") == fp.get(c.get("method")):
-                cells.append(c)
+    cells = journaled_cells(cfg, out)
     done = {(c["material"], c["method"], c["setting"], c["scheme"]) for c in cells}
     commit = git_commit()
     t_start = time.perf_counter()
