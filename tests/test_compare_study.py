@@ -128,6 +128,13 @@ def test_compare_end_to_end_two_materials(tmp_path, monkeypatch, capsys):
     assert main(argv) == 0
     new = [json.loads(x) for x in (out / "cells.jsonl").read_text().splitlines()][len(cells):]
     assert len(new) == 2 * 3 * 2 and {c["method"] for c in new} == {"slices", "ref2"}
+    # reports and renders alone compute no cell
+    n_lines = len((out / "cells.jsonl").read_text().splitlines())
+    (out / "table2.md").unlink()
+    (out / "fig10_kurt-red-velvet.png").unlink()
+    assert main(argv[:5] + ["--report-only"]) == 0 and (out / "table2.md").is_file()
+    assert main(argv[:5] + ["--renders-only"]) == 0 and (out / "fig10_kurt-red-velvet.png").is_file()
+    assert len((out / "cells.jsonl").read_text().splitlines()) == n_lines
 
 
 @pytest.mark.parametrize("text, msg", [

@@ -62,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "are reused")
     p.add_argument("--report-only", action="store_true",
                    help="rewrite the tables, figures and summary from the cells already in --out, computing none")
+    p.add_argument("--renders-only", action="store_true",
+                   help="draw Fig. 10 for the render materials (with their tuned settings), computing no cell")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_compare)

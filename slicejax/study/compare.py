@@ -485,7 +485,6 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[l
     commit = git_commit()  # the code computing this run's cells (each cell says which)
     path = out / "cells.jsonl"
     done = {(c["material"], c["method"], c["scheme"]) for c in cells}
-    renders = {}
     # every material's table budgets first, then the curves: an interrupted run has its headline cells
     phases = [list(cfg.table_schemes), [k for k in cfg.schemes if k not in cfg.table_schemes]]
     with open(path, "a") as fh:
@@ -505,16 +504,36 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[l
                     if progress:
                         _log(f"  {src.name}: {method} n={cell['n']}: MRE {cell['mre_percent']:.3f} %, log-RMSE "
                              f"{cell['log_rmse']:.4f} ({cell['seconds']:.1f} s)")
-                if want_render:
-                    renders[src.name] = _render(cfg, src, settings[src.name])
+                if want_render:  # written at once: a stopped run keeps the renders it made
+                    _save_render(out, src.name, _render(cfg, src, settings[src.name]))
                 del ref
     # the journal may hold cells of materials, schemes or methods this config no longer has
     names = set(kinds)
     cells = [c for c in cells if c["material"] in names and c["scheme"] in cfg.schemes and c["method"] in cfg.methods]
-    for name, (fig, scores) in renders.items():
-        fig.savefig(out / f"fig10_{name}.png", dpi=fig.dpi)
-        (out / f"fig10_{name}.json").write_text(json.dumps(scores, indent=1))
     return cells, choice
+
+
+def _save_render(out: Path, name: str, rendered) -> None:
+    fig, scores = rendered
+    fig.savefig(out / f"fig10_{name}.png", dpi=fig.dpi)
+    (out / f"fig10_{name}.json").write_text(json.dumps(scores, indent=1))
+
+
+def render_only(cfg: CompareConfig, out: Path) -> None:
+    """Fig. 10 for the render materials with the settings the study gives them (tuned on
+    the other fold), computing no cell."""
+    sources = list(_sources(cfg))
+    kinds = {src.name: kind for kind, src in sources}
+    choice = None
+    if cfg.tuning:
+        from slicejax.study.tuning import choose, journaled_cells
+
+        choice = choose(cfg, journaled_cells(cfg, out), kinds)
+    settings = material_settings(cfg, choice, kinds)
+    for _, src in sources:
+        if src.name in cfg.render_materials:
+            _log(f"  rendering {src.name}")
+            _save_render(out, src.name, _render(cfg, src, settings[src.name]))
 
 
 def _render(cfg: CompareConfig, src, settings: dict):
@@ -791,6 +810,9 @@ def cmd_compare(args) -> int:
     t0 = time.perf_counter()
     _log(f"compare {cfg.name}: {len(cfg.materials)} simulated + {len(cfg.bsdf)} measured materials, "
          f"schemes {list(cfg.schemes)}, methods {list(cfg.methods)} -> {out}")
+    if getattr(args, "renders_only", False):
+        render_only(cfg, out)
+        return 0
     if getattr(args, "report_only", False):
         cells, choice = journaled(cfg, out)
         _log(f"  reports from {len(cells)} journaled cells (nothing computed)")

@@ -39,7 +39,7 @@ pg = point_geometry(st, d)
 for key, (interp, which) in {"linear": ("linear", "none"), "pchip": ("pchip", "none"),
                              "default": (DEFAULT_INTERP, "default")}.items():
     s = states[which]
-    tf = pipeline.value_transform(spec, s.values, np.asarray(s.step_of) == 0) if which == "default" else None
+    tf = pipeline.value_transform(spec, s) if which == "default" else None
     r = np.asarray(reconstruct_at_jit(pg, s.measured, s.values, interp, tf), np.float64)
     rel[key] = np.abs(r - ref) / ref
     print(f"{key} ({interp}, transform {spec.kind + f' {spec.rel:g}' if tf is not None else 'none'}): "

@@ -40,7 +40,7 @@ for name in mats:
             spec = TransformSpec("log", rel) if rel else TransformSpec()
             g, tg = pipeline.sampler_inputs(pl, n, transform=spec)
             s = sampling.simulate_jit(g, tg, jnp.asarray(n, jnp.int32), jnp.asarray(noisy))
-            tf = pipeline.value_transform(spec, s.values, np.asarray(s.step_of) == 0)
+            tf = pipeline.value_transform(spec, s)
             mre, _ = pipeline.grid_mre(pl, s.measured, s.values, ref, FULL_GRID, "pchip", tf)
             row.append(f"{mre:.2f}")
         print(f"{name} | {floor:g} | " + " | ".join(row), flush=True)
