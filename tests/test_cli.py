@@ -142,7 +142,7 @@ def _edited(src, dst, **datasets):
 
 @pytest.mark.parametrize("edit, msg", [
     (dict(values=lambda v: np.where(np.arange(v.size).reshape(v.shape) == 4, 1e300, v)), "beyond float32"),
-    (dict(values=lambda v: v[:0], directions=lambda d: d[:0], step=lambda s: s[:0]), "holds no sample"),
+    (dict(values=lambda v: v[:0], directions=lambda d: d[:0], step=lambda s: s[:0]), "is empty"),
     (dict(step=lambda s: np.where(np.arange(s.size) == 3, -4, s)), "step[3] = -4 is negative"),
 ])
 def test_reconstruct_refuses_invalid_tables(capsys, tmp_path, edit, msg):

@@ -208,7 +208,7 @@ def read_run(path) -> Run:
             f"{path}: /samples shapes {d.shape}, {v.shape}, {s.shape}; expected (N,4), (N,3), (N,)"
         )
     if len(d) == 0:
-        raise RunFormatError(f"{path}: /samples holds no sample")
+        raise RunFormatError(f"{path}: /samples is empty: no sample to read")
     _first_bad(path, "/samples/directions", d, negative=False)
     _first_bad(path, "/samples/values", v, negative=True)
     if np.any(s < 0):
