@@ -16,6 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
+	@mkdir -p $(DEMO)
 	$(BIN)/slicejax simulate --material kurt-brushed-aluminium --n 8911 --out $(DEMO)/run.h5
 	$(BIN)/slicejax reconstruct $(DEMO)/run.h5 --out $(DEMO)/brdf.h5
 	@echo "demo: measurement table $(DEMO)/run.h5, dense BRDF $(DEMO)/brdf.h5"
