@@ -153,7 +153,9 @@ def _read_dirs_csv(path: str) -> np.ndarray:
         with open(p, newline="", encoding="utf-8") as f:
             lines = list(csv.reader(f))
     except UnicodeDecodeError as e:
-        raise UserError(f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r})") from None
+        from slicejax.io.files import not_utf8
+
+        raise UserError(not_utf8(path, e)) from None
     except csv.Error as e:
         raise UserError(f"{path}: not a CSV file ({e})") from None
     except OSError as e:

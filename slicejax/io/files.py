@@ -70,3 +70,8 @@ def check_output(path, inputs=(), name: str = "output", folder: bool = False) ->
     if p.exists() and not os.access(p, os.W_OK):
         raise OutputPathError(f"{where}: file is not writable")
     return p
+
+
+def not_utf8(path, e: UnicodeDecodeError) -> str:
+    """The one-line message for a text file with a byte that is not UTF-8."""
+    return f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r})"

@@ -32,6 +32,7 @@ from typing import Any
 import slicejax
 from slicejax.brdf import BRDF
 from slicejax.errors import OneLineError
+from slicejax.io.files import not_utf8
 from slicejax.models import MODELS, make_model, normalize_params, param_bounds
 
 ENV_VAR = "SLICEJAX_MATERIALS"
@@ -116,7 +117,7 @@ def load_material_file(path: str | os.PathLike) -> MaterialSpec:
     except tomllib.TOMLDecodeError as e:
         raise MaterialError(f"{path}: invalid TOML: {e}") from None
     except UnicodeDecodeError as e:
-        raise MaterialError(f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r})") from None
+        raise MaterialError(not_utf8(path, e)) from None
 
     def fail(msg: str) -> MaterialError:
         return MaterialError(f"{path}: {msg}")

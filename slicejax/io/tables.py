@@ -12,6 +12,7 @@ import tomllib
 from pathlib import Path
 
 import slicejax
+from slicejax.io.files import not_utf8
 
 __all__ = ["TableError", "default_table_path", "load_table", "placement_for"]
 
@@ -53,7 +54,7 @@ def load_table(path=None) -> list[tuple[float, float, float]]:
             with open(path, newline="", encoding="utf-8") as f:
                 rows = [r for r in csv.DictReader(f)]
     except UnicodeDecodeError as e:
-        raise TableError(f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r})") from None
+        raise TableError(not_utf8(path, e)) from None
     except (tomllib.TOMLDecodeError, KeyError, csv.Error) as e:
         raise TableError(f"{path}: not a placement table ({e.__class__.__name__}: {e})") from None
     except OSError as e:

@@ -113,7 +113,9 @@ def _check_toml(path, name: str) -> None:
     try:
         tomllib.loads(p.read_bytes().decode("utf-8"))
     except UnicodeDecodeError as e:
-        raise _ArgError(f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r})") from None
+        from slicejax.io.files import not_utf8
+
+        raise _ArgError(not_utf8(path, e)) from None
     except tomllib.TOMLDecodeError as e:
         raise _ArgError(f"{path}: invalid TOML: {e}") from None
     except OSError as e:
