@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from slicejax import cli
-from slicejax.study import cli as study_cli
+from slicejax.cli import study as study_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 MATERIAL = "kurt-purple-satin"

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from slicejax.study import compare
-from slicejax.study.cli import main
+from slicejax.cli.study import main
 
 
 def _write(tmp_path, text, name="c.toml"):

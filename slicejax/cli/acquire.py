@@ -1,6 +1,6 @@
 """Commands of the runner: ``slicejax plan``, ``slicejax acquire``, ``slicejax device-emulator``.
 
-Registered into the main parser by :func:`register` (``slicejax.cli._COMMAND_MODULES``).
+Registered into the main parser by :func:`register` (``slicejax.cli.main._COMMAND_MODULES``).
 Errors of the input (files, URIs, options) are re-raised as ``slicejax.cli.UserError`` so
 the CLI prints one line and exits 2. ``acquire`` exits 0 when the run is complete, 1 when
 it stopped on a device failure or too many invalid readings (journal intact, ``--resume``

@@ -539,8 +539,8 @@ def build_parser() -> argparse.ArgumentParser:
 # Edge packages that add commands: each module defines ``register(subparsers)`` adding its
 # parsers with ``set_defaults(func=...)``; a func returns the exit status and raises one of
 # the user-error classes (or ``slicejax.cli.UserError``) for bad input.
-_COMMAND_MODULES: list[str] = ["slicejax.runner.cli", "slicejax.baselines.cli", "slicejax.render.cli",
-                              "slicejax.fit.cli"]
+_COMMAND_MODULES: list[str] = ["slicejax.cli.acquire", "slicejax.cli.baseline", "slicejax.cli.render",
+                              "slicejax.cli.fit"]
 
 
 def main(argv: list[str] | None = None) -> int:

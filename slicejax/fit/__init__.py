@@ -3,7 +3,7 @@
 `fit` (Levenberg–Marquardt in Optimistix on weighted log residuals) and its named
 `FitResult`; `slicejax.fit.mcmc` samples posteriors with emcee; `slicejax.fit.io` reads and
 writes FIT.h5 files (a fitted model is usable as a material: `load_fit`); the CLI command
-`slicejax fit` lives in `slicejax.fit.cli`. This package's core (`_fit`, the log-probability
+`slicejax fit` lives in `slicejax.cli.fit`. This package's core (`_fit`, the log-probability
 in `mcmc`) is pure JAX; h5py and matplotlib are imported only by io and plotting functions.
 """
 

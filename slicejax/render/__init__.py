@@ -5,7 +5,7 @@ The core (:mod:`~slicejax.render.scene`, :mod:`~slicejax.render.shading`,
 :mod:`~slicejax.render.lookup`, :mod:`~slicejax.render.color`,
 :mod:`~slicejax.render.compare`) is pure JAX; figures come from
 :func:`slicejax.plotting.render_figure` and the ``slicejax render`` command
-(:mod:`slicejax.render.cli`) writes them.
+(:mod:`slicejax.cli.render`) writes them.
 """
 
 # Names resolve on first use, so the CLI can import this package's command module without

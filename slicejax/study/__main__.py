@@ -1,3 +1,3 @@
-from slicejax.study.cli import main
+from slicejax.cli.study import main
 
 raise SystemExit(main())
