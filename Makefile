@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 DEMO   ?= demo
 
-.PHONY: demo test test-all lint bench clean
+.PHONY: demo test test-all lint bench placement-table clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,11 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m slicejax.study bench
+
+# The placement table slicejax ships (the default of plan/simulate --table) is a copy of the
+# placement study's result; a study run never changes it: copy it on purpose, then commit.
+placement-table:
+	cp studies/placement/table1.csv slicejax/data/placement/table1.csv
 
 clean:
 	rm -rf $(VENV) $(DEMO) .pytest_cache

@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from slicejax.study import compare
 from slicejax.cli.study import main
+from slicejax.study import compare
 
 
 def _write(tmp_path, text, name="c.toml"):

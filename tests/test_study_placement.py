@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from slicejax.cli.study import main
 from slicejax.study import placement as pl
 from slicejax.study import tables as tb
-from slicejax.cli.study import main
 
 # a_s = 60 is skipped at every budget (n0 = 379 and 649 > 300) and (180, 20) at n = 60
 # (n0 = 89): skipping is exercised while only two placements need compiling.

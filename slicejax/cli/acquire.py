@@ -38,6 +38,18 @@ def _runner_errors() -> tuple[type[BaseException], ...]:
     return (AcquireError, DeviceURIError, JournalError, PlanError, ProfileError)
 
 
+def _load_profile(option: str, path):
+    """A device profile; a missing file is named with the option that gave it."""
+    from pathlib import Path
+
+    from slicejax.cli import UserError
+    from slicejax.runner.profile import load_profile
+
+    if path and not Path(path).is_file():
+        raise UserError(f"{option} {Path(path)}: no such file")
+    return load_profile(path)
+
+
 def _emit(args, obj: dict, text: str) -> None:
     if getattr(args, "json", False):
         print(json.dumps(obj))
@@ -52,7 +64,6 @@ def cmd_plan(args) -> int:
     from slicejax.cli import UserError
     from slicejax.pipeline import structure_for
     from slicejax.runner import plan as planmod
-    from slicejax.runner.profile import load_profile
     from slicejax.slices import Placement
 
     try:
@@ -92,7 +103,7 @@ def cmd_plan(args) -> int:
             raise UserError(f"--n {args.n} is smaller than n0 = {st.n0} (the slice intersections of "
                             f"e_s={e_s:g}, a_s={a_s:g})")
         planmod.check_budget(args.n, placement)
-        profile = load_profile(args.device_profile)
+        profile = _load_profile("--device-profile", args.device_profile)
         material = None if args.no_estimate else args.estimate_material
         if material:
             from slicejax.io.sources import resolve
@@ -201,9 +212,7 @@ def cmd_emulator(args) -> int:
     try:
         profile = None
         if args.profile:
-            from slicejax.runner.profile import load_profile
-
-            profile = load_profile(args.profile)
+            profile = _load_profile("--profile", args.profile)
         faults = devices.parse_faults(args.faults or "")
         dev = devices.SimulatedDevice(args.material, noise=args.noise, seed=args.seed, latency=args.latency,
                                       faults=faults, fault_seed=args.fault_seed, dead_after=args.dead_after,

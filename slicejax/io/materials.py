@@ -1,4 +1,5 @@
-"""The material library: one TOML file per named material in `configs/materials/`.
+"""The material library: one TOML file per named material, shipped in `slicejax/data/materials/`
+(the repository's `configs/materials/` links there).
 
 A file holds
 
@@ -29,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import slicejax
+from slicejax import data
 from slicejax.brdf import BRDF
 from slicejax.errors import OneLineError
 from slicejax.io.files import not_utf8
@@ -159,11 +160,11 @@ def load_material_file(path: str | os.PathLike) -> MaterialSpec:
 
 
 def default_dir() -> Path:
-    """`$SLICEJAX_MATERIALS` if set, else the repository's `configs/materials/`."""
+    """`$SLICEJAX_MATERIALS` if set, else the library shipped with the package."""
     env = os.environ.get(ENV_VAR)
     if env:
         return Path(env)
-    return Path(slicejax.__file__).resolve().parents[1] / "configs" / "materials"
+    return data.path("materials")
 
 
 def library(dir: str | os.PathLike | None = None) -> dict[str, MaterialSpec]:

@@ -1,9 +1,9 @@
 """Placement tables: which (e_s, a_s) to use for a budget n (the paper's Table 1 or the
 placement study's own). Formats: TOML with ``rows = [{n_max, e_s, a_s}, ...]`` (see
-configs/paper_table1.toml) or CSV with header ``n_max,e_s,a_s`` (the study writes
-studies/placement/table1.csv); ``n_max = inf`` marks an open last row. A table whose
-last row is closed (a study that did not reach the largest budgets) defers larger budgets to
-the paper's Table 1."""
+slicejax/data/placement/paper_table1.toml) or CSV with header ``n_max,e_s,a_s`` (the study
+writes studies/placement/table1.csv; the package ships a copy, see :mod:`slicejax.data`);
+``n_max = inf`` marks an open last row. A table whose last row is closed (a study that did
+not reach the largest budgets) defers larger budgets to the paper's Table 1."""
 
 from __future__ import annotations
 
@@ -11,14 +11,13 @@ import csv
 import tomllib
 from pathlib import Path
 
-import slicejax
+from slicejax import data
 from slicejax.io.files import not_utf8
 
 __all__ = ["TableError", "default_table_path", "load_table", "placement_for"]
 
-ROOT = Path(slicejax.__file__).resolve().parents[1]
-PAPER_TABLE = ROOT / "configs" / "paper_table1.toml"
-STUDY_TABLE = ROOT / "studies" / "placement" / "table1.csv"
+PAPER_TABLE = data.path("placement", "paper_table1.toml")
+STUDY_TABLE = data.path("placement", "table1.csv")  # the placement study's, as shipped
 
 
 class TableError(ValueError):
@@ -26,7 +25,7 @@ class TableError(ValueError):
 
 
 def default_table_path() -> Path:
-    """The study's checked-in table when there is one, else the paper's Table 1."""
+    """The placement study's table when it is shipped, else the paper's Table 1."""
     return STUDY_TABLE if STUDY_TABLE.is_file() else PAPER_TABLE
 
 

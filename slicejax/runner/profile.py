@@ -1,6 +1,6 @@
 """Device profiles: the mechanics of a gonioreflectometer that travel and time are
-estimated from (``configs/devices/*.toml``; the shipped ``generic-4axis.toml`` states its
-assumptions).
+estimated from (``slicejax/data/devices/*.toml``, linked from ``configs/devices``; the shipped
+``generic-4axis.toml`` states its assumptions).
 
 A profile has one axis per angle of a direction pair (theta_i, phi_i, theta_v, phi_v, all
 degrees), each with a top speed (degrees/s), an acceleration (degrees/s^2) and whether it
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-import slicejax
+from slicejax import data
 
 __all__ = [
     "AXES",
@@ -38,8 +38,7 @@ __all__ = [
 ]
 
 AXES = ("theta_i", "phi_i", "theta_v", "phi_v")
-ROOT = Path(slicejax.__file__).resolve().parents[1]
-DEFAULT_PROFILE = ROOT / "configs" / "devices" / "generic-4axis.toml"
+DEFAULT_PROFILE = data.path("devices", "generic-4axis.toml")
 
 _TOP_KEYS = {
     "name": "a non-empty string",
@@ -199,7 +198,7 @@ def load_profile(path=None) -> DeviceProfile:
     """Read a device profile TOML (default: the shipped generic 4-axis profile)."""
     p = Path(path) if path else DEFAULT_PROFILE
     if not p.is_file():
-        raise ProfileError(f"--device-profile {p}: no such file")
+        raise ProfileError(f"{p}: no such file")
     try:
         d = tomllib.loads(p.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
