@@ -1,14 +1,53 @@
-"""Error base shared by the edges (configuration and file readers), and the memory bound
-that sizes are checked against before anything is allocated."""
+"""The errors slicejax raises on purpose, under one root, and the memory bound that sizes are
+checked against before anything is allocated.
+
+``SlicejaxError`` is the root. Its children say whose fault it is: ``InputError`` (a value,
+option or file the caller gave; the CLIs print it as one line and exit 2) with
+``UsageError`` (how a command was called), ``ConfigError`` (a configuration file: material,
+study or comparison config, device profile, placement table), ``FormatError`` (a data file
+not in its format) and ``BudgetError`` (a size the algorithm or the machine cannot meet);
+and ``DeviceError`` (the device failed, not the input). Library messages name values and
+files, never command-line options: the CLI adds the option when it catches.
+"""
 
 from __future__ import annotations
 
 import os
 
-__all__ = ["OneLineError", "MemoryBoundError", "memory_limit", "check_memory"]
+__all__ = ["SlicejaxError", "InputError", "UsageError", "ConfigError", "FormatError", "BudgetError",
+           "DeviceError", "OneLineError", "MemoryBoundError", "memory_limit", "check_memory"]
 
 
-class OneLineError(ValueError):
+class SlicejaxError(Exception):
+    """The root of every error slicejax raises on purpose."""
+
+
+class InputError(SlicejaxError, ValueError):
+    """Bad input: a value, option or file the caller gave (the CLIs: one line, exit status 2)."""
+
+
+class UsageError(InputError):
+    """A command called with options that are missing, conflict or are out of range."""
+
+
+class ConfigError(InputError):
+    """A configuration file (material, study or comparison config, device profile, placement
+    table) is unreadable or invalid."""
+
+
+class FormatError(InputError):
+    """A data file (run, dense BRDF, fit, measured material) is unreadable or not in its format."""
+
+
+class BudgetError(InputError):
+    """A budget or size that cannot be met: the sample budget n by this placement, or memory."""
+
+
+class DeviceError(SlicejaxError):
+    """A device failure the runner may retry (after reopening the device)."""
+
+
+class OneLineError(InputError):
     """Bad input whose message is one line, whatever a wrapped parser message looked like:
     the CLIs print it as a single error line (exit status 2)."""
 
@@ -16,7 +55,7 @@ class OneLineError(ValueError):
         super().__init__(" ".join(str(message).split()))
 
 
-class MemoryBoundError(OneLineError):
+class MemoryBoundError(BudgetError, OneLineError):
     """A size (grid, placement, point count) would need more memory than the machine has."""
 
 

@@ -37,6 +37,7 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from slicejax._jit import backend_jit, device_array
+from slicejax.errors import BudgetError
 from slicejax.interp1d import _take
 from slicejax.slices import SliceStructure
 from slicejax.transform import TransformSpec, ValueTransform, offset_from
@@ -55,10 +56,6 @@ __all__ = [
 ]
 
 MAX_EXTRA_ITERATIONS = 64  # top-up batches allowed after the schedule before giving up
-
-
-class BudgetError(ValueError):
-    """The budget n cannot be met by this placement."""
 
 
 class SamplerGeometry(eqx.Module):

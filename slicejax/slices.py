@@ -28,12 +28,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from slicejax.errors import check_memory
+from slicejax.errors import InputError, check_memory
 
 __all__ = ["Placement", "SliceStructure", "PlacementError", "elevations", "build_structure"]
 
 
-class PlacementError(ValueError):
+class PlacementError(InputError):
     """An invalid placement (steps or theta_max)."""
 
 

@@ -20,12 +20,13 @@ import numpy as np
 
 import slicejax
 from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL, INTERPOLATIONS, TRANSFORMS
+from slicejax.errors import InputError, UsageError
 
 __all__ = ["main"]
 
 
-class UserError(Exception):
-    """Bad input: reported as one line, exit status 2."""
+# bad input to a command: reported as one line, exit status 2
+UserError = UsageError
 
 
 def error_line(prog: str, e) -> str:
@@ -45,16 +46,8 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from slicejax.errors import OneLineError  # MaterialError, StudyConfigError, ...
-    from slicejax.io.bsdf import BSDFFormatError
-    from slicejax.io.runs import RunFormatError
-    from slicejax.io.sources import SourceError
-    from slicejax.io.tables import TableError
-    from slicejax.sampling import BudgetError
-    from slicejax.slices import PlacementError
-
-    return (UserError, OneLineError, BSDFFormatError, RunFormatError, SourceError, TableError,
-            BudgetError, PlacementError)
+    """What a command reports as one line with exit status 2: every error of the input."""
+    return (InputError,)
 
 
 def _log(msg: str) -> None:
@@ -537,8 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # Edge packages that add commands: each module defines ``register(subparsers)`` adding its
-# parsers with ``set_defaults(func=...)``; a func returns the exit status and raises one of
-# the user-error classes (or ``slicejax.cli.UserError``) for bad input.
+# parsers with ``set_defaults(func=...)``; a func returns the exit status and raises a
+# ``slicejax.errors.InputError`` (``slicejax.cli.UserError`` for its options) for bad input.
 _COMMAND_MODULES: list[str] = ["slicejax.cli.acquire", "slicejax.cli.baseline", "slicejax.cli.render",
                               "slicejax.cli.fit"]
 

@@ -7,6 +7,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+from slicejax.errors import UsageError
+
 __all__ = ["main"]
 
 MAX_REPEAT = 100  # timed repetitions of the benchmark
@@ -98,7 +100,7 @@ def _compare(args) -> int:
     return cmd_compare(args)
 
 
-class _ArgError(Exception):
+class _ArgError(UsageError):
     """A study argument that is bad before any work (one line, exit status 2)."""
 
 
@@ -174,6 +176,6 @@ def main(argv: list[str] | None = None) -> int:
         _check_args(args)
         _setup_jax()
         return int(args.func(args) or 0)
-    except (_ArgError, *_user_errors()) as e:  # StudyConfigError is a OneLineError
+    except (_ArgError, *_user_errors()) as e:
         print(error_line(f"slicejax.study {args.command}", e), file=sys.stderr)
         return 2

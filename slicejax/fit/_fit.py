@@ -73,6 +73,7 @@ from jaxtyping import Array, Float
 
 from slicejax.brdf import BRDF
 from slicejax.defaults import FIT_MODELS  # JAX-free: the CLI parser reads it
+from slicejax.errors import InputError
 from slicejax.models import Kurt, Ward, make_model, param_bounds
 
 __all__ = [
@@ -120,7 +121,7 @@ _START_RANGES: dict[str, tuple[str, float, float]] = {
 _TYPICAL = {"ks": 0.5, "F0": 0.5, "mx": 0.15, "my": 0.15, "alpha": 0.5, "rho_s": 0.1, "ax": 0.15, "ay": 0.15}
 
 
-class FitInputError(ValueError):
+class FitInputError(InputError):
     """Bad input to a fit (the message is one line naming the bad value)."""
 
 

@@ -39,6 +39,7 @@ import numpy as np
 
 import slicejax
 from slicejax.brdf import BRDF
+from slicejax.errors import FormatError
 from slicejax.io.files import temp_beside
 from slicejax.io.runs import decode_attrs, open_format
 
@@ -66,7 +67,7 @@ RESIDUAL_TEXT = (
 )
 
 
-class FitFormatError(ValueError):
+class FitFormatError(FormatError):
     """A file is not a readable slicejax fit; the message names the file."""
 
 

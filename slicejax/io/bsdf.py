@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slicejax.errors import FormatError
 from slicejax.measured import RGLMeasured
 
 __all__ = ["BSDFFormatError", "load_bsdf", "read_tensor_file"]
@@ -50,7 +51,7 @@ _FIELD_DTYPES = {
 }
 
 
-class BSDFFormatError(ValueError):
+class BSDFFormatError(FormatError):
     """A file is not a readable tensor_file / RGL `.bsdf` material; the message names the
     file and what was expected."""
 

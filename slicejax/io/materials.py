@@ -32,7 +32,7 @@ from typing import Any
 
 from slicejax import data
 from slicejax.brdf import BRDF
-from slicejax.errors import OneLineError
+from slicejax.errors import ConfigError, OneLineError
 from slicejax.io.files import not_utf8
 from slicejax.models import MODELS, make_model, normalize_params, param_bounds
 
@@ -47,7 +47,7 @@ _REQUIRED_TEXT = {
 _ALLOWED = (*_REQUIRED_TEXT, "gamma_deg", "params")
 
 
-class MaterialError(OneLineError):
+class MaterialError(ConfigError, OneLineError):
     """A material file is unreadable or invalid; the message is one line."""
 
 

@@ -30,6 +30,7 @@ import h5py
 import numpy as np
 
 import slicejax
+from slicejax.errors import FormatError
 from slicejax.grid import Grid
 from slicejax.io.files import temp_beside
 
@@ -41,7 +42,7 @@ BRDF_FORMAT = "slicejax-brdf"
 FORMAT_VERSION = 1
 
 
-class RunFormatError(ValueError):
+class RunFormatError(FormatError):
     """A file is not a readable slicejax run or BRDF file."""
 
 

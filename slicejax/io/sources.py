@@ -8,11 +8,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from slicejax.brdf import BRDF
+from slicejax.errors import InputError
 
 __all__ = ["Source", "SourceError", "resolve"]
 
 
-class SourceError(ValueError):
+class SourceError(InputError):
     """The named material or file cannot be used."""
 
 

@@ -12,6 +12,7 @@ import tomllib
 from pathlib import Path
 
 from slicejax import data
+from slicejax.errors import ConfigError
 from slicejax.io.files import not_utf8
 
 __all__ = ["TableError", "default_table_path", "load_table", "placement_for"]
@@ -20,7 +21,7 @@ PAPER_TABLE = data.path("placement", "paper_table1.toml")
 STUDY_TABLE = data.path("placement", "table1.csv")  # the placement study's, as shipped
 
 
-class TableError(ValueError):
+class TableError(ConfigError):
     """A placement table is unreadable or invalid."""
 
 

@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from slicejax import sampling
+from slicejax.errors import UsageError
 from slicejax.pipeline import AlgorithmParams, sampler_inputs, structure_for
 from slicejax.runner.devices import MAX_BATCH, DeviceError, DeviceProtocolError, Reading
 from slicejax.runner.journal import (
@@ -75,7 +76,7 @@ MAX_RETRIES = 1000
 _F32_MAX = float(np.finfo(np.float32).max)
 
 
-class AcquireError(ValueError):
+class AcquireError(UsageError):
     """Bad options of an acquisition (one-line message)."""
 
 

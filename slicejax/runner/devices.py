@@ -32,6 +32,7 @@ from urllib.parse import parse_qsl
 
 import numpy as np
 
+from slicejax.errors import DeviceError, SlicejaxError, UsageError
 from slicejax.runner.profile import DeviceProfile
 
 __all__ = [
@@ -66,10 +67,6 @@ MAX_BATCH = 100_000  # pairs per MEASURE request
 EVAL_BLOCK = 64  # pairs per BRDF evaluation (a multiple of any SIMD width)
 
 
-class DeviceError(Exception):
-    """A device failure the runner may retry (after reopening the device)."""
-
-
 class DeviceTimeout(DeviceError):
     """The device did not answer in time."""
 
@@ -78,11 +75,11 @@ class DeviceDisconnected(DeviceError):
     """The connection to the device is gone."""
 
 
-class DeviceProtocolError(Exception):
+class DeviceProtocolError(SlicejaxError):
     """The peer does not speak this protocol (version); retrying will not help."""
 
 
-class DeviceURIError(ValueError):
+class DeviceURIError(UsageError):
     """A device URI that names no known device or has bad parameters (one line)."""
 
 

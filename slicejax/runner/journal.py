@@ -46,6 +46,7 @@ import h5py
 import numpy as np
 
 import slicejax
+from slicejax.errors import InputError
 from slicejax.io.files import temp_beside
 from slicejax.io.runs import FORMAT_VERSION, RUN_FORMAT, _attrs_out, decode_attrs
 
@@ -58,7 +59,7 @@ FLAG_OK, FLAG_REMEASURED, FLAG_INVALID = 0, 1, 2
 _CHUNK = 512
 
 
-class JournalError(ValueError):
+class JournalError(InputError):
     """A journal cannot be created or resumed (one-line message)."""
 
 

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 import slicejax
+from slicejax.errors import InputError
 from slicejax.io.files import temp_beside
 from slicejax.pipeline import MAX_BATCHES, AlgorithmError, AlgorithmParams, structure_for
 from slicejax.pipeline import check_algorithm as _check_algorithm
@@ -86,7 +87,7 @@ ORDERING = "slice-sweeps-greedy-2opt/1"
 DEFAULT_ESTIMATE_MATERIAL = "kurt-brushed-aluminium"
 
 
-class PlanError(ValueError):
+class PlanError(InputError):
     """A plan file is unreadable, malformed or of another version, or a budget or algorithm
     parameter is out of bounds (one-line message)."""
 

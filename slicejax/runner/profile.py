@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from slicejax import data
+from slicejax.errors import ConfigError
 
 __all__ = [
     "AXES",
@@ -55,7 +56,7 @@ _AXIS_KEYS = {
 }
 
 
-class ProfileError(ValueError):
+class ProfileError(ConfigError):
     """A device profile is unreadable or invalid; the message is one line."""
 
 

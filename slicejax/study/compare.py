@@ -40,8 +40,8 @@ from pathlib import Path
 import numpy as np
 
 import slicejax
-from slicejax.cli import UserError
 from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL
+from slicejax.errors import ConfigError
 
 __all__ = ["CompareConfig", "CompareConfigError", "load_config", "run_compare", "summarize", "cmd_compare",
            "DEFAULT_CONFIG", "DEFAULT_OUT", "METHODS"]
@@ -55,7 +55,7 @@ METRICS = ["mre_percent", "log_rmse"]  # what every cell holds (part of its fing
 PAPER = {"mean_mre_ratio": {"barycentric/slices": 7.5, "rbf/slices": 3.9}, "fewer_samples": "2-5x"}
 
 
-class CompareConfigError(UserError):
+class CompareConfigError(ConfigError):
     """The configuration is invalid; the message is one line naming the key (a user error:
     the study CLI prints it and exits 2)."""
 

@@ -47,7 +47,7 @@ import numpy as np
 
 import slicejax
 from slicejax.defaults import DEFAULT_TRANSFORM_REL
-from slicejax.errors import OneLineError
+from slicejax.errors import ConfigError, OneLineError
 from slicejax.io.files import temp_beside
 
 __all__ = [
@@ -76,7 +76,7 @@ DEFAULT_OUT = ROOT / "studies" / "placement"
 RESULTS = "results.h5"
 
 
-class StudyConfigError(OneLineError):
+class StudyConfigError(ConfigError, OneLineError):
     """A study configuration or results file is invalid; the message is one line."""
 
 
