@@ -23,6 +23,7 @@ import numpy as np
 
 from slicejax import data
 from slicejax.errors import ConfigError
+from slicejax.io import schema
 
 __all__ = [
     "AXES",
@@ -130,17 +131,11 @@ def default_profile_path() -> Path:
 
 
 def _number(where: str, key: str, v, lo: float, strict: bool) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ProfileError(f"{where}: {key} = {v!r} is not a finite number")
-    if (v <= lo) if strict else (v < lo):
-        raise ProfileError(f"{where}: {key} = {v!r} must be {'>' if strict else '>='} {lo:g}")
-    return float(v)
+    return schema.number(where, key, v, lo=lo, lo_open=strict, error=ProfileError)
 
 
 def _unknown(where: str, got, allowed: dict) -> None:
-    bad = sorted(set(got) - set(allowed))
-    if bad:
-        raise ProfileError(f"{where}: unknown key {bad[0]!r}; allowed: {', '.join(allowed)}")
+    schema.unknown_keys(where, got, allowed, error=ProfileError)
 
 
 def profile_from_dict(d, where: str = "device profile") -> DeviceProfile:
