@@ -16,6 +16,8 @@ from slicejax.cli.main import (
     error_line,
     main,
     run,
+    source,
 )
 
-__all__ = ["OneLineParser", "UserError", "add_transform_options", "build_parser", "error_line", "main", "run"]
+__all__ = ["OneLineParser", "UserError", "add_transform_options", "build_parser", "error_line", "main", "run",
+           "source"]

@@ -106,9 +106,9 @@ def cmd_plan(args) -> int:
         profile = _load_profile("--device-profile", args.device_profile)
         material = None if args.no_estimate else args.estimate_material
         if material:
-            from slicejax.io.sources import resolve
+            from slicejax.cli.main import source
 
-            resolve(material=material)  # fail early, one line, on an unknown name
+            source(material=material, option="--estimate-material")  # fail early, on an unknown name
         _log(f"plan: n={args.n}, e_s={e_s:g}, a_s={a_s:g}, n0={st.n0}"
              + (f" (placement from {table})" if table else "")
              + (f"; estimating on {material} with {profile.name}" if material else ""))

@@ -68,10 +68,9 @@ def cmd_baseline(args) -> int:
     from slicejax.baselines import barycentric, rbf
     from slicejax.baselines.schemes import N_SCHEMES, THETA_MAX, nearest_scheme, scheme, scheme_sizes
     from slicejax.brdf import evaluate
-    from slicejax.cli import UserError
+    from slicejax.cli import UserError, source
     from slicejax.grid import Grid
     from slicejax.io.reference import reference_grid
-    from slicejax.io.sources import resolve
 
     t0 = time.perf_counter()
     if args.method not in METHODS:
@@ -100,7 +99,7 @@ def cmd_baseline(args) -> int:
         grid = Grid(args.theta_step, args.phi_step, THETA_MAX)
     except ValueError as e:
         raise UserError(str(e)) from None
-    src = resolve(args.material, args.bsdf)
+    src = source(args.material, args.bsdf)
     sc = scheme(k)
     _log(f"baseline {args.method} {src.name}: scheme {k} (H={sc.H}, n={sc.n})"
          + (f" for --n {args.n}" if args.n is not None else ""))

@@ -147,9 +147,9 @@ def _load_samples(args):
             hold = (_points.grid_directions(grid, hidx), _checked(args.input, hidx,
                                                                  fio.read_grid_points(args.input, hidx)))
         return d, v, {"kind": "brdf", "path": str(args.input), "grid": grid.to_dict()}, hold
-    from slicejax.io.sources import resolve
+    from slicejax.cli.main import source
 
-    src = resolve(material=args.material, bsdf=args.bsdf)
+    src = source(material=args.material, bsdf=args.bsdf)
     d = _points.continuous_points(args.points, seed=rng_seed)
     v = evaluate(src.brdf, d).astype(np.float64)
     hold = None

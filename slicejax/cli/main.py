@@ -50,6 +50,19 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return (InputError,)
 
 
+def source(material: str | None = None, bsdf: str | None = None, option: str | None = None):
+    """The BRDF source a command names with --material NAME or --bsdf FILE (exactly one); a
+    value it cannot use is reported with ``option`` (default: the one of the two given)."""
+    from slicejax.io.sources import SourceError, resolve
+
+    if (material is None) == (bsdf is None):
+        raise UserError("give exactly one of --material NAME or --bsdf FILE")
+    try:
+        return resolve(material, bsdf)
+    except SourceError as e:
+        raise UserError(f"{option or ('--material' if bsdf is None else '--bsdf')} {e}") from None
+
+
 def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -215,8 +228,6 @@ def _brdf_lookup(path: str, dirs: np.ndarray) -> np.ndarray:
 
 def cmd_eval(args) -> int:
     from slicejax.brdf import evaluate
-    from slicejax.io.sources import resolve
-
     dirs = _read_dirs_csv(args.dirs)
     given = [x is not None for x in (args.material, args.bsdf, args.brdf)]
     if sum(given) != 1:
@@ -224,7 +235,7 @@ def cmd_eval(args) -> int:
     if args.brdf:
         vals = _brdf_lookup(args.brdf, dirs)
     else:
-        vals = evaluate(resolve(args.material, args.bsdf).brdf, dirs).astype(np.float64)
+        vals = evaluate(source(args.material, args.bsdf).brdf, dirs).astype(np.float64)
     if args.json:
         print(json.dumps({"values": vals.tolist()}))
     else:
@@ -282,12 +293,11 @@ def cmd_simulate(args) -> int:
     from slicejax.io.files import check_output
     from slicejax.io.reference import prepared_reference
     from slicejax.io.runs import write_run
-    from slicejax.io.sources import resolve
 
     t0 = time.perf_counter()
     n = _check_n(args.n)
     _check_algorithm(args)
-    src = resolve(args.material, args.bsdf)
+    src = source(args.material, args.bsdf)
     if args.out is not None:
         check_output(args.out, (src.path, args.table), "--out")
     grid = None if args.no_mre else _grid(args, args.theta_max)  # bad input fails first

@@ -19,10 +19,10 @@ __all__ = ["register", "cmd_render", "load_brdf"]
 MAX_SIZE = 4096
 
 
-def load_brdf(spec: str):
-    """A BRDF from a command-line name: a dense BRDF.h5, a measured .bsdf file or a library
-    material name (or material .toml). Returns (name, brdf)."""
-    from slicejax.io.sources import resolve
+def load_brdf(spec: str, option: str = "--material"):
+    """A BRDF from a command-line name (given with ``option``): a dense BRDF.h5, a measured
+    .bsdf file or a library material name (or material .toml). Returns (name, brdf)."""
+    from slicejax.cli.main import source
 
     p = Path(spec)
     if p.suffix.lower() in (".h5", ".hdf5"):
@@ -32,9 +32,9 @@ def load_brdf(spec: str):
         table, grid, _ = read_brdf(p)
         return p.stem, grid_brdf(table, grid)
     if p.suffix.lower() == ".bsdf":
-        src = resolve(bsdf=spec)
+        src = source(bsdf=spec, option=option)
     else:
-        src = resolve(material=spec)
+        src = source(material=spec, option=option)
     return src.name, src.brdf
 
 
@@ -72,13 +72,13 @@ def cmd_render(args) -> int:
             raise UserError(f"{args.brdf}: expected a dense BRDF .h5 file (or use --material / --bsdf)")
         if not Path(args.brdf).is_file():
             raise UserError(f"{args.brdf}: no such file")
-        name, brdf = load_brdf(args.brdf)
+        name, brdf = load_brdf(args.brdf, "--brdf")
     elif args.material is not None:
         name, brdf = load_brdf(args.material)
     else:
-        from slicejax.io.sources import resolve
+        from slicejax.cli.main import source
 
-        src = resolve(bsdf=args.bsdf)
+        src = source(bsdf=args.bsdf)
         name, brdf = src.name, src.brdf
     ref_name = ref = None
     if args.reference is not None:
@@ -88,7 +88,7 @@ def cmd_render(args) -> int:
         if rp.is_file() and rp.suffix.lower() not in (".h5", ".hdf5", ".bsdf", ".toml"):
             raise UserError(f"--reference {args.reference}: expected a BRDF .h5, a .bsdf file or a "
                             "material name")
-        ref_name, ref = load_brdf(args.reference)
+        ref_name, ref = load_brdf(args.reference, "--reference")
 
     _log(f"render {name}: {args.size}x{args.size}, lights {args.lights}"
          + (f", reference {ref_name}" if ref is not None else ""))

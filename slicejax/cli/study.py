@@ -155,11 +155,12 @@ def _check_args(args) -> None:
         if args.table:
             load_table(args.table)
     if args.command in ("bench", "acquisition"):
-        from slicejax.io.sources import resolve
+        from slicejax.cli.main import source
 
+        option = "--materials" if getattr(args, "materials", None) else "--material"
         for name in getattr(args, "materials", None) or [getattr(args, "material", None)]:
             if name is not None:
-                resolve(material=name)
+                source(material=name, option=option)
 
 
 def main(argv: list[str] | None = None) -> int:

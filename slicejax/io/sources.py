@@ -45,15 +45,16 @@ def _sha256(path: Path) -> str:
 
 
 def resolve(material: str | None = None, bsdf: str | None = None) -> Source:
-    """Build the Source for ``--material NAME`` or ``--bsdf FILE`` (exactly one)."""
+    """Build the Source for a material (a library name, a material .toml or a FIT.h5) or a
+    measured .bsdf file (exactly one); errors name the value, the CLI adds its option."""
     if (material is None) == (bsdf is None):
-        raise SourceError("give exactly one of --material NAME or --bsdf FILE")
+        raise SourceError("give exactly one of a material or a measured .bsdf file")
     if bsdf is not None:
         from slicejax.io.bsdf import load_bsdf
 
         p = Path(bsdf)
         if not p.is_file():
-            raise SourceError(f"--bsdf {bsdf}: no such file")
+            raise SourceError(f"{bsdf}: no such file")
         return Source(p.stem, "bsdf", load_bsdf(p), _sha256(p), str(p))
     from slicejax.io.materials import library
 
@@ -71,10 +72,10 @@ def resolve(material: str | None = None, bsdf: str | None = None) -> Source:
             try:
                 brdf = load_fit(p)
             except FitFormatError as e:
-                raise SourceError(f"--material: {e}") from None
+                raise SourceError(str(e)) from None
             return Source(p.stem, "fit", brdf, _sha256(p), str(p))
         raise SourceError(
-            f"--material {material!r} is not in the library; `slicejax materials` lists "
+            f"{material!r} is not in the library; `slicejax materials` lists "
             f"{len(lib)} names"
         )
     spec = lib[material]
