@@ -74,6 +74,9 @@ DEFAULT_CONFIG = ROOT / "configs" / "placement.toml"
 QUICK_CONFIG = ROOT / "configs" / "placement-quick.toml"
 DEFAULT_OUT = ROOT / "studies" / "placement"
 RESULTS = "results.h5"
+# dense references kept in memory in full mode (0.65 GB each on the paper's grid): the
+# ten materials of the protocol, so budget-major order never reloads one
+MAX_FULL_REFERENCES = 10
 
 
 class StudyConfigError(OneLineError):
@@ -760,7 +763,7 @@ def _compiled(name: str, args, static: dict):
     exe = _executables.get(key)
     if exe is not None:
         return exe, 0.0
-    if len(_executables) > 16:  # placements come one after another: old ones are done
+    if len(_executables) > 64:  # more than a study's placements: they recur in full mode
         _executables.clear()
     t = time.process_time()
     fn = _cells if name == "cells" else _simulate_only
@@ -769,7 +772,7 @@ def _compiled(name: str, args, static: dict):
     return exe, time.process_time() - t
 
 
-@lru_cache(maxsize=1)
+@lru_cache(maxsize=MAX_FULL_REFERENCES)
 def _full_reference_cached(name: str, fingerprint: str, grid_key: tuple):
     from slicejax.grid import Grid
     from slicejax.io.reference import reference_grid
@@ -985,8 +988,10 @@ def plan_tasks(cfg: StudyConfig, n0: np.ndarray) -> list[Task]:
                 for t in range(0, M, cfg.material_batch):
                     tasks.append(Task(ia, ie, ib, tuple(range(t, min(t + cfg.material_batch, M)))))
     if cfg.evaluation.mode == "full":
-        # full mode holds one material's dense reference at a time: material-major order
-        tasks.sort(key=lambda t: (t.im, t.ia, t.ie, t.ib))
+        # budget-major, materials innermost: an interrupted run leaves whole budgets (every
+        # placement and material: Table 1 rows) done, cheapest first, and each placement is
+        # built once per budget; the dense references stay in memory (_full_reference_cached)
+        tasks.sort(key=lambda t: (t.ib, t.ia, t.ie, t.im))
     return tasks
 
 
