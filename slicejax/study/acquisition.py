@@ -117,4 +117,6 @@ def register(sub) -> None:
                    help="value transforms: none or log:REL (default: none and the default method's)")
     p.add_argument("--table", help="placement table (default: the paper's Table 1)")
     p.add_argument("--out", default="studies/acquisition")
+    p.add_argument("--update-checked-in", action="store_true",
+                   help="allow rewriting results that git tracks in the output folder (checked-in studies)")
     p.set_defaults(func=run)

@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="study TOML (default configs/placement.toml)")
     p.add_argument("--quick", action="store_true",
                    help="the quick variant (configs/placement-quick.toml)")
-    p.add_argument("--out", help="output folder (default studies/placement/); an existing "
+    p.add_argument("--out", help="output folder (default studies/placement/, with --quick studies/placement-quick/); an existing "
                    "results.h5 there is resumed")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run the cells on a dask.distributed cluster (e.g. tcp://host:8786)")
@@ -43,8 +43,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--extrapolate", metavar="CONFIG",
                    help="protocol whose cost cost.md extrapolates from this run's timings "
                    "(default configs/placement.toml; 'none' to skip)")
+    p.add_argument("--report-only", action="store_true",
+                   help="write the tables, figures and cost.md from results.h5 in --out, computing no cell "
+                   "(an unfinished study: its finished budgets)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--update-checked-in", action="store_true", help=CHECKED_IN_HELP)
     p.set_defaults(func=_placement)
 
     p = sub.add_parser("stability", help="leave-one-out optimum (Fig. 17) and Table 3 from a "
@@ -53,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="folder holding the placement study's results.h5")
     p.add_argument("--out", help="output folder (default: the --from folder)")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--update-checked-in", action="store_true", help=CHECKED_IN_HELP)
     p.set_defaults(func=_stability)
 
     p = sub.add_parser("compare", help="adaptive slices vs uniform sampling with barycentric and RBF "
@@ -66,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="draw Fig. 10 for the render materials (with their tuned settings), computing no cell")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--update-checked-in", action="store_true", help=CHECKED_IN_HELP)
     p.set_defaults(func=_compare)
 
     from slicejax.study.acquisition import register as register_acquisition
@@ -140,6 +146,13 @@ def _check_args(args) -> None:
             raise _ArgError(f"--from {args.from_dir}: not a directory (the placement study's output folder)")
     if getattr(args, "out", None) is not None:
         check_output(args.out, inputs, "--out", folder=True)
+    if hasattr(args, "update_checked_in") and not args.update_checked_in:
+        from slicejax.study.checked_in import refuse_checked_in
+
+        out, what = _output_folder(args)
+        msg = refuse_checked_in(out, what)
+        if msg:
+            raise _ArgError(msg)
     if args.command in ("bench", "acquisition"):
         ns = args.n if isinstance(args.n, list) else [args.n]
         for n in ns:
@@ -158,6 +171,25 @@ def _check_args(args) -> None:
         for name in getattr(args, "materials", None) or [getattr(args, "material", None)]:
             if name is not None:
                 resolve(material=name)
+
+
+def _output_folder(args) -> tuple[Path, str]:
+    """The folder a study command writes, and the option (or default) that chose it."""
+    if getattr(args, "out", None) is not None:
+        return Path(args.out), "--out"
+    if args.command == "stability":
+        return Path(args.from_dir), "--from (the default --out)"
+    if args.command == "compare":
+        from slicejax.study.compare import DEFAULT_OUT
+    else:
+        from slicejax.study.placement import DEFAULT_OUT, QUICK_OUT
+
+        if getattr(args, "quick", False):
+            DEFAULT_OUT = QUICK_OUT
+    return Path(DEFAULT_OUT), "the default output folder"
+
+
+CHECKED_IN_HELP = "allow rewriting results that git tracks in the output folder (checked-in studies)"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -66,6 +66,7 @@ __all__ = [
     "DEFAULT_CONFIG",
     "QUICK_CONFIG",
     "DEFAULT_OUT",
+    "QUICK_OUT",
     "git_commit",
 ]
 
@@ -73,6 +74,7 @@ ROOT = Path(slicejax.__file__).resolve().parents[1]
 DEFAULT_CONFIG = ROOT / "configs" / "placement.toml"
 QUICK_CONFIG = ROOT / "configs" / "placement-quick.toml"
 DEFAULT_OUT = ROOT / "studies" / "placement"
+QUICK_OUT = ROOT / "studies" / "placement-quick"
 RESULTS = "results.h5"
 # dense references kept in memory in full mode (0.65 GB each on the paper's grid): the
 # ten materials of the protocol, so budget-major order never reloads one

@@ -117,10 +117,12 @@ def per_point_cost(q_small: int = 2000, q_large: int = 8000) -> float:
     return max(t[1] - t[0], 0.0) / (q_large - q_small)
 
 
-def extrapolate(model: dict, target: pl.StudyConfig, run_cfg: pl.StudyConfig | None = None) -> dict:
+def extrapolate(model: dict, target: pl.StudyConfig, run_cfg: pl.StudyConfig | None = None,
+                per_point=per_point_cost) -> dict:
     """Core-hours of a target protocol (its materials, placements and budgets) under the
-    fitted cost model. Where both are subset-mode with different subset sizes, the measured
-    per-point reconstruction cost adjusts the per-cell constant."""
+    fitted cost model. Where both are subset-mode with different subset sizes, the per-point
+    reconstruction cost (``per_point``: seconds, or a function measuring it; None: no
+    adjustment) adjusts the per-cell constant."""
     n0 = pl.placement_n0(target)
     cells = 0
     run = 0.0
@@ -129,8 +131,8 @@ def extrapolate(model: dict, target: pl.StudyConfig, run_cfg: pl.StudyConfig | N
     c0 = model["c0"]
     out: dict = {}
     if (run_cfg is not None and target.evaluation.mode == run_cfg.evaluation.mode == "subset"
-            and target.evaluation.n_points != run_cfg.evaluation.n_points):
-        pp = per_point_cost()
+            and target.evaluation.n_points != run_cfg.evaluation.n_points and per_point is not None):
+        pp = per_point() if callable(per_point) else float(per_point)
         c0 += pp * (target.evaluation.n_points - run_cfg.evaluation.n_points)
         out["per_point_seconds"] = pp
     for ia in range(len(target.a_s)):
@@ -149,11 +151,17 @@ def extrapolate(model: dict, target: pl.StudyConfig, run_cfg: pl.StudyConfig | N
     return out
 
 
-def write_cost(out: Path, res, command: str, commit: str, target_path=pl.DEFAULT_CONFIG) -> dict:
-    """cost.md: measured cells per core-second and the extrapolation to the full protocol."""
+def write_cost(out: Path, res, command: str, commit: str, target_path=pl.DEFAULT_CONFIG,
+               measure: bool = True) -> dict:
+    """cost.md: measured cells per core-second and the extrapolation to the full protocol.
+    The per-point cost a subset extrapolation needs is measured now only when ``measure``
+    (a run that computed cells); cost.md records it, and a report-only rewrite reuses it."""
     cfg = res.config
     m = cost_model(res)
     lines = tb._header("Cost of the placement study", command, commit, cfg)
+    state = partial_state(res)
+    if state is not None:
+        lines += [state.replace("the tables and figures cover", "Table 1 covers"), ""]
     lines += [
         f"Measured on this run ({res.attrs.get('backend', '?')} backend, {res.attrs.get('device', '?')}, "
         f"x64={res.attrs.get('x64')}): {m['cells']:,} cells in {m['cpu_seconds']:.0f} CPU seconds "
@@ -172,7 +180,7 @@ def write_cost(out: Path, res, command: str, commit: str, target_path=pl.DEFAULT
             target = None
             lines.append(f"(no extrapolation: {e})")
         if target is not None:
-            ex = extrapolate(m, target, cfg)
+            ex = extrapolate(m, target, cfg, per_point_cost if measure else _recorded_per_point(out))
             m["extrapolation"] = {"config": str(target_path), **ex}
             tev = target.evaluation
             mode = (f"`subset`, {tev.n_points:,} points" if tev.mode == "subset" else "`full`")
@@ -187,24 +195,43 @@ def write_cost(out: Path, res, command: str, commit: str, target_path=pl.DEFAULT
                 + ". The paper: ~1,900 core-hours (20 days × 4 cores) for 20,646 simulated measurements.",
                 "",
             ]
-            if tev.mode == "full":
+            if tev.mode == "full" and cfg.evaluation.mode != "full":
                 lines += ["The target scores the full grid: add its per-cell full-grid reconstruction time "
                           "(not measured by a subset run) to the figure above.", ""]
+            if "per_point_seconds" in ex:
+                lines += [f"<!-- per_point_seconds = {ex['per_point_seconds']!r} -->", ""]
     (Path(out) / "cost.md").write_text("\n".join(lines) + "\n")
     return m
+
+
+def _recorded_per_point(out: Path):
+    """The per-point cost an earlier cost.md in ``out`` recorded, or None."""
+    import re
+
+    try:
+        hit = re.search(r"per_point_seconds = ([0-9.eE+-]+)", (Path(out) / "cost.md").read_text())
+    except OSError:
+        return None
+    return float(hit.group(1)) if hit else None
 
 
 # --------------------------------------------------------------------------- reports
 
 
-def write_reports(res, out, command: str, extrapolate_to=pl.DEFAULT_CONFIG) -> dict:
-    """Table 1, the comparison with the paper, Fig. 6 and the cost report for a complete
-    study; returns a JSON-able summary. ``extrapolate_to``: the protocol whose cost
-    cost.md extrapolates (None: none)."""
+def write_reports(res, out, command: str, extrapolate_to=pl.DEFAULT_CONFIG, measure: bool = True) -> dict:
+    """Table 1, the comparison with the paper, Fig. 6 and the cost report; returns a JSON-able
+    summary. An unfinished study reports the budgets whose every cell is done, and says so.
+    ``extrapolate_to``: the protocol whose cost cost.md extrapolates (None: none);
+    ``measure``: whether a cost the results file does not hold may be measured now (not when
+    only rewriting reports)."""
     from slicejax.io.tables import PAPER_TABLE, load_table
     from slicejax.study import figures
 
     out = Path(out)
+    state = partial_state(res)
+    full = res
+    if state is not None:
+        res = restrict_budgets(res, complete_budgets(res))
     cfg = res.config
     commit = _commit(res)
     opt = tb.optimum(res.err)
@@ -217,13 +244,26 @@ def write_reports(res, out, command: str, extrapolate_to=pl.DEFAULT_CONFIG) -> d
         fig = figures.fig6(res, which)
         fig.savefig(out / f"fig6{which}.png")
         fig.clf()
-    cost = write_cost(out, res, command, commit, extrapolate_to)
+    cost = write_cost(out, full, command, commit, extrapolate_to, measure=measure)
+    if state is not None:
+        for name in ("table1.md", "paper_comparison.md"):
+            _insert_state(out / name, state)
     return {
+        "state": "complete" if state is None else "partial",
+        "budgets_reported": [int(b) for b in cfg.budgets],
         "table1": [{"n_max": (None if math.isinf(r["n_max"]) else int(r["n_max"])), "e_s": r["e_s"],
                     "a_s": r["a_s"]} for r in rows],
         "paper_comparison": summ,
         "cost": cost,
     }
+
+
+def _insert_state(path: Path, state: str) -> None:
+    """Put the partial-state line under a report's "Produced by" line."""
+    lines = path.read_text().split("\n")
+    i = next((k for k, ln in enumerate(lines) if ln.startswith("Produced by")), 0)
+    lines[i + 1:i + 1] = ["", state]
+    path.write_text("\n".join(lines))
 
 
 def write_stability(res, out, command: str) -> dict:
@@ -255,6 +295,37 @@ def write_stability(res, out, command: str) -> dict:
 # --------------------------------------------------------------------------- commands
 
 
+def complete_budgets(res) -> list[int]:
+    """Indices of the budgets whose every cell (material, a_s, e_s) is done or skipped."""
+    ok = (res.done | res.skipped[None]).all(axis=(0, 1, 2))
+    return [int(b) for b in np.flatnonzero(ok)]
+
+
+def restrict_budgets(res, ib: list[int]):
+    """The study as if it had only the budgets ``ib`` (a partial study's finished rows)."""
+    import dataclasses
+
+    cfg = dataclasses.replace(res.config, budgets=tuple(res.config.budgets[b] for b in ib))
+    arrays = {k: getattr(res, k)[..., ib] for k in ("err", "se", "n_used", "exhausted", "done",
+                                                     "skipped", "task_seconds", "task_cpu", "task_compile")}
+    return dataclasses.replace(res, config=cfg, **arrays)
+
+
+def partial_state(res) -> str | None:
+    """One line saying how far an unfinished study got (None when it is complete)."""
+    if res.complete:
+        return None
+    M = len(res.config.materials)
+    total = M * int((~res.skipped).sum())
+    done = int((res.done & ~res.skipped[None]).sum())
+    ib = complete_budgets(res)
+    B = len(res.config.budgets)
+    upto = (f"the {len(ib)} smallest of {B} budgets (n <= {res.config.budgets[ib[-1]]:,})"
+            if ib and ib == list(range(len(ib))) else f"{len(ib)} of {B} budgets")
+    return (f"**State: partial.** {done:,} of {total:,} cells done; the tables and figures cover "
+            f"{upto}, those whose every cell is done. Resume with the same command.")
+
+
 def cmd_placement(args) -> int:
     from slicejax.study import placement as pl
 
@@ -262,25 +333,42 @@ def cmd_placement(args) -> int:
     if args.quick and args.config:
         raise pl.StudyConfigError("give --quick or --config, not both")
     cfg = pl.load_config(path)
-    out = Path(args.out or pl.DEFAULT_OUT)
+    out = Path(args.out or (pl.QUICK_OUT if args.quick else pl.DEFAULT_OUT))
     command = command_line(args)
-    if not args.quiet:
-        print(f"placement: study {cfg.name!r} from {path}: {len(cfg.materials)} materials x "
-              f"{len(cfg.a_s)} a_s x {len(cfg.e_s)} e_s x {len(cfg.budgets)} budgets "
-              f"({cfg.evaluation.mode} evaluation) -> {out}", file=sys.stderr)
-    try:
-        summary = pl.run_study(cfg, out, scheduler=args.scheduler, restart=args.restart,
-                               quiet=args.quiet)
-    except KeyboardInterrupt:
-        print(f"\nplacement: interrupted; {out / pl.RESULTS} holds every finished cell — rerun the "
-              "same command to resume", file=sys.stderr)
-        return 130
-    res = pl.read_results(out)
-    if not summary["complete"]:
-        print("placement: study incomplete; no tables written", file=sys.stderr)
-        return 1
+    if args.report_only:
+        if not (out / pl.RESULTS).is_file():
+            raise pl.StudyConfigError(f"--report-only: {out / pl.RESULTS}: no such file (run the study first)")
+        res = pl.read_results(out)
+        diff = pl._config_diff(res.config.to_dict(), cfg.to_dict())
+        if diff:
+            raise pl.StudyConfigError(f"{out / pl.RESULTS} was made with a different configuration ({diff})")
+        summary = {"results": str(out / pl.RESULTS), "tasks_run": 0, "complete": res.complete,
+                   "cells_done": int((res.done & ~res.skipped[None]).sum()),
+                   "cells_total": len(cfg.materials) * int((~res.skipped).sum()),
+                   "cells_skipped": int(res.skipped.sum()) * len(cfg.materials)}
+    else:
+        if not args.quiet:
+            print(f"placement: study {cfg.name!r} from {path}: {len(cfg.materials)} materials x "
+                  f"{len(cfg.a_s)} a_s x {len(cfg.e_s)} e_s x {len(cfg.budgets)} budgets "
+                  f"({cfg.evaluation.mode} evaluation) -> {out}", file=sys.stderr)
+        try:
+            summary = pl.run_study(cfg, out, scheduler=args.scheduler, restart=args.restart,
+                                   quiet=args.quiet)
+        except KeyboardInterrupt:
+            print(f"\nplacement: interrupted; {out / pl.RESULTS} holds every finished cell — rerun the "
+                  "same command to resume, or add --report-only for the finished budgets' tables",
+                  file=sys.stderr)
+            return 130
+        res = pl.read_results(out)
+        if not summary["complete"]:
+            print("placement: study incomplete; no tables written (--report-only writes those of the "
+                  "finished budgets)", file=sys.stderr)
+            return 1
     target = None if args.extrapolate in ("none", "") else Path(args.extrapolate or pl.DEFAULT_CONFIG)
-    summary.update(write_reports(res, out, command, target))
+    ib = complete_budgets(res)
+    if not ib:
+        raise pl.StudyConfigError(f"{out / pl.RESULTS}: no budget has all its cells done yet; nothing to report")
+    summary.update(write_reports(res, out, command, target, measure=summary["tasks_run"] > 0))
     if args.json:
         print(json.dumps(summary, default=float))
     else:
@@ -308,11 +396,18 @@ def _print_summary(s: dict, out: Path) -> None:
 def cmd_stability(args) -> int:
     src = Path(getattr(args, "from_dir"))
     res = pl.read_results(src)
-    if not res.complete:
-        raise pl.StudyConfigError(f"{src / pl.RESULTS}: the study is incomplete; finish it first "
-                                  "(rerun the placement command to resume)")
+    state = partial_state(res)
+    if state is not None:
+        ib = complete_budgets(res)
+        if not ib:
+            raise pl.StudyConfigError(f"{src / pl.RESULTS}: no budget has all its cells done yet "
+                                      "(rerun the placement command to resume)")
+        res = restrict_budgets(res, ib)
     out = Path(args.out or src)
     summ = write_stability(res, out, command_line(args))
+    if state is not None:
+        _insert_state(out / "table3.md", state)
+        summ["state"] = "partial"
     if args.json:
         print(json.dumps(summ, default=float))
     else:
