@@ -450,7 +450,7 @@ def _add_placement(p, table: bool) -> None:
                    help="intervals shorter than this are not split (degrees, default 0.5)")
     if table:
         p.add_argument("--table", help="placement table (CSV or TOML) used when --e-s/--a-s are "
-                       "not given; default studies/placement/table1.csv, else the paper's Table 1")
+                       "not given; default studies/placement-quick/table1.csv, else the paper's Table 1")
 
 
 def _add_grid(p) -> None:

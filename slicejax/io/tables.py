@@ -1,7 +1,7 @@
 """Placement tables: which (e_s, a_s) to use for a budget n (the paper's Table 1 or the
 placement study's own). Formats: TOML with ``rows = [{n_max, e_s, a_s}, ...]`` (see
 configs/paper_table1.toml) or CSV with header ``n_max,e_s,a_s`` (the study writes
-studies/placement/table1.csv); ``n_max = inf`` marks an open last row. A table whose
+studies/placement-quick/table1.csv); ``n_max = inf`` marks an open last row. A table whose
 last row is closed (a study that did not reach the largest budgets) defers larger budgets to
 the paper's Table 1."""
 
@@ -18,7 +18,7 @@ __all__ = ["TableError", "default_table_path", "load_table", "placement_for"]
 
 ROOT = Path(slicejax.__file__).resolve().parents[1]
 PAPER_TABLE = ROOT / "configs" / "paper_table1.toml"
-STUDY_TABLE = ROOT / "studies" / "placement" / "table1.csv"
+STUDY_TABLE = ROOT / "studies" / "placement-quick" / "table1.csv"
 
 
 class TableError(ValueError):

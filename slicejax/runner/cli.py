@@ -238,7 +238,7 @@ def register(sub) -> None:
     p = sub.add_parser("plan", help="acquisition plan: placement, parameters, initial directions "
                        "in measurement order, time estimate on a device profile")
     p.add_argument("--n", type=int, help="sample budget")
-    p.add_argument("--table", help="placement table (CSV or TOML); default studies/placement/table1.csv, "
+    p.add_argument("--table", help="placement table (CSV or TOML); default studies/placement-quick/table1.csv, "
                    "else the paper's Table 1")
     p.add_argument("--e-s", type=float, dest="e_s", help="elevation step, degrees (instead of the table)")
     p.add_argument("--a-s", type=float, dest="a_s", help="azimuthal step, degrees (instead of the table)")
