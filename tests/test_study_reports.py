@@ -118,3 +118,27 @@ def test_stability_of_an_unfinished_study_reports_its_finished_budgets(partial, 
     rc = main(["stability", "--from", str(src), "--out", str(tmp_path)])
     assert rc == 0
     assert "State: partial" in (tmp_path / "table3.md").read_text()
+
+
+def test_full_mode_with_the_default_method_is_identical_on_two_dask_workers(tmp_path):
+    """The full protocol's evaluation (full grid, PCHIP, log transform), on a coarse grid:
+    in-process and on two local Dask workers, bit for bit."""
+    distributed = pytest.importorskip("distributed")
+    import h5py
+    import numpy as np
+
+    coarse = TINY.replace("a_s = [60, 180]", "a_s = [180]").replace("n_points = 500", "n_points = 100")
+    coarse = coarse.replace('mode = "subset"', 'mode = "full"\ninterp = "pchip"\ntransform = "log"\n'
+                            'transform_rel = 1e-4\ntheta_step = 20\nphi_step = 30')
+    p = tmp_path / "full.toml"
+    p.write_text(coarse)
+    cfg = pl.load_config(p)
+    a = pl.run_study(cfg, tmp_path / "local", quiet=True)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        b = pl.run_study(cfg, tmp_path / "dask", scheduler=client, quiet=True)
+    assert a["complete"] and b["complete"] and b["tasks_run"] == a["tasks_run"] > 0
+    with h5py.File(a["results"], "r") as fa, h5py.File(b["results"], "r") as fb:
+        for k in ("err", "n_used", "exhausted", "done", "skipped"):
+            np.testing.assert_array_equal(fa[k][...], fb[k][...], err_msg=k)
+        assert np.isfinite(fa["err"][...][~fa["skipped"][...][None].repeat(2, 0)]).all()
