@@ -36,7 +36,7 @@ bench: $(STAMP)
 # The placement table slicejax ships (the default of plan/simulate --table) is a copy of the
 # placement study's result; a study run never changes it: copy it on purpose, then commit.
 placement-table:
-	cp studies/placement/table1.csv slicejax/data/placement/table1.csv
+	cp studies/placement-quick/table1.csv slicejax/data/placement/table1.csv
 
 clean:
 	rm -rf $(VENV) $(DEMO) .pytest_cache

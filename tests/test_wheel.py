@@ -89,5 +89,5 @@ def test_installed_cli_runs_outside_the_checkout(installed):
 def test_shipped_placement_table_is_the_studys():
     """`make placement-table` copies the study's result into the package; they must agree."""
     shipped = ROOT / "slicejax" / "data" / "placement" / "table1.csv"
-    assert shipped.read_bytes() == (ROOT / "studies" / "placement" / "table1.csv").read_bytes(), (
-        "studies/placement/table1.csv changed: run `make placement-table` to ship it, then commit")
+    assert shipped.read_bytes() == (ROOT / "studies" / "placement-quick" / "table1.csv").read_bytes(), (
+        "studies/placement-quick/table1.csv changed: run `make placement-table` to ship it, then commit")

@@ -3,7 +3,7 @@
 * ``materials/``: the material library (one TOML file per material, :mod:`slicejax.io.materials`);
 * ``placement/``: the placement tables the CLI reads by default (:mod:`slicejax.io.tables`):
   ``paper_table1.toml`` (the paper's Table 1) and ``table1.csv``, a copy of the placement
-  study's result ``studies/placement/table1.csv``, updated only on purpose with
+  study's result ``studies/placement-quick/table1.csv``, updated only on purpose with
   ``make placement-table`` after a study run (a study never writes here);
 * ``devices/``: device profiles (:mod:`slicejax.runner.profile`).
 

@@ -1,7 +1,7 @@
 """Placement tables: which (e_s, a_s) to use for a budget n (the paper's Table 1 or the
 placement study's own). Formats: TOML with ``rows = [{n_max, e_s, a_s}, ...]`` (see
 slicejax/data/placement/paper_table1.toml) or CSV with header ``n_max,e_s,a_s`` (the study
-writes studies/placement/table1.csv; the package ships a copy, see :mod:`slicejax.data`);
+writes studies/placement-quick/table1.csv; the package ships a copy, see :mod:`slicejax.data`);
 ``n_max = inf`` marks an open last row. A table whose last row is closed (a study that did
 not reach the largest budgets) defers larger budgets to the paper's Table 1."""
 
@@ -18,7 +18,7 @@ from slicejax.io.files import not_utf8
 __all__ = ["TableError", "default_table_path", "load_table", "placement_for"]
 
 PAPER_TABLE = data.path("placement", "paper_table1.toml")
-STUDY_TABLE = data.path("placement", "table1.csv")  # the placement study's, as shipped
+STUDY_TABLE = data.path("placement", "table1.csv")  # the quick placement study's, as shipped
 
 
 class TableError(ConfigError):
