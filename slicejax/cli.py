@@ -73,17 +73,9 @@ def _emit(args, obj: dict, text: str | None = None) -> None:
 
 def _setup_jax() -> None:
     """Persistent compilation cache so a second process recompiles nothing."""
-    import jax
+    from slicejax.io.compiled import setup_jax
 
-    from slicejax.io.reference import cache_dir
-
-    d = os.environ.get("SLICEJAX_JAX_CACHE", str(cache_dir() / "jax"))
-    try:
-        jax.config.update("jax_compilation_cache_dir", d)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    except (AttributeError, ValueError):  # older jax without these options
-        pass
+    setup_jax()
 
 
 # --------------------------------------------------------------------------- commands

@@ -1,6 +1,11 @@
 """The on-disk caches that make a `slicejax simulate` process start fast: traces kept by
-slicejax._jit (export + deserialize), host values (persisted), the prepared reference and
-the memory-mapped reference grid. Each is checked against the computation it replaces."""
+slicejax.io.compiled (export + deserialize) for slicejax._jit, host values (persisted), the
+prepared reference and the memory-mapped reference grid. Each is checked against the
+computation it replaces. Also the one cache object they sit behind (slicejax.io.cache) and
+the atomic writes (slicejax.io.files)."""
+
+import json
+from pathlib import Path
 
 import h5py
 import jax
@@ -11,7 +16,9 @@ import pytest
 from slicejax import _jit, pipeline
 from slicejax import reconstruct as rec
 from slicejax.grid import Grid
-from slicejax.io import reference
+from slicejax.io import compiled, reference
+from slicejax.io.cache import Cache, cache
+from slicejax.io.files import atomic_path, atomic_write
 from slicejax.io.sources import resolve
 from slicejax.slices import Placement
 
@@ -22,8 +29,10 @@ GRID = Grid(4, 6)  # a_s / phi_step = 6: the cell layout applies
 @pytest.fixture
 def trace_dir(tmp_path, monkeypatch):
     d = tmp_path / "export"
-    monkeypatch.setattr(_jit, "export_dir", lambda: d)
-    return d
+    monkeypatch.setattr(compiled, "export_dir", lambda: d)
+    old = _jit.set_trace_store(compiled.ExportStore())
+    yield d
+    _jit.set_trace_store(old)
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +98,36 @@ def test_persisted_host_value(trace_dir):
 
 def test_export_cache_off(monkeypatch):
     monkeypatch.setenv("SLICEJAX_EXPORT_CACHE", "0")
-    assert _jit.export_dir() is None
+    assert compiled.export_dir() is None
+
+
+def test_no_store_keeps_nothing(tmp_path, monkeypatch):
+    """The core alone writes no file: without an installed store, persisted just builds."""
+    old = _jit.set_trace_store(None)
+    try:
+        monkeypatch.setattr(compiled, "export_dir", lambda: tmp_path / "export")
+        calls = []
+        for _ in range(2):
+            _jit.persisted("thing", "k", lambda: calls.append(1))
+        f = _jit.backend_jit(lambda x: x + 1, persist=True)
+        assert float(f(jnp.float32(1.0))) == 2.0
+        assert len(calls) == 2 and not any(tmp_path.iterdir())
+    finally:
+        _jit.set_trace_store(old)
+
+
+def test_setup_jax_installs_the_export_store(monkeypatch, tmp_path):
+    old = _jit.set_trace_store(None)
+    old_dir = jax.config.jax_compilation_cache_dir
+    try:
+        monkeypatch.setenv("SLICEJAX_JAX_CACHE", str(tmp_path / "jax"))
+        compiled.setup_jax()
+        assert isinstance(_jit._store, compiled.ExportStore)
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "jax")
+        assert compiled.export_dir().parent == tmp_path / "jax" / "slicejax-export"
+    finally:
+        _jit.set_trace_store(old)
+        jax.config.update("jax_compilation_cache_dir", old_dir)
 
 
 def test_device_array_keeps_values_and_dtype():
@@ -130,3 +168,80 @@ def test_chunked_reference_cache_is_read_then_rewritten_contiguous(tmp_path, mon
     with h5py.File(path) as f:
         assert f["brdf"].chunks is None
     assert isinstance(reference.reference_grid(src, GRID, progress=False), np.memmap)
+
+
+def test_cache_keys_name_the_files_they_always_had(tmp_path, monkeypatch):
+    """Existing cache entries stay valid: the cache composes the names writers used to."""
+    monkeypatch.setenv("SLICEJAX_CACHE", str(tmp_path))
+    src = resolve("kurt-purple-satin")
+    base = f"{src.name}-{src.fingerprint[:16]}-t4-p6-m{GRID.theta_max:g}"
+    assert reference._cache_path(src, GRID) == tmp_path / "reference" / f"{base}.h5"
+    assert (reference._cache_path(src, GRID, "cells36", "abc")
+            == tmp_path / "reference" / f"{base}-cells36-abc.h5")
+    assert cache().path("capacity", "placement_capacity", ext=".json") == tmp_path / "placement_capacity.json"
+    monkeypatch.delenv("SLICEJAX_CACHE")
+    assert cache().root == Path.home() / ".cache" / "slicejax"
+
+
+def test_cache_put_get_list_size(tmp_path):
+    c = Cache(tmp_path)
+    assert c.get("things", "a", "1", ext=".bin") is None
+    path = c.put("things", "a", "1", data=b"abc", ext=".bin")
+    assert path == tmp_path / "things" / "a-1.bin"
+    assert c.get("things", "a", "1", ext=".bin") == b"abc"
+    c.put("capacity", "placement_capacity", data=b"{}", ext=".json")
+    (tmp_path / "things" / ".a-1.bin.tmp99").write_bytes(b"partial")  # a writer's temporary
+    assert [(e.namespace, e.name, e.size) for e in c.list()] == [
+        ("capacity", "placement_capacity.json", 2), ("things", "a-1.bin", 3)]
+    assert [e.name for e in c.list("things")] == ["a-1.bin"]
+    assert c.size() == 5 and c.size("things") == 3 and c.size("none") == 0
+    with pytest.raises(ValueError):
+        c.path("things")
+
+
+def test_cache_put_on_a_read_only_cache_is_a_no_op(tmp_path):
+    (tmp_path / "file").write_bytes(b"")
+    c = Cache(tmp_path / "file")  # its folders cannot be made
+    assert c.put("things", "a", data=b"abc") is None
+    assert c.get("things", "a") is None
+
+
+def test_placement_capacity_cache(tmp_path, monkeypatch):
+    from slicejax.slices import build_structure
+    from slicejax.study.report import placement_capacity
+
+    monkeypatch.setenv("SLICEJAX_CACHE", str(tmp_path))
+    assert placement_capacity(PLACEMENT) == build_structure(PLACEMENT).n_samples
+    table = json.loads((tmp_path / "placement_capacity.json").read_text())
+    assert table == {"16,36,%g,%g" % (PLACEMENT.theta_max, PLACEMENT.min_step): build_structure(PLACEMENT).n_samples}
+    table[next(iter(table))] = 7  # read back, not rebuilt
+    (tmp_path / "placement_capacity.json").write_text(json.dumps(table))
+    assert placement_capacity(PLACEMENT) == 7
+
+
+def test_atomic_write_replaces_whole_or_not_at_all(tmp_path):
+    p = tmp_path / "sub" / "f.txt"
+    with atomic_write(p, "w") as f:
+        f.write("one")
+    assert p.read_text() == "one"
+    with pytest.raises(RuntimeError):
+        with atomic_write(p, "w") as f:
+            f.write("two")
+            raise RuntimeError("interrupted")
+    assert p.read_text() == "one"
+    assert [q.name for q in p.parent.iterdir()] == ["f.txt"]  # no temporary left
+
+
+def test_atomic_path_for_h5py(tmp_path):
+    p = tmp_path / "f.h5"
+    with atomic_path(p) as tmp:
+        assert tmp.parent == p.parent and not p.exists()
+        with h5py.File(tmp, "w") as f:
+            f["x"] = np.arange(3)
+    with h5py.File(p) as f:
+        np.testing.assert_array_equal(f["x"][...], np.arange(3))
+    with pytest.raises(KeyError):
+        with atomic_path(p) as tmp:
+            tmp.write_bytes(b"partial")
+            raise KeyError("x")
+    assert [q.name for q in tmp_path.iterdir()] == ["f.h5"]

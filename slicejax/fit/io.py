@@ -30,7 +30,6 @@ Every file is written to a temporary name in the same folder and renamed into pl
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,7 +38,7 @@ import numpy as np
 
 import slicejax
 from slicejax.brdf import BRDF
-from slicejax.io.files import temp_beside
+from slicejax.io.files import atomic_path
 from slicejax.io.runs import decode_attrs, open_format
 
 __all__ = [
@@ -136,7 +135,6 @@ def write_fit(path, result, data_dirs_deg, data_values, attrs: dict | None = Non
     Returns:
         The path written.
     """
-    path, tmp = temp_beside(path)
     root = {
         "format": FIT_FORMAT,
         "format_version": FORMAT_VERSION,
@@ -159,7 +157,7 @@ def write_fit(path, result, data_dirs_deg, data_values, attrs: dict | None = Non
         "residual": RESIDUAL_TEXT,
         **(attrs or {}),
     }
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for k, v in root.items():
                 f.attrs[k] = _attr(v)
@@ -181,11 +179,7 @@ def write_fit(path, result, data_dirs_deg, data_values, attrs: dict | None = Non
                 meta["chains"] = chains_path(path).name
                 for k, v in meta.items():
                     g.attrs[k] = _attr(v)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return Path(path)
 
 
 def read_fit(path) -> FitFile:
@@ -234,9 +228,8 @@ def write_chains(path, posterior) -> Path:
     """
     import emcee
 
-    path, tmp = temp_beside(path)
     steps, walkers, ndim = posterior.chain_z.shape
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             g = f.create_group("mcmc")
             g.attrs["version"] = emcee.__version__
@@ -256,11 +249,7 @@ def write_chains(path, posterior) -> Path:
             g.attrs["burn"] = posterior.burn
             g.attrs["seed"] = posterior.seed
             g.attrs["units"] = "model parameters dimensionless; gamma_deg in degrees"
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return Path(path)
 
 
 def read_chains(path) -> tuple[np.ndarray, tuple[str, ...], int]:

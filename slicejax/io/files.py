@@ -1,15 +1,18 @@
-"""Files written atomically: to a temporary name beside the target, then renamed over it
-(``os.replace``), so an interruption leaves the old file or the new one, never a part; and
-the check every command makes of an output path before doing any work."""
+"""Files written atomically: to a temporary name beside the target, synced, then renamed
+over it (``os.replace``), so an interruption leaves the old file or the new one, never a
+part (:func:`atomic_write`, :func:`atomic_path`, the one way slicejax writes a file it
+replaces); and the check every command makes of an output path before doing any work."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
 from slicejax.errors import OneLineError
 
-__all__ = ["OutputPathError", "temp_beside", "check_output", "same_file"]
+__all__ = ["OutputPathError", "atomic_path", "atomic_write", "temp_beside", "check_output",
+           "same_file"]
 
 
 class OutputPathError(OneLineError):
@@ -22,6 +25,42 @@ def temp_beside(path) -> tuple[Path, Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return path, path.with_name(f".{path.name}.tmp{os.getpid()}")
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_path(path, fsync: bool = True):
+    """``with atomic_path(p) as tmp:`` write the file ``tmp`` (h5py, savefig, ...); on a clean
+    exit it is synced (``fsync``) and renamed over ``p``, on an error it is removed and ``p``
+    is left as it was. The folder is created; ``tmp`` is in it, so the rename is atomic."""
+    path, tmp = temp_beside(path)
+    try:
+        yield tmp
+        if fsync:
+            _fsync(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def atomic_write(path, mode: str = "wb", fsync: bool = True, **open_kw):
+    """``with atomic_write(p, "w") as f:`` an open file (``mode`` and ``open_kw`` as for
+    :func:`open`) at a temporary name beside ``p``; renamed over ``p`` as in
+    :func:`atomic_path` once closed and synced."""
+    with atomic_path(path, fsync=False) as tmp:
+        with open(tmp, mode, **open_kw) as f:
+            yield f
+            f.flush()
+            if fsync:
+                os.fsync(f.fileno())
 
 
 def same_file(a, b) -> bool:

@@ -1,6 +1,7 @@
 """Reference tabulation of a BRDF on the evaluation grid, cached on disk as HDF5.
 
-Cache files live in ``$SLICEJAX_CACHE`` (default ``~/.cache/slicejax``) under ``reference/``:
+Cache files are entries of the ``reference`` namespace of :class:`slicejax.io.cache.Cache`
+(``$SLICEJAX_CACHE/reference/``, default ``~/.cache/slicejax``), named by the key parts:
 
 * ``<name>-<fingerprint[:16]>-<grid>.h5``: dataset ``/brdf`` float32
   [theta_i, theta_v, phi_i, phi_v, channel], the source on the grid;
@@ -11,15 +12,14 @@ Cache files live in ``$SLICEJAX_CACHE`` (default ``~/.cache/slicejax``) under ``
   values never meets an old file). Written by ``slicejax simulate`` only: 650 MB per
   material and a_s on the full grid.
 
-Both are written to a temporary file and renamed, so an interruption never leaves a partial
-cache behind, and stored contiguously with 4 KiB-aligned datasets, so that reading one is a
-memory map (no copy until the values are used). Older chunked caches are read, then rewritten
-contiguously.
+Both are written atomically (:meth:`slicejax.io.cache.Cache.writing`), so an interruption
+never leaves a partial cache behind, and stored contiguously with 4 KiB-aligned datasets, so
+that reading one is a memory map (no copy until the values are used). Older chunked caches
+are read, then rewritten contiguously.
 """
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from pathlib import Path
@@ -30,14 +30,10 @@ import numpy as np
 import slicejax
 from slicejax.brdf import evaluate
 from slicejax.grid import FULL_GRID, Grid
-from slicejax.io.files import temp_beside
+from slicejax.io.cache import cache, cache_dir
 from slicejax.io.sources import Source
 
 __all__ = ["cache_dir", "tabulate", "reference_grid", "prepared_reference"]
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("SLICEJAX_CACHE", Path.home() / ".cache" / "slicejax"))
 
 
 def tabulate(brdf, grid: Grid = FULL_GRID, progress: bool = False) -> np.ndarray:
@@ -62,23 +58,26 @@ def _grid_tag(grid: Grid) -> str:
     return f"t{grid.theta_step:g}-p{grid.phi_step:g}-m{grid.theta_max:g}"
 
 
-def _cache_path(source: Source, grid: Grid, suffix: str = "") -> Path:
-    return cache_dir() / "reference" / f"{source.name}-{source.fingerprint[:16]}-{_grid_tag(grid)}{suffix}.h5"
+def _key(source: Source, grid: Grid, *layout: str) -> tuple[str, ...]:
+    """The cache key: source, fingerprint, grid and, for a prepared copy, its kernel layout."""
+    return (source.name, source.fingerprint[:16], _grid_tag(grid), *layout)
 
 
-def _write_cache(path: Path, datasets: dict, attrs: dict) -> None:
-    """Write datasets contiguously (4 KiB-aligned, for :func:`_read_cache`'s memory map) to a
-    temporary file, then rename it over ``path``."""
-    path, tmp = temp_beside(path)
-    try:
+def _cache_path(source: Source, grid: Grid, *layout: str) -> Path:
+    return cache().path("reference", *_key(source, grid, *layout), ext=".h5")
+
+
+def _write_cache(key: tuple[str, ...], datasets: dict, attrs: dict) -> Path:
+    """Write datasets contiguously (4 KiB-aligned, for :func:`_read_cache`'s memory map) as
+    the cache entry ``key``, atomically."""
+    c = cache()
+    with c.writing("reference", *key, ext=".h5") as tmp:
         with h5py.File(tmp, "w", alignment_threshold=4096, alignment_interval=4096) as f:
             for name, data in datasets.items():
                 f.create_dataset(name, data=np.asarray(data))
             for k, v in {**attrs, "slicejax_version": slicejax.__version__}.items():
                 f.attrs[k] = v
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    return c.path("reference", *key, ext=".h5")
 
 
 def _read_cache(path: Path, names) -> tuple[dict, bool] | None:
@@ -118,8 +117,9 @@ def reference_grid(source: Source, grid: Grid = FULL_GRID, progress: bool = True
             print(f"reference grid for {source.name}: not cached, tabulating {grid.size:,} values",
                   file=sys.stderr)
         data = tabulate(source.brdf, grid, progress=progress)
-    _write_cache(path, {"brdf": data}, {"source": source.name, "source_path": source.path,
-                                        "fingerprint": source.fingerprint, "grid": str(grid.to_dict())})
+    _write_cache(_key(source, grid), {"brdf": data},
+                 {"source": source.name, "source_path": source.path, "fingerprint": source.fingerprint,
+                  "grid": str(grid.to_dict())})
     return _read_cache(path, ["brdf"])[0]["brdf"]
 
 
@@ -139,11 +139,11 @@ def prepared_reference(source: Source, placement, grid: Grid = FULL_GRID, progre
     key = rec.prepared_layout_key(rg)
     if key is None:  # no cell layout: the kernel reads the reference as it is
         return pipeline.prepare_reference(placement, reference_grid(source, grid, progress), grid)
-    path = _cache_path(source, grid, f"-cells{placement.a_s:g}-{key}")
-    got = _read_cache(path, _PREPARED)
+    layout = (f"cells{placement.a_s:g}", key)
+    got = _read_cache(_cache_path(source, grid, *layout), _PREPARED)
     if got is None:
         prep = pipeline.prepare_reference(placement, reference_grid(source, grid, progress), grid)
-        _write_cache(path, {k: getattr(prep, k) for k in _PREPARED},
+        _write_cache(_key(source, grid, *layout), {k: getattr(prep, k) for k in _PREPARED},
                      {"source": source.name, "fingerprint": source.fingerprint,
                       "grid": str(grid.to_dict()), "a_s": placement.a_s, "layout": key})
         return prep

@@ -22,7 +22,6 @@ Every file is written to a temporary name in the same folder and renamed into pl
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,7 +30,7 @@ import numpy as np
 
 import slicejax
 from slicejax.grid import Grid
-from slicejax.io.files import temp_beside
+from slicejax.io.files import atomic_path
 
 __all__ = ["RunFormatError", "Run", "write_run", "read_run", "write_brdf", "read_brdf", "decode_attrs", "open_format",
            "run_placement", "brdf_grid"]
@@ -77,22 +76,21 @@ def decode_attrs(attrs) -> dict:
 
 def write_run(path, directions, values, step, attrs: dict) -> Path:
     """Write a complete measurement table atomically."""
-    path, tmp = temp_beside(path)
     d = np.asarray(directions, np.float64).reshape(-1, 4)
     v = np.asarray(values, np.float64).reshape(-1, 3)
     s = np.asarray(step, np.int32).reshape(-1)
     if not len(d) == len(v) == len(s):
         raise ValueError("directions, values and step must have the same length")
-    with h5py.File(tmp, "w") as f:
-        g = f.create_group("samples")
-        chunk = max(1, min(len(d), 4096))
-        g.create_dataset("directions", data=d, maxshape=(None, 4), chunks=(chunk, 4))
-        g.create_dataset("values", data=v, maxshape=(None, 3), chunks=(chunk, 3))
-        g.create_dataset("step", data=s, maxshape=(None,), chunks=(chunk,))
-        _attrs_out(f, {"format": RUN_FORMAT, "format_version": FORMAT_VERSION,
-                       "slicejax_version": slicejax.__version__, **attrs})
-    os.replace(tmp, path)
-    return path
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            g = f.create_group("samples")
+            chunk = max(1, min(len(d), 4096))
+            g.create_dataset("directions", data=d, maxshape=(None, 4), chunks=(chunk, 4))
+            g.create_dataset("values", data=v, maxshape=(None, 3), chunks=(chunk, 3))
+            g.create_dataset("step", data=s, maxshape=(None,), chunks=(chunk,))
+            _attrs_out(f, {"format": RUN_FORMAT, "format_version": FORMAT_VERSION,
+                           "slicejax_version": slicejax.__version__, **attrs})
+    return Path(path)
 
 
 def open_format(path, fmt: str, version: int = FORMAT_VERSION, error: type[Exception] = RunFormatError):
@@ -220,22 +218,21 @@ def read_run(path) -> Run:
 
 def write_brdf(path, brdf: np.ndarray, grid: Grid, attrs: dict) -> Path:
     """Write a dense BRDF atomically."""
-    path, tmp = temp_beside(path)
     if brdf.shape != grid.shape:
         raise ValueError(f"brdf shape {brdf.shape} does not match the grid {grid.shape}")
-    with h5py.File(tmp, "w") as f:
-        f.create_dataset(
-            "brdf", data=np.asarray(brdf, np.float32), chunks=(1, 1) + grid.shape[2:],
-            compression="gzip", compression_opts=1, shuffle=True,
-        )
-        f.create_dataset("axes/theta", data=grid.theta)
-        f.create_dataset("axes/phi", data=grid.phi)
-        _attrs_out(f, {"format": BRDF_FORMAT, "format_version": FORMAT_VERSION,
-                       "slicejax_version": slicejax.__version__, "units": "1/sr",
-                       "axes": "theta_i,theta_v,phi_i,phi_v,channel",
-                       "grid": grid.to_dict(), **attrs})
-    os.replace(tmp, path)
-    return path
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            f.create_dataset(
+                "brdf", data=np.asarray(brdf, np.float32), chunks=(1, 1) + grid.shape[2:],
+                compression="gzip", compression_opts=1, shuffle=True,
+            )
+            f.create_dataset("axes/theta", data=grid.theta)
+            f.create_dataset("axes/phi", data=grid.phi)
+            _attrs_out(f, {"format": BRDF_FORMAT, "format_version": FORMAT_VERSION,
+                           "slicejax_version": slicejax.__version__, "units": "1/sr",
+                           "axes": "theta_i,theta_v,phi_i,phi_v,channel",
+                           "grid": grid.to_dict(), **attrs})
+    return Path(path)
 
 
 def _brdf_grid(path, f, attrs: dict) -> Grid:

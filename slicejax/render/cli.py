@@ -7,12 +7,11 @@ File I/O and argument handling only; the rendering is :mod:`slicejax.render`, th
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from pathlib import Path
 
-from slicejax.io.files import check_output, temp_beside
+from slicejax.io.files import atomic_path, check_output
 
 __all__ = ["register", "cmd_render", "load_brdf"]
 
@@ -122,13 +121,8 @@ def cmd_render(args) -> int:
             row_labels=[labels[k] for k in views], caption="\n".join(lines),
             title=f"{name} against {ref_name} ({args.lights} lights, shared exposure)",
         )
-    out, tmp = temp_beside(out)
-    try:
+    with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png")
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     result["seconds"] = time.perf_counter() - t0
     if args.json:
         print(json.dumps(result))

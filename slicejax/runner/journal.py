@@ -46,7 +46,7 @@ import h5py
 import numpy as np
 
 import slicejax
-from slicejax.io.files import temp_beside
+from slicejax.io.files import atomic_path, atomic_write
 from slicejax.io.runs import FORMAT_VERSION, RUN_FORMAT, _attrs_out, decode_attrs
 
 __all__ = ["JournalError", "JournalRows", "Journal", "JournalLock", "wal_path", "lock_path", "real_path",
@@ -298,29 +298,23 @@ def _sane(rows: JournalRows) -> bool:
 
 def _create_h5(path: Path, attrs: dict, rows: JournalRows) -> None:
     """Write a journal HDF5 file with ``rows`` atomically (temporary name, then rename)."""
-    path, tmp = temp_beside(path)
-    with h5py.File(tmp, "w") as f:
-        g = f.create_group("samples")
-        g.create_dataset("directions", data=rows.directions, maxshape=(None, 4), chunks=(_CHUNK, 4))
-        g.create_dataset("values", data=rows.values, maxshape=(None, 3), chunks=(_CHUNK, 3))
-        g.create_dataset("step", data=rows.step.astype(np.int32), maxshape=(None,), chunks=(_CHUNK,))
-        g.create_dataset("flag", data=rows.flag.astype(np.int8), maxshape=(None,), chunks=(_CHUNK,))
-        _attrs_out(f, {"format": RUN_FORMAT, "format_version": FORMAT_VERSION,
-                       "slicejax_version": slicejax.__version__, **attrs})
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            g = f.create_group("samples")
+            g.create_dataset("directions", data=rows.directions, maxshape=(None, 4), chunks=(_CHUNK, 4))
+            g.create_dataset("values", data=rows.values, maxshape=(None, 3), chunks=(_CHUNK, 3))
+            g.create_dataset("step", data=rows.step.astype(np.int32), maxshape=(None,), chunks=(_CHUNK,))
+            g.create_dataset("flag", data=rows.flag.astype(np.int8), maxshape=(None,), chunks=(_CHUNK,))
+            _attrs_out(f, {"format": RUN_FORMAT, "format_version": FORMAT_VERSION,
+                           "slicejax_version": slicejax.__version__, **attrs})
 
 
 def _create_wal(path: Path, attrs: dict, rows: JournalRows, fsync: bool) -> None:
-    path, tmp = temp_beside(path)
     head = json.dumps({"wal": WAL_FORMAT, "version": WAL_VERSION, "attrs": attrs}) + "\n"
     body = b"".join(_wal_line(i, rows.directions[i], rows.values[i], rows.step[i], rows.flag[i])
                     for i in range(len(rows)))
-    with open(tmp, "wb") as fh:
+    with atomic_write(path, "wb", fsync=fsync) as fh:
         fh.write(head.encode() + body)
-        fh.flush()
-        if fsync:
-            os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 _FILE_KEYS = ("format", "format_version", "slicejax_version")

@@ -38,7 +38,6 @@ import hashlib
 import heapq
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -46,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 import slicejax
-from slicejax.io.files import temp_beside
+from slicejax.io.files import atomic_path, atomic_write
 from slicejax.pipeline import MAX_BATCHES, AlgorithmError, AlgorithmParams, structure_for
 from slicejax.pipeline import check_algorithm as _check_algorithm
 from slicejax.runner.profile import (
@@ -567,19 +566,18 @@ def write_plan(plan: Plan, path) -> Path:
     suffix = path.suffix.lower()
     if suffix not in (".json", ".h5", ".hdf5"):
         raise PlanError(f"--out {path}: a plan is .json or .h5")
-    path, tmp = temp_beside(path)
     head = plan.header()
     if suffix == ".json":
         obj = {**head, "initial_directions": np.asarray(plan.initial_directions).tolist()}
-        tmp.write_text(json.dumps(obj, indent=1, default=_json_default) + "\n")
+        with atomic_write(path, "w") as f:
+            f.write(json.dumps(obj, indent=1, default=_json_default) + "\n")
     else:
         import h5py
 
-        with h5py.File(tmp, "w") as f:
+        with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
             for k, v in head.items():
                 f.attrs[k] = v if isinstance(v, (str, int, float)) else json.dumps(v, default=_json_default)
             f.create_dataset("initial_directions", data=np.asarray(plan.initial_directions, np.float64))
-    os.replace(tmp, path)
     return path
 
 

@@ -48,7 +48,7 @@ import numpy as np
 import slicejax
 from slicejax.defaults import DEFAULT_TRANSFORM_REL
 from slicejax.errors import OneLineError
-from slicejax.io.files import temp_beside
+from slicejax.io.files import atomic_path
 
 __all__ = [
     "StudyConfigError",
@@ -891,30 +891,27 @@ def write_results(path: Path, res: Results) -> None:
     import h5py
 
     cfg = res.config
-    path, tmp = temp_beside(path)
-    with h5py.File(tmp, "w") as f:
-        for name in ("err", "se", "n_used", "exhausted", "done"):
-            f.create_dataset(name, data=getattr(res, name))
-        f.create_dataset("skipped", data=res.skipped)
-        f.create_dataset("n0", data=res.n0)
-        f.create_dataset("capacity", data=res.capacity)
-        f.create_dataset("a_s", data=np.asarray(cfg.a_s))
-        f.create_dataset("e_s", data=np.asarray(cfg.e_s))
-        f.create_dataset("budgets", data=np.asarray(cfg.budgets, np.int64))
-        f.create_dataset("materials", data=np.asarray(cfg.materials, dtype=object),
-                         dtype=h5py.string_dtype())
-        g = f.create_group("timing")
-        g.create_dataset("seconds", data=res.task_seconds)
-        g.create_dataset("cpu_seconds", data=res.task_cpu)
-        g.create_dataset("compile_seconds", data=res.task_compile)
-        f.attrs["config"] = cfg.to_json()
-        f.attrs["axes"] = "err[material, a_s, e_s, budget]: MRE in percent; se: standard error"
-        f.attrs["evaluation_mode"] = cfg.evaluation.mode
-        for k, v in res.attrs.items():
-            f.attrs[k] = v
-        f.flush()
-        os.fsync(f.id.get_vfd_handle())
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            for name in ("err", "se", "n_used", "exhausted", "done"):
+                f.create_dataset(name, data=getattr(res, name))
+            f.create_dataset("skipped", data=res.skipped)
+            f.create_dataset("n0", data=res.n0)
+            f.create_dataset("capacity", data=res.capacity)
+            f.create_dataset("a_s", data=np.asarray(cfg.a_s))
+            f.create_dataset("e_s", data=np.asarray(cfg.e_s))
+            f.create_dataset("budgets", data=np.asarray(cfg.budgets, np.int64))
+            f.create_dataset("materials", data=np.asarray(cfg.materials, dtype=object),
+                             dtype=h5py.string_dtype())
+            g = f.create_group("timing")
+            g.create_dataset("seconds", data=res.task_seconds)
+            g.create_dataset("cpu_seconds", data=res.task_cpu)
+            g.create_dataset("compile_seconds", data=res.task_compile)
+            f.attrs["config"] = cfg.to_json()
+            f.attrs["axes"] = "err[material, a_s, e_s, budget]: MRE in percent; se: standard error"
+            f.attrs["evaluation_mode"] = cfg.evaluation.mode
+            for k, v in res.attrs.items():
+                f.attrs[k] = v
 
 
 def read_results(path) -> Results:

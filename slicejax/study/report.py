@@ -33,33 +33,23 @@ def _commit(res) -> str:
 # --------------------------------------------------------------------------- cost
 
 
-def _capacity_cache() -> Path:
-    from slicejax.io.reference import cache_dir
-
-    return cache_dir() / "placement_capacity.json"
-
-
 def placement_capacity(placement) -> int:
     """U, the samples a placement can reach (build_structure's count), cached on disk: a dense
     placement takes seconds to build and the cost model needs all of a protocol's."""
-    path = _capacity_cache()
+    from slicejax.io.cache import cache
+
+    c = cache()
     key = f"{placement.e_s:g},{placement.a_s:g},{placement.theta_max:g},{placement.min_step:g}"
     try:
-        cache = json.loads(path.read_text())
-    except (OSError, ValueError):
-        cache = {}
-    if key not in cache:
+        table = json.loads(c.get("capacity", "placement_capacity", ext=".json"))
+    except (TypeError, ValueError):  # TypeError: no entry yet
+        table = {}
+    if key not in table:
         from slicejax.slices import build_structure
 
-        cache[key] = build_structure(placement).n_samples
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(cache, sort_keys=True))
-            tmp.replace(path)
-        except OSError:
-            pass
-    return int(cache[key])
+        table[key] = build_structure(placement).n_samples
+        c.put("capacity", "placement_capacity", data=json.dumps(table, sort_keys=True).encode(), ext=".json")
+    return int(table[key])
 
 
 def cost_model(res) -> dict:
