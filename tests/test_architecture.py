@@ -51,6 +51,9 @@ FILE_CALLS = {"open", "read_text", "write_text", "read_bytes", "write_bytes", "u
               "NamedTemporaryFile", "TemporaryDirectory"}
 """Calls that touch files (names of functions or methods); ``str.replace`` shares a name
 with ``Path.replace``, so ``replace`` counts only on ``os``/``shutil`` or a path."""
+OWNER_CALLS = {"os": {"remove", "removedirs", "makedirs", "listdir", "scandir", "walk", "open"},
+               "np": {"load", "save"}, "numpy": {"load", "save"}}
+"""File calls whose names are too common alone: counted on these modules only."""
 FILE_MODULES = ("pickle", "shelve", "tempfile", "shutil", "io", "pathlib", "glob")
 
 
@@ -244,6 +247,9 @@ def _file_access(path: Path) -> list[str]:
                 if f.attr == "replace" and owner not in ("os", "shutil"):
                     continue  # str.replace, dataclasses.replace, NamedTuple._replace
                 found.append(f"line {node.lineno}: .{f.attr}()")
+            elif isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name) \
+                    and f.attr in OWNER_CALLS.get(f.value.id, ()):
+                found.append(f"line {node.lineno}: {f.value.id}.{f.attr}()")
     return found
 
 

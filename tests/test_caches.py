@@ -213,7 +213,8 @@ def test_placement_capacity_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("SLICEJAX_CACHE", str(tmp_path))
     assert placement_capacity(PLACEMENT) == build_structure(PLACEMENT).n_samples
     table = json.loads((tmp_path / "placement_capacity.json").read_text())
-    assert table == {"16,36,%g,%g" % (PLACEMENT.theta_max, PLACEMENT.min_step): build_structure(PLACEMENT).n_samples}
+    key = f"16,36,{PLACEMENT.theta_max:g},{PLACEMENT.min_step:g}"
+    assert table == {key: build_structure(PLACEMENT).n_samples}
     table[next(iter(table))] = 7  # read back, not rebuilt
     (tmp_path / "placement_capacity.json").write_text(json.dumps(table))
     assert placement_capacity(PLACEMENT) == 7

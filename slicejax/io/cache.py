@@ -93,7 +93,7 @@ class Cache:
     def list(self, namespace: str | None = None) -> list[Entry]:
         """The entries (files, temporary ones left out), of one namespace or of all: every
         file under ``root`` is in the namespace of its top folder, or ``capacity`` at the top."""
-        top = {v: k for k, v in _FOLDERS.items()}
+        top = next(k for k, v in _FOLDERS.items() if v == "")  # the namespace of top-level files
         out = []
         if namespace is not None:
             base = self.folder(namespace)
@@ -104,7 +104,7 @@ class Cache:
             if p.name.startswith(".") or not p.is_file():
                 continue
             rel = p.relative_to(self.root).parts
-            ns = top.get("", "") if len(rel) == 1 else rel[0]
+            ns = top if len(rel) == 1 else rel[0]
             if namespace is not None and ns != namespace:
                 continue
             try:
