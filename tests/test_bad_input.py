@@ -191,7 +191,7 @@ def D(tmp_path_factory) -> Path:
         (d / k).write_bytes(v)
     (d / "dirs_dir.csv").mkdir()
 
-    good = (ROOT / "configs" / "materials" / f"{MATERIAL}.toml").read_text()
+    good = (ROOT / "slicejax" / "data" / "materials" / f"{MATERIAL}.toml").read_text()
     (d / f"{MATERIAL}.toml").write_text(good)
     (d / "broken.toml").write_text(good.replace("[params]", "[params\n"))
     (d / "nonutf8.toml").write_bytes(good.encode().replace(b"description = \"", b"description = \"\xff\xfe"))

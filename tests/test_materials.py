@@ -1,4 +1,4 @@
-"""The material library (configs/materials/*.toml) and its loader.
+"""The material library (slicejax/data/materials/*.toml) and its loader.
 
 Every file must load, build and behave physically (reciprocity, non-negative, albedo ≤ 1
 at normal incidence); bad files must fail with ONE line naming file, key and range.
