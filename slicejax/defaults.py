@@ -21,5 +21,7 @@ TRANSFORMS = ("none", "log")
 DEFAULT_TRANSFORM = "log"
 DEFAULT_TRANSFORM_REL = 1e-4
 
-# Models `slicejax.fit.fit` accepts (CLI `--model`).
+# The fittable models' names for the CLI's `--model` help, which must not import JAX; the
+# models declare themselves (slicejax.models.fit_models()), tests/test_model_schema.py checks
+# this copy against them.
 FIT_MODELS = ("kurt", "ward", "ward-duer", "ward-gmd")

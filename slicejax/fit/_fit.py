@@ -9,7 +9,7 @@ residual of one sample and channel is
 
 * **Log residuals** make an error of x % cost the same in a 100 1/sr highlight and in a
   0.01 1/sr shadow; for small errors log(f_m/f_d) ≈ (f_m − f_d)/f_d, so the sum of squares
-  is the L2 counterpart of the MRE the project scores with (design.md decision 5). A plain
+  is the L2 counterpart of the MRE the project scores with (docs/decisions.md decision 5). A plain
   absolute residual lets the few highlight samples decide everything; a plain relative
   one, (f_m − f_d)/f_d, is unbounded when the model overshoots a dark sample by orders of
   magnitude and is not symmetric in over- and undershoot.
@@ -32,13 +32,15 @@ directions, while dogleg needs the undamped Gauss–Newton step, which does not 
 JᵀJ is singular; with N·3 ≈ 10⁴ residuals and ≤ ~50 parameters the dense Jacobian is
 cheap, so nothing favours a matrix-free method either.
 The damped step solves the normal equations (JᵀJ + λI) δ = −Jᵀr by Cholesky
-(`lineax.Normal(lineax.Cholesky())`) rather than Optimistix's default QR of [J; √λ I]:
-measured on a 6000-residual Kurt fit, 35 steps took 0.1 s against 10.6 s for 49 steps with
-QR (which works on an (m + p)-row matrix at every trial step). Squaring the condition number
-is harmless in float64 and softened by the damping, which keeps the matrix definite.
+(`lineax.Normal(lineax.Cholesky())`) rather than Optimistix's default QR of [J; √λ I],
+which factors an (m + p)-row matrix at every trial step where Cholesky factors a p×p one.
+Squaring the condition number is harmless in float64 and softened by the damping, which
+keeps the matrix definite.
 
 Parameters
 ----------
+The parameters, their order and their roles (per lobe, shared across channels with
+`shared_shape`, start ranges) come from each model's schema (`slicejax.models.schema`).
 Every physical parameter x with bounds `[lo, hi]` from `slicejax.models.param_bounds` is
 x = lo + (hi − lo) · sigmoid(z) with z unconstrained: smooth, never leaves the range, and
 log-like near lo (so roughness 0.01 and 0.1 are equally easy to reach). The orientation γ
@@ -72,8 +74,8 @@ import optimistix as optx
 from jaxtyping import Array, Float
 
 from slicejax.brdf import BRDF
-from slicejax.defaults import FIT_MODELS  # JAX-free: the CLI parser reads it
-from slicejax.models import Kurt, Ward, make_model, param_bounds
+from slicejax.models import fit_models, make_model, param_bounds
+from slicejax.models.schema import ALBEDO, Schema, model_spec
 
 __all__ = [
     "FIT_MODELS",
@@ -100,24 +102,13 @@ EPS_FRACTION = 1e-3
 """ε_c as a fraction of the channel's mean value (see the module docstring)."""
 
 _CHANNELS = ("r", "g", "b")
-_KURT_LOBE_FIELDS = ("ks", "F0", "mx", "my", "alpha")
-_KURT_SHAPE = ("mx", "my", "alpha")  # shared across channels with shared_shape
-_WARD_FIELDS = ("rho_d", "rho_s", "ax", "ay")
-_WARD_SHAPE = ("ax", "ay")
 
-# Ranges the random starts are drawn from (physical units; "log" = log-uniform). They are
-# where real materials sit (Ward's table, the library, RGL fits), not the hard bounds.
-_START_RANGES: dict[str, tuple[str, float, float]] = {
-    "ks": ("log", 0.05, 3.0),
-    "F0": ("lin", 0.05, 0.95),
-    "mx": ("log", 0.02, 0.6),
-    "my": ("log", 0.02, 0.6),
-    "alpha": ("lin", 0.05, 0.95),
-    "rho_s": ("log", 0.005, 0.8),
-    "ax": ("log", 0.02, 0.6),
-    "ay": ("log", 0.02, 0.6),
-}
-_TYPICAL = {"ks": 0.5, "F0": 0.5, "mx": 0.15, "my": 0.15, "alpha": 0.5, "rho_s": 0.1, "ax": 0.15, "ay": 0.15}
+FIT_MODELS = fit_models()
+"""The library's models `fit` accepts (a model registered later is accepted too)."""
+
+
+def _schema(model: str) -> Schema:
+    return model_spec(model).schema
 
 
 class FitInputError(ValueError):
@@ -136,10 +127,11 @@ class Layout:
     same order; `fields` says how to scatter them into the model's arrays.
 
     Attributes:
-        model: "kurt", "ward", "ward-duer" or "ward-gmd".
-        lobes: number of Kurt lobes (1 for Ward).
-        shared_shape: whether the lobe shape (Kurt mx, my, alpha; Ward ax, ay) is one value
-            for all three channels; weights (kd, ks, F0; rho_d, rho_s) stay per channel.
+        model: one of `slicejax.models.fit_models()`: "kurt", "ward", "ward-duer", "ward-gmd".
+        lobes: number of lobes (1 for a model without per-lobe parameters, e.g. Ward).
+        shared_shape: whether the lobe shape (the schema's `shape` parameters: Kurt mx, my,
+            alpha; Ward ax, ay) is one value for all three channels; weights and albedos
+            (kd, ks, F0; rho_d, rho_s) stay per channel.
         free_gamma: whether γ is a fitted parameter (the last entry).
         gamma_deg: γ in DEGREES when it is fixed; when free, the first start's γ only.
         names: entry names, e.g. "kd.r", "lobes[0].mx" (shared), "lobes[0].ks.g", "gamma_deg".
@@ -183,8 +175,8 @@ def layout_for(
     """The parameter layout of a fit.
 
     Args:
-        model: one of `FIT_MODELS`.
-        lobes: Kurt lobes L ≥ 1 (must be 1 for the Ward family).
+        model: one of `slicejax.models.fit_models()`.
+        lobes: lobes L ≥ 1 (must be 1 for a model without per-lobe parameters: Ward).
         shared_shape: one lobe shape for all channels (see `Layout`).
         free_gamma: fit the orientation γ.
         gamma_deg: γ in DEGREES when it is fixed (when free: the first start's γ).
@@ -192,12 +184,15 @@ def layout_for(
     Raises:
         FitInputError: unknown model, bad number of lobes, γ out of range.
     """
-    if model not in FIT_MODELS:
-        raise FitInputError(f"model = {model!r} is unknown (allowed: {', '.join(FIT_MODELS)})")
+    fittable = fit_models()
+    if model not in fittable:
+        raise FitInputError(f"model = {model!r} is unknown (allowed: {', '.join(fittable)})")
     if isinstance(lobes, bool) or not isinstance(lobes, int | np.integer) or lobes < 1:
         raise FitInputError(f"lobes = {lobes!r} must be an integer >= 1")
-    if model != "kurt" and lobes != 1:
-        raise FitInputError(f"lobes = {lobes}: the {model} model has one lobe (lobes apply to kurt only)")
+    schema = _schema(model)
+    if not schema.lobe and lobes != 1:
+        multi = ", ".join(n for n in fittable if _schema(n).lobe)
+        raise FitInputError(f"lobes = {lobes}: the {model} model has one lobe (lobes apply to {multi} only)")
     bounds = param_bounds(model)
     g = bounds["gamma_deg"]
     if not (math.isfinite(gamma_deg) and g.contains(float(gamma_deg))):
@@ -217,17 +212,15 @@ def layout_for(
             return np.full(3, add(prefix + key, key))
         return np.array([add(f"{prefix}{key}.{c}", key) for c in _CHANNELS])
 
-    fields: list[tuple[str, Any]] = []
-    if model == "kurt":
-        fields.append(("kd", _as_tuple(per_channel("", "kd", False))))
-        per_lobe = {k: [] for k in _KURT_LOBE_FIELDS}
+    # the model's top-level parameters first, then each lobe's (the material-file order)
+    fields: list[tuple[str, Any]] = [(k, _as_tuple(per_channel("", k, shared_shape and p.shape)))
+                                     for k, p in schema.top.items()]
+    if schema.lobe:
+        per_lobe = {k: [] for k in schema.lobe}
         for i in range(lobes):
-            for k in _KURT_LOBE_FIELDS:
-                per_lobe[k].append(per_channel(f"lobes[{i}].", k, shared_shape and k in _KURT_SHAPE))
+            for k, p in schema.lobe.items():
+                per_lobe[k].append(per_channel(f"lobes[{i}].", k, shared_shape and p.shape))
         fields += [(k, _as_tuple(np.stack(v))) for k, v in per_lobe.items()]
-    else:
-        for k in _WARD_FIELDS:
-            fields.append((k, _as_tuple(per_channel("", k, shared_shape and k in _WARD_SHAPE))))
     if free_gamma:
         names.append("gamma_deg")
         lo.append(-math.inf)
@@ -278,9 +271,7 @@ def model_from_physical(layout: Layout, x: Float[Array, " p"]) -> BRDF:
         gamma = x[-1] * (jnp.pi / 180.0)
     else:
         gamma = jnp.asarray(math.radians(layout.gamma_deg), x.dtype)
-    if layout.model == "kurt":
-        return Kurt(gamma=gamma, **arrays)
-    return Ward(gamma=gamma, variant=layout.model, **arrays)
+    return model_spec(layout.model)(gamma=gamma, **arrays)
 
 
 def model_from_unconstrained(layout: Layout, z: Float[Array, " p"]) -> BRDF:
@@ -426,12 +417,13 @@ def solve(layout: Layout, data: FitData, z0, max_steps: int = 400, rtol: float =
 def initial_points(layout: Layout, data: FitData, starts: int, seed: int) -> np.ndarray:
     """Seeded starting points (S, P) in unconstrained space.
 
-    Start 0 is deterministic: diffuse albedo = π × the 10th percentile of each channel
-    (the darkest samples are mostly diffuse), typical lobe values (`_TYPICAL`), γ =
-    `layout.gamma_deg`.
-    The others scale the albedo by a log-uniform factor in [1/3, 1] and draw lobe
-    parameters from `_START_RANGES`, γ uniformly in [−90°, 90°).
+    Start 0 is deterministic: diffuse albedo (`schema.ALBEDO`) = π × the 10th percentile of
+    each channel (the darkest samples are mostly diffuse), the other parameters at their
+    schema's `typical` value, γ = `layout.gamma_deg`.
+    The others scale the albedo by a log-uniform factor in [1/3, 1] and draw the other
+    parameters from their schema's `start` range, γ uniformly in [−90°, 90°).
     """
+    schema = _schema(layout.model)
     rng = np.random.default_rng(seed)
     v = np.asarray(data.values)
     kd0 = np.pi * np.percentile(v, 10, axis=0)
@@ -446,16 +438,17 @@ def initial_points(layout: Layout, data: FitData, starts: int, seed: int) -> np.
         key = parts[1] if name.startswith("lobes[") else parts[0]
         chan = _CHANNELS.index(parts[-1]) if parts[-1] in _CHANNELS else None
         lo, hi = layout.lo[j], layout.hi[j]
-        if key in ("kd", "rho_d"):
+        param = schema.params[key]
+        if param.start == ALBEDO:
             base = kd0[chan]
             vals = np.concatenate([[base], base * np.exp(rng.uniform(np.log(1 / 3), 0.0, starts - 1))])
         else:
-            kind, a, b = _START_RANGES[key]
+            kind, a, b = param.start
             if kind == "log":
                 draw = np.exp(rng.uniform(np.log(a), np.log(b), starts - 1))
             else:
                 draw = rng.uniform(a, b, starts - 1)
-            vals = np.concatenate([[_TYPICAL[key]], draw])
+            vals = np.concatenate([[param.typical], draw])
         # keep starts strictly inside the bounds, where the sigmoid is not saturated
         xs[:, j] = np.clip(vals, lo + 1e-3 * (hi - lo), hi - 1e-3 * (hi - lo))
     return np.asarray(to_unconstrained(layout, jnp.asarray(xs)))
@@ -551,18 +544,20 @@ def params_from_physical(layout: Layout, x: np.ndarray) -> tuple[dict, float]:
     x = np.asarray(x, np.float64)
     arrays = {name: x[np.asarray(idx)] for name, idx in layout.fields}
     gamma = float(x[-1]) if layout.free_gamma else layout.gamma_deg
-    if layout.model != "kurt":
-        return {k: arrays[k].tolist() for k in _WARD_FIELDS}, gamma
-    lobes = [{k: arrays[k][i].tolist() for k in _KURT_LOBE_FIELDS} for i in range(layout.lobes)]
-    return {"kd": arrays["kd"].tolist(), "lobes": lobes}, gamma
+    schema = _schema(layout.model)
+    params: dict[str, Any] = {k: arrays[k].tolist() for k in schema.top}
+    if schema.lobe:
+        params["lobes"] = [{k: arrays[k][i].tolist() for k in schema.lobe} for i in range(layout.lobes)]
+    return params, gamma
 
 
 def physical_from_params(layout: Layout, params: dict, gamma_deg: float = 0.0) -> np.ndarray:
     """Material-form params → physical vector (inverse of `params_from_physical`; shared
     entries take the first channel's value)."""
     x = np.empty(layout.size)
+    schema = _schema(layout.model)
     for name, idx in layout.fields:
-        if layout.model == "kurt" and name in _KURT_LOBE_FIELDS:
+        if schema.params[name].lobe:
             vals = np.asarray([np.broadcast_to(lobe[name], 3) for lobe in params["lobes"]], np.float64)
         else:
             vals = np.broadcast_to(np.asarray(params[name], np.float64), 3)
@@ -578,23 +573,24 @@ def canonical(layout: Layout, x: np.ndarray) -> np.ndarray:
     """The canonical one of the physically identical parameter vectors equal to x.
 
     Two symmetries make optima non-unique, and results would not compare without this:
-    Kurt lobes are exchangeable (sorted here narrowest first, by mean mx·my), and with γ
-    free, (γ, mx, my) ≡ (γ + 90°, my, mx) (and γ ≡ γ + 180°): the free γ is brought into
-    [−45°, 45°), swapping the two roughnesses of every lobe when that takes a 90° turn.
+    lobes are exchangeable (sorted here narrowest first, by the mean product of the schema's
+    `axes`, Kurt's mx·my), and with γ free, (γ, mx, my) ≡ (γ + 90°, my, mx) (and γ ≡ γ +
+    180°): the free γ is brought into [−45°, 45°), swapping the two roughnesses (`axes`) of
+    every lobe when that takes a 90° turn. A model without `axes` gets γ modulo 180° only.
     """
     params, gamma = params_from_physical(layout, x)
+    schema = _schema(layout.model)
     if layout.free_gamma:
         g180 = _wrap_deg(gamma)
-        g90 = float((g180 + 45.0) % 90.0 - 45.0)
+        g90 = float((g180 + 45.0) % 90.0 - 45.0) if schema.axes else g180
         if abs(g90 - g180) > 1.0:  # a quarter turn: the axes trade places
-            pairs = [("mx", "my")] if layout.model == "kurt" else [("ax", "ay")]
-            tables = params["lobes"] if layout.model == "kurt" else [params]
-            for t in tables:
-                for a, b in pairs:
-                    t[a], t[b] = t[b], t[a]
+            a, b = schema.axes
+            for t in params["lobes"] if schema.params[a].lobe else [params]:
+                t[a], t[b] = t[b], t[a]
         gamma = g90
-    if layout.model == "kurt" and layout.lobes > 1:
-        width = [float(np.mean(np.asarray(lb["mx"]) * np.asarray(lb["my"]))) for lb in params["lobes"]]
+    if schema.lobe and schema.axes and layout.lobes > 1:
+        a, b = schema.axes
+        width = [float(np.mean(np.asarray(lb[a]) * np.asarray(lb[b]))) for lb in params["lobes"]]
         params["lobes"] = [params["lobes"][i] for i in np.argsort(width, kind="stable")]
     return physical_from_params(layout, params, gamma)
 
@@ -658,8 +654,8 @@ def fit(
     Args:
         dirs_deg: (N, 4) direction pairs θi, φi, θv, φv, DEGREES.
         values: (N, 3) RGB values, 1/sr.
-        model: "kurt", "ward", "ward-duer" or "ward-gmd".
-        lobes: number of Kurt lobes (1..L).
+        model: one of `slicejax.models.fit_models()` ("kurt", "ward", "ward-duer", "ward-gmd").
+        lobes: number of lobes (1..L; 1 for a model without per-lobe parameters).
         shared_shape: one lobe shape (roughness, alpha) for all channels.
         free_gamma: fit the orientation γ; else it is fixed at `gamma_deg`.
         gamma_deg: fixed orientation, DEGREES (with `free_gamma`: the first start's γ).

@@ -2,7 +2,9 @@
 
 Models: `Kurt` (Kurt et al. 2010, L lobes), `Ward` (variants "ward", "ward-duer",
 "ward-gmd", one implementation), `Lambert`. Each is an `equinox.Module` evaluated at ONE
-direction pair in radians, returning RGB in 1/sr; batch with `jax.vmap`.
+direction pair in radians, returning RGB in 1/sr; batch with `jax.vmap`. Each declares its
+parameters in its own file (`SCHEMA`, see `slicejax.models.schema`) and registers its
+names there; this package imports every module in it, so a new model is one new file.
 
 `make_model(name, params, gamma_deg)` builds one from host-side per-channel parameters
 (a number means grey, i.e. the same value on all three channels); `param_bounds(name)`
@@ -11,9 +13,10 @@ gives the allowed range of each parameter, shared by the material loader and fit
 
 from __future__ import annotations
 
-import functools
+import importlib
 import math
-from collections.abc import Callable, Mapping
+import pkgutil
+from collections.abc import Mapping
 from typing import Any
 
 from slicejax._jit import device_array
@@ -24,86 +27,17 @@ from .kurt import Kurt as Kurt
 from .kurt import beckmann_d as beckmann_d
 from .kurt import half_vector_geometry as half_vector_geometry
 from .lambert import Lambert as Lambert
+from .schema import GAMMA_DEG, model_spec
+from .schema import MODELS as MODELS
+from .schema import Interval as Interval
+from .schema import Schema as Schema
+from .schema import fit_models as fit_models
+from .schema import register as register
 from .ward import WARD_VARIANTS as WARD_VARIANTS
 from .ward import Ward as Ward
 
-MODELS: dict[str, Callable[..., BRDF]] = {
-    "kurt": Kurt,
-    "ward": Ward,
-    "ward-duer": functools.partial(Ward, variant="ward-duer"),
-    "ward-gmd": functools.partial(Ward, variant="ward-gmd"),
-    "lambert": Lambert,
-}
-"""Model name (as used in files and on the CLI) -> constructor taking array fields."""
-
-
-class Interval(tuple):
-    """A closed or half-open range `(lo, hi)`; unpacks as a 2-tuple for optimisers.
-
-    Attributes:
-        lo_open: whether `lo` itself is excluded (roughnesses must be > 0).
-        hi_open: whether `hi` itself is excluded.
-    """
-
-    def __new__(cls, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False):
-        self = super().__new__(cls, (float(lo), float(hi)))
-        self.lo_open = lo_open
-        self.hi_open = hi_open
-        return self
-
-    def __getnewargs__(self):  # pickle/copy: rebuild with the open-end flags
-        return (self[0], self[1], self.lo_open, self.hi_open)
-
-    @property
-    def lo(self) -> float:
-        return self[0]
-
-    @property
-    def hi(self) -> float:
-        return self[1]
-
-    def contains(self, x: float) -> bool:
-        """Whether x lies in the range (False for NaN)."""
-        above = x > self.lo if self.lo_open else x >= self.lo
-        below = x < self.hi if self.hi_open else x <= self.hi
-        return bool(above and below)
-
-    def __str__(self) -> str:
-        return f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
-
-    def __repr__(self) -> str:
-        return f"Interval{str(self)}"
-
-
-_UNIT = Interval(0.0, 1.0)
-_WIDTH = Interval(0.0, 1.0, lo_open=True)  # 0 would make D a delta: 0/0 in the formulas
-_GAMMA_DEG = Interval(-180.0, 180.0)
-
-_KURT_LOBE = {
-    "ks": Interval(0.0, 10.0),  # ks multiplies F0 ≤ 1: dielectric lobes need ks ≫ 1
-    "F0": _UNIT,
-    "mx": _WIDTH,
-    "my": _WIDTH,
-    # BRDF Explorer's slider stops at 0.5 (Ward's sqrt); 1 is Dür's cosθi·cosθv form, so
-    # [0, 1] spans both published normalisations and leaves a fit room to choose.
-    "alpha": Interval(0.0, 1.0),
-}
-_WARD = {"rho_d": _UNIT, "rho_s": _UNIT, "ax": _WIDTH, "ay": _WIDTH}
-
-# Per-channel parameters of each model (top level); Kurt's lobe parameters sit in
-# `params["lobes"]`, a list of tables with the keys of _KURT_LOBE.
-_TOP: dict[str, dict[str, Interval]] = {
-    "kurt": {"kd": _UNIT},
-    "ward": _WARD,
-    "ward-duer": _WARD,
-    "ward-gmd": _WARD,
-    "lambert": {"kd": _UNIT},
-}
-
-
-def _check_model(name: str) -> None:
-    if name not in MODELS:
-        raise ValueError(f"model = {name!r} is unknown (allowed: {', '.join(sorted(MODELS))})")
+for _m in pkgutil.iter_modules(__path__):  # a model in a new file registers itself on import
+    importlib.import_module(f"{__name__}.{_m.name}")
 
 
 def param_bounds(model_name: str) -> dict[str, Interval]:
@@ -121,12 +55,7 @@ def param_bounds(model_name: str) -> dict[str, Interval]:
     Raises:
         ValueError: unknown model.
     """
-    _check_model(model_name)
-    bounds = dict(_TOP[model_name])
-    if model_name == "kurt":
-        bounds.update(_KURT_LOBE)
-    bounds["gamma_deg"] = _GAMMA_DEG
-    return bounds
+    return model_spec(model_name).schema.bounds()
 
 
 def _fmt(value: Any) -> str:
@@ -209,17 +138,19 @@ def normalize_params(model_name: str, params: Mapping[str, Any], prefix: str = "
     Raises:
         ValueError: one line naming the unknown model, or the key at fault and its range.
     """
-    _check_model(model_name)
-    if model_name != "kurt":
-        return _table(prefix, params, _TOP[model_name])
-    out = _table(prefix, params, _TOP["kurt"], extra=("lobes",))
-    lobe_keys = ", ".join(_KURT_LOBE)
+    schema = model_spec(model_name).schema
+    top = {k: p.bounds for k, p in schema.top.items()}
+    if not schema.lobe:
+        return _table(prefix, params, top)
+    out = _table(prefix, params, top, extra=("lobes",))
+    lobe_bounds = {k: p.bounds for k, p in schema.lobe.items()}
+    lobe_keys = ", ".join(lobe_bounds)
     if "lobes" not in params:
         raise ValueError(f"missing key {prefix}lobes (a list of lobe tables with keys {lobe_keys})")
     lobes = params["lobes"]
     if isinstance(lobes, Mapping | str) or not hasattr(lobes, "__len__") or len(lobes) == 0:
         raise ValueError(f"{prefix}lobes = {_fmt(lobes)} must be a non-empty list of lobe tables with keys {lobe_keys}")
-    out["lobes"] = [_table(f"{prefix}lobes[{i}].", lobe, _KURT_LOBE) for i, lobe in enumerate(lobes)]
+    out["lobes"] = [_table(f"{prefix}lobes[{i}].", lobe, lobe_bounds) for i, lobe in enumerate(lobes)]
     return out
 
 
@@ -241,11 +172,11 @@ def make_model(name: str, params: Mapping[str, Any], gamma_deg: float = 0.0) -> 
         ValueError: unknown model, unknown/missing parameter or value out of range.
     """
     p = normalize_params(name, params)
-    gamma = math.radians(check_range("gamma_deg", gamma_deg, _GAMMA_DEG))
-    if name == "kurt":
-        lobes = {k: device_array([lobe[k] for lobe in p["lobes"]]) for k in _KURT_LOBE}
-        return Kurt(kd=device_array(p["kd"]), gamma=gamma, **lobes)
-    return MODELS[name](**{k: device_array(v) for k, v in p.items()}, gamma=gamma)
+    gamma = math.radians(check_range("gamma_deg", gamma_deg, GAMMA_DEG))
+    spec = model_spec(name)
+    fields = {k: device_array(p[k]) for k in spec.schema.top}
+    fields.update({k: device_array([lobe[k] for lobe in p["lobes"]]) for k in spec.schema.lobe})
+    return spec(**fields, gamma=gamma)
 
 
 __all__ = [
@@ -255,11 +186,14 @@ __all__ = [
     "Interval",
     "Kurt",
     "Lambert",
+    "Schema",
     "Ward",
     "beckmann_d",
     "check_range",
+    "fit_models",
     "half_vector_geometry",
     "make_model",
     "normalize_params",
     "param_bounds",
+    "register",
 ]

@@ -4,10 +4,10 @@ shares with the Ward family (`ward.py` imports `half_vector_geometry` from here)
     f(ωi, ωv) = kd/π + Σ_l ks_l F_l(ωi·h) D_l(h) / (4 (ωi·h) [(n·ωi)(n·ωv)]^α_l)
 
 with an anisotropic Beckmann D normalised so that ∫ D(h) (h·n) dω_h = 1 and Schlick's
-Fresnel F(u) = F0 + (1 − F0)(1 − u)⁵ (see `shared/reference/models.md`).
+Fresnel F(u) = F0 + (1 − F0)(1 − u)⁵ (see docs/models.md).
 """
 
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -17,6 +17,8 @@ from jaxtyping import Array, Bool, Float
 
 from slicejax._jit import device_array
 from slicejax.brdf import BRDF, local_vectors
+
+from .schema import UNIT, WIDTH, Interval, Param, Schema, register
 
 COS_EPS = 1e-6
 """Floor for cosines (and so for H_z/2) in denominators.
@@ -132,6 +134,22 @@ class Kurt(BRDF):
         gamma: orientation of the anisotropy axis from x, radians, shape ().
     """
 
+    SCHEMA: ClassVar[Schema] = Schema(
+        {
+            "kd": Param(UNIT),
+            # ks multiplies F0 ≤ 1: dielectric lobes need ks ≫ 1
+            "ks": Param(Interval(0.0, 10.0), ("log", 0.05, 3.0), 0.5, lobe=True, weight=True),
+            "F0": Param(UNIT, ("lin", 0.05, 0.95), 0.5, lobe=True),
+            "mx": Param(WIDTH, ("log", 0.02, 0.6), 0.15, lobe=True, shape=True),
+            "my": Param(WIDTH, ("log", 0.02, 0.6), 0.15, lobe=True, shape=True),
+            # BRDF Explorer's slider stops at 0.5 (Ward's sqrt); 1 is Dür's cosθi·cosθv form, so
+            # [0, 1] spans both published normalisations and leaves a fit room to choose.
+            "alpha": Param(Interval(0.0, 1.0), ("lin", 0.05, 0.95), 0.5, lobe=True, shape=True),
+        },
+        axes=("mx", "my"),
+    )
+    """Parameters (`slicejax.models.schema`); start ranges are where real materials sit."""
+
     kd: Float[Array, "3"] = eqx.field(converter=_as_float)
     ks: Float[Array, "L 3"] = eqx.field(converter=_as_float)
     F0: Float[Array, "L 3"] = eqx.field(converter=_as_float)
@@ -162,3 +180,6 @@ class Kurt(BRDF):
         spec = self.ks * fresnel * jnp.exp(log_lobe)
         f = self.kd / jnp.pi + jnp.sum(spec, axis=-2)
         return jnp.where(g.above, f, 0.0)
+
+
+register("kurt", Kurt)

@@ -1,5 +1,7 @@
 """Lambertian BRDF, f = kd/π: the reference whose albedo is exactly kd."""
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -7,6 +9,7 @@ from jaxtyping import Array, Float
 from slicejax.brdf import BRDF, local_vectors
 
 from .kurt import _as_float
+from .schema import UNIT, Param, Schema, register
 
 
 class Lambert(BRDF):
@@ -18,6 +21,9 @@ class Lambert(BRDF):
             model has one), it has no effect because the model is isotropic.
     """
 
+    SCHEMA: ClassVar[Schema] = Schema({"kd": Param(UNIT)}, fit=False)
+    """One albedo; the diffuse reference, not offered by `slicejax.fit`."""
+
     kd: Float[Array, "3"] = eqx.field(converter=_as_float)
     gamma: Float[Array, ""] = eqx.field(converter=_as_float, default=0.0)
 
@@ -26,3 +32,6 @@ class Lambert(BRDF):
         wi, wv = local_vectors(dirs, self.gamma)
         above = (wi[2] > 0) & (wv[2] > 0)
         return jnp.where(above, self.kd / jnp.pi, 0.0)
+
+
+register("lambert", Lambert)

@@ -434,30 +434,19 @@ def _build(spec: dict):
 
 def _brdf_groups(specs, idx):
     """Stack the BRDFs of materials ``idx`` into PyTrees with a leading material axis, one
-    per structure; returns [(positions in idx, stacked BRDF)]. Kurt lobes are padded to the
-    group's largest count with ``ks = 0`` copies of the last lobe: their term is exactly 0,
-    so the values are bit-identical to the unpadded model's (x + 0.0 == x)."""
+    per structure; returns [(positions in idx, stacked BRDF)]. Models with lobes (Kurt) are
+    padded to their class's largest lobe count in the group by
+    :func:`slicejax.models.schema.pad_lobes` (weight-0 lobes: bit-identical values)."""
     import jax
     import jax.numpy as jnp
 
-    from slicejax.models.kurt import Kurt
+    from slicejax.models.schema import lobe_count, pad_lobes
 
     models = [_build(specs[i]) for i in idx]
-    L = max((m.ks.shape[0] for m in models if isinstance(m, Kurt)), default=0)
-
-    def pad(m):
-        if not isinstance(m, Kurt) or m.ks.shape[0] == L:
-            return m
-        k = L - m.ks.shape[0]
-
-        def rep(x, zero=False):
-            extra = jnp.repeat(x[-1:], k, axis=0)
-            return jnp.concatenate([x, jnp.zeros_like(extra) if zero else extra], axis=0)
-
-        return type(m)(kd=m.kd, ks=rep(m.ks, True), F0=rep(m.F0), mx=rep(m.mx), my=rep(m.my),
-                       alpha=rep(m.alpha), gamma=m.gamma)
-
-    models = [pad(m) for m in models]
+    lobes: dict[type, int] = {}
+    for m in models:
+        lobes[type(m)] = max(lobes.get(type(m), 0), lobe_count(m))
+    models = [pad_lobes(m, lobes[type(m)]) for m in models]
     groups: dict[Any, list[int]] = {}
     for j, m in enumerate(models):
         leaves, tdef = jax.tree.flatten(m)
