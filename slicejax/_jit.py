@@ -3,7 +3,7 @@
 Compiler options: XLA's CPU backend compiles the grid kernels (:mod:`slicejax.reconstruct`)
 to faster *and* quicker-to-build code with LLVM's level-1 pipeline and the classic loop
 emitters than with its defaults (``python -m slicejax.study bench``,
-studies/bench/README.md: reconstruction + MRE 0.45 -> 0.30 s, compile 4.6 -> 2.4 s on this
+studies/bench/README.md has the timings, measured on this
 project's 2-core machine). The options are CPU-only, so they are applied only when the
 default backend is the CPU; on an accelerator the function is an ordinary ``jax.jit``.
 

@@ -5,7 +5,7 @@ A BRDF is an `equinox.Module` (a PyTree) whose `__call__` takes ONE direction pa
 (no cosine factor). Batch with `jax.vmap`; stack materials of the same structure into
 one PyTree and vmap across them.
 
-Conventions (models.md): local frame n = z, tangent x (phi = 0, the anisotropy axis),
+Conventions (docs/conventions.md): local frame n = z, tangent x (phi = 0, the anisotropy axis),
 bitangent y; theta from n, phi from x counter-clockwise; both directions point away
 from the surface.
 """
@@ -45,7 +45,7 @@ class BRDF(eqx.Module):
 
 def _eval_batch(brdf: BRDF, dirs_deg: Float[Array, "n 4"]) -> Float[Array, "n 3"]:
     # Batch axis last: the model's per-channel (3,) values then batch to (3, n) arrays, and
-    # XLA's CPU loops vectorise over n rather than over 3 channels (~20 % faster).
+    # XLA's CPU loops vectorise over n rather than over 3 channels.
     rgb = jax.vmap(brdf, in_axes=1, out_axes=1)(jnp.deg2rad(dirs_deg.T))
     return rgb.T
 

@@ -14,7 +14,7 @@ DEFAULT_INTERP = "pchip"
 # Value transform of the sampler's decisions and of the reconstruction (slicejax.transform):
 # kind and offset rel (a fraction of each channel's largest intersection value). Chosen by
 # measurement (studies/compare/): log beats none on every simulated material; on noise-free
-# data the smallest offset tried (1e-6) tuned best in 3 of 4 folds and 1e-4 is within 2-8 %
+# data the smallest offset studied (1e-6) tuned best in 3 of 4 folds and 1e-4 is within 2-8 %
 # of it, but with a device noise floor of 1e-4 of the peak 1e-6 fails (61-146 % MRE) where
 # 1e-4 holds (10-32 %, studies/compare/noise_floor.txt): the offset must stay above the noise.
 TRANSFORMS = ("none", "log")

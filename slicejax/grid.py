@@ -1,4 +1,4 @@
-"""The evaluation grid (paper Sec. 6.3 and 7.1; design.md decision 5).
+"""The evaluation grid (paper Sec. 6.3 and 7.1; docs/decisions.md decision 5).
 
 theta_i, theta_v in {0, 2, ..., 80} deg and phi_i, phi_v in {0, 2, ..., 358} deg: 41 x 41 x
 180 x 180 direction pairs, 3 channels, 163,393,200 values. Arrays on the grid are laid out

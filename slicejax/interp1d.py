@@ -63,8 +63,8 @@ def _nearest_measured(m: Bool[Array, "R M"]) -> tuple[Int[Array, "R M"], Int[Arr
     """Per row, the last measured index <= j (-1 if none) and the first >= j (M if none).
 
     One scan over the columns doing both running extrema: XLA's CPU backend lowers each
-    ``lax.cummax``/``cummin`` to a tree of three reduce-windows, which takes longer to
-    compile than this loop and twice as long to run (15 against 8 ms for 720 rows of 1280).
+    ``lax.cummax``/``cummin`` to a tree of three reduce-windows, which is slower to compile
+    and to run than this one loop.
     """
     R, M = m.shape
     idx = jnp.arange(M, dtype=jnp.int32)

@@ -1,4 +1,4 @@
-"""Adaptive sampling along the slices (paper Sec. 4, Algorithms 1 and 2; design.md decision 3).
+"""Adaptive sampling along the slices (paper Sec. 4, Algorithms 1 and 2; docs/decisions.md decision 3).
 
 Shaped like an Optax transformation: :func:`init` builds a state whose ``pending`` mask holds
 the first requests (all slice intersections); :func:`step` absorbs the values measured for
@@ -8,7 +8,7 @@ samples a placement can reach, so a simulated acquisition (:func:`simulate`) run
 inside ``jit`` and ``vmap``s across materials, while the hardware runner calls the same
 :func:`step` from a host loop.
 
-Decisions (documented in docs/reconstruction.md and design.md):
+Decisions (documented in docs/reconstruction.md and docs/decisions.md):
 
 * leave-one-out (LOO) error of a sample on a slice: linear interpolation from its two
   neighbouring samples on that slice (periodic slices wrap); distance = max over channels
@@ -297,8 +297,8 @@ def _select_bisect(w, k):
     gt = valid & (bits > lo)
     eq = valid & (bits == lo)
     # ties at the threshold: the first `need` of them in index order, those below the
-    # smallest cut c with `need` of them before it (a second bisection; a cumulative sum over
-    # all U entries took 0.2 s longer to compile)
+    # smallest cut c with `need` of them before it (a second bisection: it compiles faster
+    # than a cumulative sum over all U entries)
     need = k - gt.sum()
     idx = jnp.arange(w.shape[0])
 

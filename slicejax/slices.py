@@ -1,4 +1,4 @@
-"""Slice geometry (paper Sec. 3 and 6.2; design.md decisions 1 and 2).
+"""Slice geometry (paper Sec. 3 and 6.2; docs/decisions.md decisions 1 and 2).
 
 A placement (e_s, a_s, theta_max) fixes:
 

@@ -25,7 +25,7 @@ from slicejax.models import make_model
 
 _eval = eqx.filter_jit(lambda m, d: jax.vmap(m)(d))
 
-# Ward 1992, Table 1, transcribed from models.md (ρd, ρs, αx, αy): checks the files.
+# Ward 1992, Table 1, as reproduced in SideFX Houdini's docs (ρd, ρs, αx, αy): checks the files.
 WARD_TABLE = {
     "rolled-brass": (0.10, 0.33, 0.05, 0.16),
     "rolled-aluminium": (0.10, 0.21, 0.04, 0.09),

@@ -1,4 +1,4 @@
-"""Uniform-sampling baselines (paper Sec. 7.1; design.md decision 6).
+"""Uniform-sampling baselines (paper Sec. 7.1; docs/decisions.md decision 6).
 
 - ``schemes``: the 30 uniform schemes of H hemisphere directions and their H (H + 1) / 2
   reciprocal pairs.

@@ -6,7 +6,7 @@ parameters stop changing long before 163 M. The subset mixes two draws:
 
 * `1 − specular_fraction` of the points uniform over the evaluation domain θ ∈ [0, θmax],
   φ ∈ [0°, 360°) for both directions (on the grid for dense data): the same weighting as
-  the grid MRE the project scores with (design.md decision 5);
+  the grid MRE the project scores with (docs/decisions.md decision 5);
 * `specular_fraction` (default 1/4) near the mirror configuration: the half vector within
   `h_max_deg` (15°) of the normal, uniformly on that cap's disc in (θh cos φh, θh sin φh),
   light uniform as above, view = the light reflected about the half vector. Uniform points

@@ -9,7 +9,7 @@ Where the data come from:
   (default 4096) seeded direction pairs, 3/4 uniform over θ ≤ θmax and 1/4 near the mirror
   direction (`slicejax.fit._points`); the MRE is also reported on `--holdout` (default 4096)
   seeded random nodes of the evaluation grid (the dense file's grid, else the paper's
-  2° grid), an estimate of the grid MRE (design.md decision 5) with its standard error.
+  2° grid), an estimate of the grid MRE (docs/decisions.md decision 5) with its standard error.
 """
 
 from __future__ import annotations
@@ -175,7 +175,7 @@ def _checked(path, idx, v):
 
 
 def _holdout_mre(brdf, hold) -> dict:
-    """MRE on held-out points with its standard error (design.md decision 5), percent."""
+    """MRE on held-out points with its standard error (docs/decisions.md decision 5), percent."""
     from slicejax.brdf import evaluate
 
     d, ref = hold

@@ -1,4 +1,4 @@
-"""Measurement tables (RUN.h5) and dense BRDFs (BRDF.h5). Layouts (design.md, "Files"):
+"""Measurement tables (RUN.h5) and dense BRDFs (BRDF.h5). Layouts (docs/formats.md):
 
 RUN.h5
     /samples/directions  float64 (N, 4)  theta_i, phi_i, theta_v, phi_v in degrees

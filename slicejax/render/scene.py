@@ -6,7 +6,7 @@ World frame: the camera is orthographic, looks down -z (so the direction towards
 samples x = (2c + 1)/N - 1, y = 1 - (2r + 1)/N.
 
 Every surface point carries a local frame (tangent t, bitangent b, normal n) in which the
-BRDF's direction pairs are expressed: t is the anisotropy axis, phi = 0 (models.md). On the
+BRDF's direction pairs are expressed: t is the anisotropy axis, phi = 0 (docs/conventions.md). On the
 sphere t follows the circles of latitude around the image's vertical axis, as a lathe
 would brush it; on the patch t is the image's horizontal axis.
 

@@ -105,7 +105,7 @@ class Reading:
 def canonical_pairs(directions) -> np.ndarray:
     """The physical sample of each direction pair (B, 4), degrees: phi = 0 where theta = 0,
     phi in [0, 360), then the lexicographically smaller of the pair and its reciprocal image
-    (design.md decision 1; the same choice as the slice structure's canonical ids)."""
+    (docs/decisions.md decision 1; the same choice as the slice structure's canonical ids)."""
     d = np.asarray(directions, np.float64).reshape(-1, 4).copy()
     d[:, 1] = np.where(d[:, 0] == 0, 0.0, np.mod(d[:, 1], 360.0))
     d[:, 3] = np.where(d[:, 2] == 0, 0.0, np.mod(d[:, 3], 360.0))

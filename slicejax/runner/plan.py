@@ -17,7 +17,7 @@ stretch of the chain, and each sweep in it, while that shortens the move time), 
 2-opt on the samples themselves (batches up to 1500 samples), which may cut a sweep across a
 wide gap of its slice where visiting other samples in between is faster. Directions are given in the slice's own
 coordinates (the orientation in which the device drives that sweep; reciprocal images are
-the same sample, design.md decision 1) with phi = 0 where theta = 0.
+the same sample, docs/decisions.md decision 1) with phi = 0 where theta = 0.
 
 **Naive order**: the canonical sample-id order, as ``slicejax simulate`` records a run.
 
@@ -175,7 +175,7 @@ def _slice_index(placement: Placement) -> _SliceIndex:
 def _pairs(ix: _SliceIndex, ti, pi, tv, pv) -> np.ndarray:
     """Direction pairs (N, 4) in degrees from grid indices, computed with the same
     arithmetic as the structure's canonical directions (index * quantum) so that equal
-    samples give bit-equal angles; phi = 0 where theta = 0 (design.md decision 1)."""
+    samples give bit-equal angles; phi = 0 where theta = 0 (docs/decisions.md decision 1)."""
     ti, pi, tv, pv = np.broadcast_arrays(*(np.asarray(x, np.int64) for x in (ti, pi, tv, pv)))
     pi = np.where(ti == 0, 0, pi)
     pv = np.where(tv == 0, 0, pv)

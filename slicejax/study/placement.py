@@ -21,7 +21,7 @@ Pieces:
   (write a temporary file, then rename), so a kill at any moment leaves the last complete
   state; rerunning resumes and recomputes nothing.
 
-Evaluation modes (design.md decision 5): ``full`` scores the whole grid with
+Evaluation modes (docs/decisions.md decision 5): ``full`` scores the whole grid with
 :func:`slicejax.pipeline.grid_mre`; ``subset`` scores a seeded random subset of grid points
 with :func:`slicejax.pointwise.reconstruct_at` and reports the standard error. The subset is
 the same for every cell (common random numbers), so the comparisons Eq. (3) makes between
@@ -465,8 +465,8 @@ def _simulate_lazy(geom, dirs_rad, targets, n, brdf, chunk: int):
     Same result as :func:`slicejax.sampling.simulate` with the full table: ``step`` reads
     ``values_in`` only at pending samples. Pending batches (the intersections first) are
     evaluated ``chunk`` at a time. The loop body is the only place ``step`` and the model are
-    traced, as in ``sampling.simulate`` (tracing the first step separately compiled ~25 %
-    slower here).
+    traced, as in ``sampling.simulate`` (tracing the first step separately would compile it
+    twice).
     """
     import jax
     import jax.numpy as jnp
@@ -531,11 +531,9 @@ def _cells(geom, dirs_rad, pg, ref, brdfs, targets, n, *, chunk, interp, batchin
         (mre %, se %, samples used, exhausted), each (M, B).
 
     ``batching = "map"`` runs the cells one after another inside the compiled program
-    (``lax.map``); ``"vmap"`` vectorises them. On a CPU map was faster when the sampler chose
-    between top-k and exact selection with a ``lax.cond``, which vmap turns into a select
-    running both (measured: 1.66 s vs 0.87 s CPU for one 0.7 M-sample acquisition); the
-    selection is now top-k chunks in a loop, and vmap runs each cell's loop as long as the
-    longest one's (not remeasured). On a GPU vmap's width may pay.
+    (``lax.map``); ``"vmap"`` vectorises them. map is the default: under vmap every cell's
+    loop runs as long as the longest one's, and a ``lax.cond`` in the sampler becomes a
+    select that runs both branches. On a GPU vmap's width may pay.
     """
     import jax
     from jax import lax
@@ -945,7 +943,7 @@ def placement_n0(cfg: StudyConfig) -> np.ndarray:
 
 
 def n0_of(placement) -> int:
-    """Distinct intersection samples of a placement (design.md decision 1), counted on the
+    """Distinct intersection samples of a placement (docs/decisions.md decision 1), counted on the
     intersections alone (milliseconds, where build_structure of a dense placement takes
     seconds)."""
     from slicejax.slices import _canonical_keys, elevations
