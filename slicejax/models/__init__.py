@@ -38,6 +38,7 @@ from .ward import Ward as Ward
 
 for _m in pkgutil.iter_modules(__path__):  # a model in a new file registers itself on import
     importlib.import_module(f"{__name__}.{_m.name}")
+del _m
 
 
 def param_bounds(model_name: str) -> dict[str, Interval]:

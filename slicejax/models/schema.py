@@ -20,6 +20,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import jax.numpy as jnp
+
 __all__ = [
     "ALBEDO",
     "GAMMA_DEG",
@@ -117,7 +119,7 @@ class Param:
                 raise ValueError(f"start = {self.start!r} needs ('log' | 'lin', lo < hi) and a typical value")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # hashed by identity: it holds a dict
 class Schema:
     """The parameters of a model, in the order of files, layouts and messages.
 
@@ -159,7 +161,7 @@ class Schema:
         return {**{k: p.bounds for k, p in self.params.items()}, "gamma_deg": GAMMA_DEG}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ModelSpec:
     """A registered model name: the class and its static constructor arguments.
 
@@ -233,8 +235,6 @@ def pad_lobes(model, lobes: int):
     0, so each adds exactly 0 and values stay bit-identical to the unpadded model's
     (x + 0.0 == x). A model without per-lobe parameters, or with `lobes` already, is returned
     as it is."""
-    import jax.numpy as jnp
-
     k = lobes - lobe_count(model)
     if k == 0 or not type(model).SCHEMA.lobe:
         return model
