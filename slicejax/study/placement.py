@@ -21,7 +21,7 @@ Pieces:
   (write a temporary file, then rename), so a kill at any moment leaves the last complete
   state; rerunning resumes and recomputes nothing.
 
-Evaluation modes (design.md decision 5): ``full`` scores the whole grid with
+Evaluation modes (docs/decisions.md decision 5): ``full`` scores the whole grid with
 :func:`slicejax.pipeline.grid_mre`; ``subset`` scores a seeded random subset of grid points
 with :func:`slicejax.pointwise.reconstruct_at` and reports the standard error. The subset is
 the same for every cell (common random numbers), so the comparisons Eq. (3) makes between
@@ -439,30 +439,19 @@ def _build(spec: dict):
 
 def _brdf_groups(specs, idx):
     """Stack the BRDFs of materials ``idx`` into PyTrees with a leading material axis, one
-    per structure; returns [(positions in idx, stacked BRDF)]. Kurt lobes are padded to the
-    group's largest count with ``ks = 0`` copies of the last lobe: their term is exactly 0,
-    so the values are bit-identical to the unpadded model's (x + 0.0 == x)."""
+    per structure; returns [(positions in idx, stacked BRDF)]. Models with lobes (Kurt) are
+    padded to their class's largest lobe count in the group by
+    :func:`slicejax.models.schema.pad_lobes` (weight-0 lobes: bit-identical values)."""
     import jax
     import jax.numpy as jnp
 
-    from slicejax.models.kurt import Kurt
+    from slicejax.models.schema import lobe_count, pad_lobes
 
     models = [_build(specs[i]) for i in idx]
-    L = max((m.ks.shape[0] for m in models if isinstance(m, Kurt)), default=0)
-
-    def pad(m):
-        if not isinstance(m, Kurt) or m.ks.shape[0] == L:
-            return m
-        k = L - m.ks.shape[0]
-
-        def rep(x, zero=False):
-            extra = jnp.repeat(x[-1:], k, axis=0)
-            return jnp.concatenate([x, jnp.zeros_like(extra) if zero else extra], axis=0)
-
-        return type(m)(kd=m.kd, ks=rep(m.ks, True), F0=rep(m.F0), mx=rep(m.mx), my=rep(m.my),
-                       alpha=rep(m.alpha), gamma=m.gamma)
-
-    models = [pad(m) for m in models]
+    lobes: dict[type, int] = {}
+    for m in models:
+        lobes[type(m)] = max(lobes.get(type(m), 0), lobe_count(m))
+    models = [pad_lobes(m, lobes[type(m)]) for m in models]
     groups: dict[Any, list[int]] = {}
     for j, m in enumerate(models):
         leaves, tdef = jax.tree.flatten(m)
@@ -481,8 +470,8 @@ def _simulate_lazy(geom, dirs_rad, targets, n, brdf, chunk: int):
     Same result as :func:`slicejax.sampling.simulate` with the full table: ``step`` reads
     ``values_in`` only at pending samples. Pending batches (the intersections first) are
     evaluated ``chunk`` at a time. The loop body is the only place ``step`` and the model are
-    traced, as in ``sampling.simulate`` (tracing the first step separately compiled ~25 %
-    slower here).
+    traced, as in ``sampling.simulate`` (tracing the first step separately would compile it
+    twice).
     """
     import jax
     import jax.numpy as jnp
@@ -547,11 +536,9 @@ def _cells(geom, dirs_rad, pg, ref, brdfs, targets, n, *, chunk, interp, batchin
         (mre %, se %, samples used, exhausted), each (M, B).
 
     ``batching = "map"`` runs the cells one after another inside the compiled program
-    (``lax.map``); ``"vmap"`` vectorises them. On a CPU map was faster when the sampler chose
-    between top-k and exact selection with a ``lax.cond``, which vmap turns into a select
-    running both (measured: 1.66 s vs 0.87 s CPU for one 0.7 M-sample acquisition); the
-    selection is now top-k chunks in a loop, and vmap runs each cell's loop as long as the
-    longest one's (not remeasured). On a GPU vmap's width may pay.
+    (``lax.map``); ``"vmap"`` vectorises them. map is the default: under vmap every cell's
+    loop runs as long as the longest one's, and a ``lax.cond`` in the sampler becomes a
+    select that runs both branches. On a GPU vmap's width may pay.
     """
     import jax
     from jax import lax
@@ -958,7 +945,7 @@ def placement_n0(cfg: StudyConfig) -> np.ndarray:
 
 
 def n0_of(placement) -> int:
-    """Distinct intersection samples of a placement (design.md decision 1), counted on the
+    """Distinct intersection samples of a placement (docs/decisions.md decision 1), counted on the
     intersections alone (milliseconds, where build_structure of a dense placement takes
     seconds)."""
     from slicejax.slices import _canonical_keys, elevations
