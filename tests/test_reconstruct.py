@@ -6,12 +6,12 @@ import pytest
 from test_sampling import run
 
 from slicejax import pipeline
-from slicejax import pointwise as P
 from slicejax import reconstruct as R
 from slicejax.grid import Grid
 from slicejax.io.materials import library
 from slicejax.io.reference import tabulate
 from slicejax.io.tables import PAPER_TABLE, placement_for
+from slicejax.reconstruct import pointwise as P
 from slicejax.slices import Placement
 
 SMALL = Grid(theta_step=10, phi_step=20)
@@ -72,3 +72,38 @@ def test_mre_falls_as_n_grows_on_a_smooth_kurt_material():
         s = pipeline.simulate(brdf, n, placement)
         mres.append(pipeline.grid_mre(placement, s.measured, s.values, ref, grid)[0])
     assert mres[0] > mres[1] > mres[2], mres
+
+
+def test_reconstruct_package_imports_form_no_cycle():
+    """The pointwise formula (the kernels' specification) shares only the lattice with them,
+    and no module of the package imports one that imports it back."""
+    import ast
+    from pathlib import Path
+
+    root = Path(R.__file__).parent
+    mods = {p.stem for p in root.glob("*.py")} - {"__init__"}
+    deps = {}
+    for m in mods:
+        got = set()
+        for node in ast.walk(ast.parse((root / f"{m}.py").read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module == "slicejax.reconstruct":
+                got |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("slicejax.reconstruct."):
+                got.add(node.module.split(".")[2])
+            elif isinstance(node, ast.Import):
+                got |= {a.name.split(".")[2] for a in node.names if a.name.startswith("slicejax.reconstruct.")}
+        assert got <= mods, (m, got - mods)  # nothing from the package's __init__
+        deps[m] = got
+    assert deps["pointwise"] == {"lattice"} and deps["lattice"] == set()
+    seen, done = set(), set()
+
+    def visit(m):
+        assert m not in seen - done, f"import cycle through {m}"
+        if m not in done:
+            seen.add(m)
+            for d in deps[m]:
+                visit(d)
+            done.add(m)
+
+    for m in mods:
+        visit(m)

@@ -1,4 +1,4 @@
-"""The fast grid paths of slicejax.reconstruct (cell layout, gather fallback) against the
+"""The grid kernels of slicejax.reconstruct (cell layout, gather fallback) against the
 readable point-by-point reference :func:`slicejax.reconstruct.reconstruct_points`."""
 
 import dataclasses
@@ -10,6 +10,7 @@ import pytest
 from slicejax import reconstruct as R
 from slicejax import sampling as S
 from slicejax.grid import Grid
+from slicejax.reconstruct import cells as C
 from slicejax.slices import Placement, build_structure
 
 SMALL = Grid(theta_step=10, phi_step=30)
@@ -90,22 +91,23 @@ def test_cell_path_equals_points_on_the_full_grid(hv, interp):
     assert rg.fast
     G, N = len(grid.theta), len(grid.phi)
     rng = np.random.default_rng(0)
-    cp = R._cell_prep(rg, R.slice_tables(rg, s.measured, s.values, interp))
-    B, runs, blocks, _, _, ns = R._blocks(rg)
+    sg, cg = rg.slices, rg.cells
+    cp = C._cell_prep(sg, cg, R.slice_tables(sg, s.measured, s.values, interp))
+    B, runs, blocks, _, _, ns = C._blocks(sg, cg)
     dirs, got = [], []
     for i in (ns, ns + 3, len(blocks[0]) // 2 + 5, len(blocks[0]) - 1):
         gi, b, s0, g0, g1 = (int(v[i]) for v in blocks)
-        kcell = R._block_corners(rg, cp, gi, b, s0, B) if hv else None
-        tb = R._block_tables(rg, cp, gi, b, s0, B, kcell)
-        wt = R._block_weights(rg, gi, s0, B, cp.az.dtype)
-        v = np.asarray(R._block_values(rg, tb, wt)).reshape(B, N * N, 3)[:, np.asarray(rg.cl_pos)]
+        kcell = C._block_corners(sg, cp, gi, b, s0, B) if hv else None
+        tb = C._block_factors(sg, cg, cp, gi, b, s0, B, kcell)
+        wt = C._block_weights(sg, gi, s0, B, cp.az.dtype)
+        v = np.asarray(C._block_values(cg, tb, wt)).reshape(B, N * N, 3)[:, np.asarray(cg.pos)]
         for g in range(g0, g1):
             q = rng.choice(N * N, 300, replace=False)
             got.append(v[g - s0, q])
             dirs.append(np.stack([np.full(300, grid.theta[gi]), grid.phi[q // N],
                                   np.full(300, grid.theta[g]), grid.phi[q % N]], 1))
-    _, _, rows = R._scan_blocks(rg, cp, lambda tb, wt, bl, acc: (acc, None), ())
-    row, col = (np.asarray(a) for a in R._special_values(rg, rows))
+    _, _, rows = C._scan_blocks(sg, cg, cp, lambda tb, wt, bl, acc: (acc, None), ())
+    row, col = (np.asarray(a) for a in C._special_values(sg, cg, rows))
     for g in (0, 1, 17, G - 1):  # theta_i = 0: r(phi_i, phi_v) = row[g, phi_v]
         q = rng.choice(N * N, 100, replace=False)
         got.append(row[g, q % N])
@@ -137,6 +139,6 @@ def test_grid_mre_equals_numpy_mre_of_the_dense_grid(placement):
         assert left_out == (~ok).sum()
         np.testing.assert_allclose(got, want, rtol=1e-10)
     # the gather path gives the same
-    slow = dataclasses.replace(rg, groups=())
+    slow = dataclasses.replace(rg, cells=None)
     got, _ = R.mre_from_terms(R.grid_mre_jit(slow, s.measured, s.values, jnp.asarray(ref), "pchip"))
     np.testing.assert_allclose(got, want, rtol=1e-10)

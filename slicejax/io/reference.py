@@ -6,7 +6,7 @@ Cache files live in ``$SLICEJAX_CACHE`` (default ``~/.cache/slicejax``) under ``
   [theta_i, theta_v, phi_i, phi_v, channel], the source on the grid;
 * ``<name>-<fingerprint[:16]>-<grid>-cells<a_s>-<layout>.h5``: the same prepared for the
   grid kernel of placements with azimuthal step a_s (:func:`prepared_reference`; datasets
-  ``inv``, ``inv_row``, ``n_ok``, ``n_out`` of :class:`slicejax.reconstruct.PreparedReference`;
+  ``inv``, ``inv_row``, ``n_ok``, ``n_out`` of :class:`slicejax.reconstruct.CellReference`;
   ``layout`` is :func:`slicejax.reconstruct.prepared_layout_key`, so a code change that moves
   values never meets an old file). Written by ``slicejax simulate`` only: 650 MB per
   material and a_s on the full grid.
@@ -148,4 +148,4 @@ def prepared_reference(source: Source, placement, grid: Grid = FULL_GRID, progre
                       "grid": str(grid.to_dict()), "a_s": placement.a_s, "layout": key})
         return prep
     # an aligned read-only map goes to the CPU device without a copy
-    return rec.PreparedReference(*(device_array(got[0][k]) for k in _PREPARED), True)
+    return rec.CellReference(*(device_array(got[0][k]) for k in _PREPARED))

@@ -21,7 +21,7 @@ from slicejax.brdf import evaluate
 from slicejax.defaults import DEFAULT_INTERP
 from slicejax.grid import Grid
 from slicejax.interp1d import eval_rows, prepare_rows
-from slicejax.pointwise import point_geometry, reconstruct_at_jit
+from slicejax.reconstruct.pointwise import point_geometry, reconstruct_at_jit
 from slicejax.slices import SliceStructure
 
 __all__ = [

@@ -58,7 +58,7 @@ def numpy_reconstruct_mre(structure, measured, values, ref, grid=FULL_GRID, inte
     if interp != "linear":
         raise ValueError("the NumPy baseline implements linear interpolation only")
     rg = rec.recon_geometry(structure, grid)  # index arrays only; evaluation below is NumPy
-    A = {k: np.asarray(v) for k, v in rg.__dict__.items() if isinstance(v, jax.Array)}
+    A = {k: np.asarray(v) for part in (rg.slices, rg.gather) for k, v in vars(part).items() if isinstance(v, jax.Array)}
     m = np.asarray(measured)
     v = np.asarray(values, np.float32)
 
@@ -90,7 +90,7 @@ def numpy_reconstruct_mre(structure, measured, values, ref, grid=FULL_GRID, inte
         s = np.where(h > 0, (tq - ta) / np.where(h > 0, h, 1.0), 0.0)[..., None]
         return (vv[r, a] * (1 - s) + vv[r, b] * s).astype(np.float32)
 
-    E, a_n, T = rg.e_n, rg.a_n, rg.n_targets
+    E, a_n, T = rg.slices.e_n, rg.slices.a_n, rg.slices.n_targets
     az = rows_at(A["az_u"], A["az_t"], True, A["az_targets"]).reshape(E, E, 2 * a_n * T, 3)
     C = A["swap"].shape[0]
     h = rows_at(A["h_u"], A["h_t"], False, np.broadcast_to(A["theta"], (A["h_u"].shape[0], len(A["theta"]))))

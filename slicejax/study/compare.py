@@ -543,7 +543,7 @@ def _render(cfg: CompareConfig, src, settings: dict):
     from slicejax.baselines.schemes import scheme
     from slicejax.brdf import evaluate
     from slicejax.plotting import render_figure
-    from slicejax.pointwise import point_geometry, reconstruct_at
+    from slicejax.reconstruct.pointwise import point_geometry, reconstruct_at
     from slicejax.render import compare, render_batch
 
     n = scheme(cfg.render_scheme).n

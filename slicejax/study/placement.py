@@ -23,7 +23,7 @@ Pieces:
 
 Evaluation modes (design.md decision 5): ``full`` scores the whole grid with
 :func:`slicejax.pipeline.grid_mre`; ``subset`` scores a seeded random subset of grid points
-with :func:`slicejax.pointwise.reconstruct_at` and reports the standard error. The subset is
+with :func:`slicejax.reconstruct.pointwise.reconstruct_at` and reports the standard error. The subset is
 the same for every cell (common random numbers), so the comparisons Eq. (3) makes between
 placements are far more precise than each cell's standard error suggests.
 """
@@ -551,7 +551,7 @@ def _cells(geom, dirs_rad, pg, ref, brdfs, targets, n, *, chunk, interp, batchin
     import jax
     from jax import lax
 
-    from slicejax import pointwise
+    from slicejax.reconstruct import pointwise
     from slicejax.transform import ValueTransform
 
     def one(brdf, ref_m, tg, nn):
@@ -619,7 +619,8 @@ class _StudyContext:
         if self._placement_key != (ia, ie):
             import jax.numpy as jnp
 
-            from slicejax import pointwise, sampling
+            from slicejax import sampling
+            from slicejax.reconstruct import pointwise
             from slicejax.slices import build_structure
 
             self._placement = None  # free the previous placement's arrays first

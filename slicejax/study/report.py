@@ -94,7 +94,7 @@ def per_point_cost(q_small: int = 2000, q_large: int = 8000) -> float:
     import jax
     import jax.numpy as jnp
 
-    from slicejax import pointwise
+    from slicejax.reconstruct import pointwise
     from slicejax.slices import Placement, build_structure
 
     st = build_structure(Placement(e_s=16, a_s=36))

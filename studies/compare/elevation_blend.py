@@ -17,8 +17,8 @@ from slicejax import pipeline
 from slicejax.brdf import evaluate
 from slicejax.grid import FULL_GRID
 from slicejax.io.sources import resolve
-from slicejax.pointwise import point_geometry, reconstruct_at_jit
-from slicejax.reconstruct import _brackets
+from slicejax.reconstruct.lattice import brackets
+from slicejax.reconstruct.pointwise import point_geometry, reconstruct_at_jit
 from slicejax.slices import Placement
 from slicejax.study.placement import git_commit, subset_points
 from slicejax.transform import TransformSpec, ValueTransform
@@ -36,8 +36,8 @@ dirs = subset_points(FULL_GRID, 100_000, 7)
 pl, n = Placement(16.0, 36.0), 8911
 st = pipeline.structure_for(pl)
 pg = point_geometry(st, dirs)
-_, z = _brackets(dirs[:, 0], st.elev)
-_, w = _brackets(dirs[:, 2], st.elev)
+_, z = brackets(dirs[:, 0], st.elev)
+_, w = brackets(dirs[:, 2], st.elev)
 pg_diag = dataclasses.replace(pg, w_sub=jnp.asarray(diagonal_weights(z, w), pg.w_sub.dtype))
 print(f"# MRE % on 100,000 seeded grid nodes, n = {n}, e_s = 16, a_s = 36, PCHIP; commit {git_commit()}")
 print("material | transform | bilinear (as built) | diagonal triangulation")

@@ -14,7 +14,7 @@ from slicejax.brdf import evaluate
 from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL
 from slicejax.io.sources import resolve
 from slicejax.io.tables import PAPER_TABLE, placement_for
-from slicejax.pointwise import point_geometry, reconstruct_at_jit
+from slicejax.reconstruct.pointwise import point_geometry, reconstruct_at_jit
 from slicejax.slices import Placement
 from slicejax.transform import TransformSpec
 

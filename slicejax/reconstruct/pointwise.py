@@ -1,10 +1,11 @@
-"""Reconstruction at arbitrary direction pairs (the formula of :mod:`slicejax.reconstruct`
-evaluated term by term, all 32 slice values and 16 corners of every point).
+"""Reconstruction at arbitrary direction pairs: the formula of :mod:`slicejax.reconstruct`
+evaluated term by term, all 32 slice values and 16 corners of every point.
 
 :func:`point_geometry` precomputes, on the host, which slices, cells and weights each query
-point uses; :func:`reconstruct_at` is pure and jit/vmap-able over states. This is both the
-readable reference the grid path is tested against and the evaluator of the placement
-study's subset mode (MRE on a seeded random subset of grid points).
+point uses; :func:`reconstruct_at` is pure and jit/vmap-able over states. This is the
+specification the grid kernels (:mod:`.gather`, :mod:`.cells`) are tested against, and the
+evaluator of the placement study's subset mode (MRE on a seeded random subset of grid
+points). It shares only the slice lattice (:mod:`.lattice`) with them.
 """
 
 from __future__ import annotations
@@ -18,10 +19,11 @@ from jaxtyping import Array, Bool, Float, Int
 from slicejax._jit import device_array
 from slicejax.defaults import DEFAULT_INTERP
 from slicejax.interp1d import eval_rows, prepare_rows
+from slicejax.reconstruct.lattice import brackets, collapse, lattice_cells, point_lut
 from slicejax.slices import SliceStructure
 from slicejax.transform import ValueTransform
 
-__all__ = ["PointGeometry", "point_geometry", "reconstruct_at", "reconstruct_at_jit"]
+__all__ = ["PointGeometry", "point_geometry", "reconstruct_at", "reconstruct_at_jit", "reconstruct_points"]
 
 
 class PointGeometry(eqx.Module):
@@ -54,16 +56,14 @@ class PointGeometry(eqx.Module):
 
 def point_geometry(structure: SliceStructure, dirs_deg) -> PointGeometry:
     """Host-side precomputation for query direction pairs (Q, 4) in degrees."""
-    from slicejax.reconstruct import _brackets, _cells, _collapse, _point_lut
-
     p = structure.placement
     elev = structure.elev
     E, a_n = len(elev), p.a_n
     d = np.asarray(dirs_deg, np.float64).reshape(-1, 4)
-    a, z = _brackets(d[:, 0], elev)
-    b, w = _brackets(d[:, 2], elev)
-    phi_i, phi_v = _collapse(d[:, 0], d[:, 1], d[:, 2], d[:, 3])
-    k, t_ax, m, t_dg, y, x, corners = _cells(phi_i, phi_v, p.a_s, _point_lut(structure))
+    a, z = brackets(d[:, 0], elev)
+    b, w = brackets(d[:, 2], elev)
+    phi_i, phi_v = collapse(d[:, 0], d[:, 1], d[:, 2], d[:, 3])
+    k, t_ax, m, t_dg, y, x, corners = lattice_cells(phi_i, phi_v, p.a_s, point_lut(structure))
     subs = [(da, db) for da in (0, 1) for db in (0, 1)]
     w_sub = np.stack([(z if da else 1 - z) * (w if db else 1 - w) for da, db in subs])
     rows_ax = np.stack([[((a + da) * E + b + db) * 2 * a_n + k[j] for j in (0, 1)] for da, db in subs])
@@ -162,3 +162,12 @@ def _reconstruct_at(pg: PointGeometry, measured, values, interp: str):
 
 
 reconstruct_at_jit = jax.jit(reconstruct_at, static_argnames=("interp",))
+
+
+def reconstruct_points(
+    structure: SliceStructure, measured, values, dirs_deg, interp: str = DEFAULT_INTERP,
+    transform: ValueTransform | None = None,
+) -> np.ndarray:
+    """Reconstruction at arbitrary direction pairs (N, 4) in degrees, on the host: (N, 3)."""
+    pg = point_geometry(structure, dirs_deg)
+    return np.asarray(reconstruct_at_jit(pg, jnp.asarray(measured), jnp.asarray(values), interp, transform))
