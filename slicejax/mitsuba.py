@@ -1,0 +1,226 @@
+"""Mitsuba 3 interop: a dense BRDF.h5 as a Mitsuba BSDF plugin, and tabulation of any
+source into a BRDF.h5.
+
+After ``mi.set_variant("scalar_rgb")`` (or ``"llvm_ad_rgb"``, any ``*_rgb`` variant) and
+:func:`register`, ``mi.load_dict({"type": "slicejax", "filename": "brdf.h5"})`` is a BSDF
+whose ``eval`` is the table's value times cos theta_o (docs/mitsuba.md).
+
+Frame: Mitsuba's local shading frame is slicejax's (n = z, tangent s = x = phi 0, the
+anisotropy axis, bitangent t = y), and ``si.wi`` is slicejax's (theta_i, phi_i), ``wo`` its
+(theta_v, phi_v): the reading under which Mitsuba's ``measured`` plugin and slicejax's RGL
+reader agree (tests/test_measured.py). Lookup is :class:`slicejax.render.lookup.GridBRDF`'s
+multilinear interpolation, written in Dr.Jit so it traces into vectorised variants.
+Sampling is cosine-weighted over the upper hemisphere.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["PLUGIN", "register", "load_table", "resolve_any", "tabulate_source", "tabulate_cmd"]
+
+PLUGIN = "slicejax"
+_RAD2DEG = 180.0 / math.pi
+
+
+def load_table(path):
+    """The (table, grid) of a BRDF.h5, validated (:func:`slicejax.io.runs.read_brdf`)."""
+    from slicejax.io.runs import read_brdf
+
+    table, grid, _ = read_brdf(path)
+    if len(grid.theta) < 2:
+        raise ValueError(f"{path}: the grid needs at least two elevations")
+    return np.ascontiguousarray(table, np.float32), grid
+
+
+def _bsdf_class(mi, dr):
+    """The plugin class for the variant set now (Mitsuba classes are per variant)."""
+    scalar = mi.variant().startswith("scalar")
+
+    class SlicejaxBSDF(mi.BSDF):
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            if "filename" not in props:
+                raise ValueError("slicejax BSDF: the 'filename' property (a BRDF.h5) is required")
+            self.filename = str(props["filename"])
+            # swap: si.wi is (theta_v, phi_v), so a Mitsuba render puts the light at theta_i
+            self.swap = bool(props["swap"]) if "swap" in props else False
+            table, grid = load_table(Path(self.filename))
+            self.grid = grid
+            self._G, self._P = table.shape[0], table.shape[2]
+            self._ts, self._ps = float(grid.theta_step), float(grid.phi_step)
+            flat = table.reshape(-1)
+            if flat.size >= 2**32:
+                raise ValueError(f"{self.filename}: {flat.size} values exceed 32-bit indexing")
+            # scalar variants index NumPy per call; vectorised ones gather from one JIT array
+            self._table = flat if scalar else mi.Float(flat)
+            self.m_flags = (mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
+                            | mi.BSDFFlags.Anisotropic)
+            self.m_components = [self.m_flags]
+
+        def _angles(self, w):
+            """(theta, phi) in degrees of a local unit vector; phi in [0, 360)."""
+            theta = dr.atan2(dr.sqrt(dr.square(w.x) + dr.square(w.y)), w.z) * _RAD2DEG
+            phi = dr.atan2(w.y, w.x) * _RAD2DEG
+            return theta, dr.select(phi < 0, phi + 360.0, phi)
+
+        def _gather(self, idx, active):
+            if scalar:
+                return float(self._table[int(idx)])
+            return dr.gather(mi.Float, self._table, idx, active)
+
+        def lookup(self, wi, wo, active=True):
+            """The table's RGB value in 1/sr at the pair (wi, wo), no cosine: GridBRDF's
+            interpolation (theta clamped to [0, theta_max], phi periodic)."""
+            if self.swap:
+                wi, wo = wo, wi
+            G, P = self._G, self._P
+            t_i, p_i = self._angles(wi)
+            t_v, p_v = self._angles(wo)
+            ti = dr.clip(t_i / self._ts, 0.0, G - 1.0)
+            tv = dr.clip(t_v / self._ts, 0.0, G - 1.0)
+            pi = p_i / self._ps
+            pv = p_v / self._ps
+            # the last theta cell's left corner is G-2, so theta_max weighs the last row by 1
+            i0 = dr.minimum(dr.floor(ti), G - 2.0)
+            v0 = dr.minimum(dr.floor(tv), G - 2.0)
+            p0 = dr.floor(pi)
+            q0 = dr.floor(pv)
+            fi, fv, fp, fq = ti - i0, tv - v0, pi - p0, pv - q0
+            i0, v0, p0, q0 = (mi.UInt32(x) for x in (i0, v0, p0, q0))
+            out = [0.0, 0.0, 0.0]
+            for c in range(16):
+                bi, bv, bp, bq = (c >> 3) & 1, (c >> 2) & 1, (c >> 1) & 1, c & 1
+                w = ((fi if bi else 1 - fi) * (fv if bv else 1 - fv)
+                     * (fp if bp else 1 - fp) * (fq if bq else 1 - fq))
+                base = ((((i0 + bi) * G + (v0 + bv)) * P + (p0 + bp) % P) * P + (q0 + bq) % P) * 3
+                for ch in range(3):
+                    out[ch] = out[ch] + w * self._gather(base + ch, active)
+            return mi.Color3f(out[0], out[1], out[2])
+
+        def _active(self, ctx, si, wo, active):
+            ok = (mi.Frame3f.cos_theta(si.wi) > 0) & (mi.Frame3f.cos_theta(wo) > 0)
+            return ok & active & ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 0)
+
+        def eval(self, ctx, si, wo, active=True):
+            ok = self._active(ctx, si, wo, active)
+            value = self.lookup(si.wi, wo, ok) * mi.Frame3f.cos_theta(wo)
+            return dr.select(ok, value, 0.0)
+
+        def pdf(self, ctx, si, wo, active=True):
+            ok = self._active(ctx, si, wo, active)
+            return dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            return self.eval(ctx, si, wo, active), self.pdf(ctx, si, wo, active)
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            bs = dr.zeros(mi.BSDFSample3f)
+            wo = mi.warp.square_to_cosine_hemisphere(sample2)
+            ok = self._active(ctx, si, wo, active)
+            bs.wo = wo
+            bs.pdf = dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
+            bs.eta = 1.0
+            bs.sampled_type = mi.UInt32(+mi.BSDFFlags.GlossyReflection)
+            bs.sampled_component = mi.UInt32(0)
+            # f cos / pdf with pdf = cos / pi
+            value = self.lookup(si.wi, wo, ok) * math.pi
+            return bs, dr.select(ok & (bs.pdf > 0), value, 0.0)
+
+        def traverse(self, callback):
+            pass
+
+        def parameters_changed(self, keys):
+            pass
+
+        def to_string(self):
+            g = self.grid
+            return (f"SlicejaxBSDF[filename={self.filename!r}, theta_step={g.theta_step:g}, "
+                    f"phi_step={g.phi_step:g}, theta_max={g.theta_max:g}, swap={self.swap}]")
+
+    return SlicejaxBSDF
+
+
+def register(name: str = PLUGIN):
+    """Register the plugin under ``name`` for the Mitsuba variant set now (call after
+    ``mi.set_variant``, once per variant). Returns the plugin class."""
+    import drjit as dr
+    import mitsuba as mi
+
+    variant = mi.variant()
+    if variant is None:
+        raise RuntimeError("set a Mitsuba variant first (mi.set_variant('scalar_rgb'))")
+    if not variant.endswith("_rgb"):
+        raise RuntimeError(f"the slicejax plugin needs an RGB variant (*_rgb), not {variant!r}")
+    cls = _bsdf_class(mi, dr)
+    mi.register_bsdf(name, lambda props: cls(props))
+    return cls
+
+
+# -- tabulation ---------------------------------------------------------------------------
+
+
+def resolve_any(spec: str):
+    """A :class:`slicejax.io.sources.Source` from what a user names: a library material or
+    material .toml, a measured RGL .bsdf, a FIT.h5 or a BRDF.h5 (by its format
+    attribute)."""
+    from slicejax.io.sources import Source, SourceError, _sha256, resolve
+
+    p = Path(spec)
+    if p.suffix.lower() == ".bsdf":
+        return resolve(bsdf=spec)
+    if p.suffix.lower() in (".h5", ".hdf5") and p.is_file():
+        from slicejax.fit.io import FitFormatError, input_kind
+
+        try:
+            kind = input_kind(p)
+        except FitFormatError:
+            kind = None
+        if kind == "brdf":
+            from slicejax.io.runs import RunFormatError
+            from slicejax.render.lookup import grid_brdf
+
+            try:
+                table, grid = load_table(p)
+            except (RunFormatError, ValueError) as e:
+                raise SourceError(str(e)) from None
+            return Source(p.stem, "brdf", grid_brdf(table, grid), _sha256(p), str(p))
+    return resolve(material=spec)
+
+
+def tabulate_source(spec, out, grid=None, progress: bool = False) -> Path:
+    """Tabulate a source (:func:`resolve_any`, or a Source) on ``grid`` (default the full
+    evaluation grid) and write it as a BRDF.h5 at ``out``. Returns the path written."""
+    from slicejax.grid import FULL_GRID
+    from slicejax.io.reference import tabulate
+    from slicejax.io.runs import write_brdf
+    from slicejax.io.sources import Source
+
+    grid = FULL_GRID if grid is None else grid
+    src = spec if isinstance(spec, Source) else resolve_any(str(spec))
+    table = tabulate(src.brdf, grid, progress=progress)
+    attrs = {"source": src.name, "source_kind": src.kind, "source_path": src.path,
+             "source_fingerprint": src.fingerprint, "tabulated": True}
+    return write_brdf(out, table, grid, attrs)
+
+
+def tabulate_cmd(args) -> int:
+    """``slicejax tabulate SRC --out BRDF.h5 [--theta-step D] [--phi-step D] [--theta-max D]``.
+    Bad input raises the CLI's one-line errors (SourceError, RunFormatError, OneLineError)."""
+    from slicejax.errors import OneLineError
+    from slicejax.grid import Grid
+    from slicejax.io.files import check_output
+
+    try:
+        grid = Grid(args.theta_step, args.phi_step, args.theta_max)
+    except ValueError as e:
+        raise OneLineError(f"--theta-step/--phi-step/--theta-max: {e}") from None
+    check_output(args.out, inputs=(args.src,), name="--out")
+    path = tabulate_source(args.src, args.out, grid, progress=not getattr(args, "quiet", False))
+    print(f"wrote {path} ({grid.size:,} values, {grid.theta_step:g} x {grid.phi_step:g} deg, "
+          f"theta_max {grid.theta_max:g})", file=sys.stderr)
+    return 0

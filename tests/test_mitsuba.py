@@ -1,0 +1,204 @@
+"""The Mitsuba 3 plugin (slicejax.mitsuba) against slicejax's own lookup and against
+Mitsuba's `measured` plugin, and tabulation of sources into BRDF.h5 files.
+
+The plugin's `eval / cos θo` must be :class:`slicejax.render.lookup.GridBRDF` at the same
+direction pair (si.wi = (θi, φi), wo = (θv, φv), local frames equal), on a random
+anisotropic table so that every index and the azimuth convention matter. A measured RGL
+file tabulated on a coarse grid and rendered through the plugin must match Mitsuba's
+`measured` plugin on the same file where the table covers the pixels' directions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import RGL_DIR
+
+from slicejax.brdf import evaluate
+from slicejax.grid import Grid
+from slicejax.io.runs import read_brdf, write_brdf
+from slicejax.render.lookup import grid_brdf
+
+mi = pytest.importorskip("mitsuba", reason="Mitsuba 3 (pip install mitsuba==3.9.1) is the reference")
+dr = pytest.importorskip("drjit")
+sjm = pytest.importorskip("slicejax.mitsuba")
+
+GRID = Grid(10.0, 30.0, 80.0)  # coarse and anisotropic-capable: 9 x 9 x 12 x 12 x 3
+RGL_FILE = RGL_DIR / "satin_purple_rgb.bsdf"
+
+
+def _vec(theta, phi):
+    st = np.sin(theta)
+    return np.stack([st * np.cos(phi), st * np.sin(phi), np.cos(theta)], axis=-1)
+
+
+@pytest.fixture(scope="module")
+def random_table(tmp_path_factory) -> Path:
+    rng = np.random.default_rng(19)
+    table = rng.uniform(0.1, 1.0, GRID.shape).astype(np.float32)
+    return write_brdf(tmp_path_factory.mktemp("mi") / "random.h5", table, GRID, {"source": "random"})
+
+
+@pytest.fixture()
+def scalar():
+    mi.set_variant("scalar_rgb")
+    sjm.register()
+    return mi
+
+
+def _pairs(n: int, seed: int = 3) -> np.ndarray:
+    """(n, 4) direction pairs in degrees, theta up to 89 (beyond the table's 80: clamped)."""
+    rng = np.random.default_rng(seed)
+    t = rng.uniform(0.5, 89.0, (n, 2))
+    p = rng.uniform(-180.0, 360.0, (n, 2))
+    return np.stack([t[:, 0], p[:, 0], t[:, 1], p[:, 1]], axis=1)
+
+
+def _eval_scalar(bsdf, dirs: np.ndarray, swap: bool = False):
+    ctx, si = mi.BSDFContext(), mi.SurfaceInteraction3f()
+    r = np.deg2rad(dirs)
+    wi, wo = _vec(r[:, 0], r[:, 1]), _vec(r[:, 2], r[:, 3])
+    if swap:
+        wi, wo = wo, wi
+    out = np.empty((len(dirs), 3))
+    pdf = np.empty(len(dirs))
+    for k in range(len(dirs)):
+        si.wi = mi.Vector3f(*wi[k])
+        w = mi.Vector3f(*wo[k])
+        v, p = bsdf.eval_pdf(ctx, si, w)
+        out[k] = (v[0], v[1], v[2])
+        pdf[k] = p
+    return out, pdf, wo
+
+
+@pytest.mark.parametrize("swap", [False, True])
+def test_eval_equals_slicejax_lookup(scalar, random_table: Path, swap: bool):
+    table, grid, _ = read_brdf(random_table)
+    ours = evaluate(grid_brdf(table, grid), _pairs(2000))
+    bsdf = mi.load_dict({"type": "slicejax", "filename": str(random_table), "swap": swap})
+    raw, pdf, wo = _eval_scalar(bsdf, _pairs(2000), swap=swap)
+    cos_o = wo[:, 2:3]
+    np.testing.assert_allclose(raw / cos_o, ours, rtol=5e-6, atol=0)  # float32 vectors in Mitsuba: ~6e-7 seen
+    np.testing.assert_allclose(pdf, wo[:, 2] / np.pi, rtol=1e-5)
+
+
+def test_below_horizon_and_sample(scalar, random_table: Path):
+    bsdf = mi.load_dict({"type": "slicejax", "filename": str(random_table)})
+    ctx, si = mi.BSDFContext(), mi.SurfaceInteraction3f()
+    si.wi = mi.Vector3f(0.6, 0.0, 0.8)
+    assert np.allclose(bsdf.eval(ctx, si, mi.Vector3f(0.0, 0.6, -0.8)), 0.0)
+    assert bsdf.pdf(ctx, si, mi.Vector3f(0.0, 0.6, -0.8)) == 0.0
+    rng = np.random.default_rng(5)
+    for u in rng.uniform(0, 1, (50, 2)):
+        bs, weight = bsdf.sample(ctx, si, 0.5, mi.Point2f(*u))
+        assert bs.wo.z > 0 and bs.pdf > 0
+        value, pdf = bsdf.eval_pdf(ctx, si, bs.wo)
+        np.testing.assert_allclose(np.array(weight), np.array(value) / pdf, rtol=1e-5)
+        np.testing.assert_allclose(pdf, bs.pdf, rtol=1e-6)
+    si.wi = mi.Vector3f(0.6, 0.0, -0.8)  # seen from below: nothing
+    bs, weight = bsdf.sample(ctx, si, 0.5, mi.Point2f(0.3, 0.4))
+    assert np.allclose(weight, 0.0)
+
+
+def test_bad_file(scalar, tmp_path: Path):
+    # Mitsuba re-raises the plugin's RunFormatError as a RuntimeError carrying its message
+    with pytest.raises(RuntimeError, match="missing.h5: no such file"):
+        mi.load_dict({"type": "slicejax", "filename": str(tmp_path / "missing.h5")})
+
+
+def _llvm_works() -> bool:
+    """Whether Dr.Jit's LLVM backend compiles here (LLVM 15's x86 backend cannot lower the
+    fminimum/fmaximum Dr.Jit emits, and aborts the process): probed in a subprocess."""
+    code = ("import mitsuba as mi, drjit as dr; mi.set_variant('llvm_ad_rgb'); "
+            "x = dr.maximum(mi.Float([1, 2]), 1.5) + dr.atan2(mi.Float([1.0]), mi.Float([2.0])); dr.eval(x)")
+    try:
+        return subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+def test_llvm_variant_matches_scalar(random_table: Path):
+    if "llvm_ad_rgb" not in mi.variants() or not _llvm_works():
+        pytest.skip("Mitsuba's llvm_ad_rgb variant does not run on this machine's LLVM")
+    dirs = _pairs(500, seed=7)
+    mi.set_variant("scalar_rgb")
+    sjm.register()
+    ref, _, _ = _eval_scalar(mi.load_dict({"type": "slicejax", "filename": str(random_table)}), dirs)
+    try:
+        mi.set_variant("llvm_ad_rgb")
+        sjm.register()
+        bsdf = mi.load_dict({"type": "slicejax", "filename": str(random_table)})
+        r = np.deg2rad(dirs)
+        si = dr.zeros(mi.SurfaceInteraction3f, len(dirs))
+        si.wi = mi.Vector3f(_vec(r[:, 0], r[:, 1]).T.astype(np.float32))
+        wo = mi.Vector3f(_vec(r[:, 2], r[:, 3]).T.astype(np.float32))
+        got = np.array(bsdf.eval(mi.BSDFContext(), si, wo)).reshape(3, -1).T
+    finally:
+        mi.set_variant("scalar_rgb")
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=0)
+
+
+# -- tabulation ---------------------------------------------------------------------------
+
+
+def test_tabulate_brdf_h5_round_trip(random_table: Path, tmp_path: Path):
+    out = sjm.tabulate_source(str(random_table), tmp_path / "again.h5", GRID)
+    a, ga, _ = read_brdf(random_table)
+    b, gb, attrs = read_brdf(out)
+    assert ga == gb and attrs["source"] == "random" and attrs["source_kind"] == "brdf"
+    np.testing.assert_allclose(b, a, rtol=1e-5)
+
+
+def test_tabulate_cmd_material(tmp_path: Path, capsys):
+    args = argparse.Namespace(src="kurt-purple-satin", out=str(tmp_path / "satin.h5"),
+                              theta_step=20.0, phi_step=60.0, theta_max=80.0, quiet=True)
+    assert sjm.tabulate_cmd(args) == 0
+    table, grid, attrs = read_brdf(tmp_path / "satin.h5")
+    assert grid == Grid(20.0, 60.0, 80.0) and table.shape == (5, 5, 6, 6, 3)
+    assert attrs["source"] == "kurt-purple-satin" and attrs["source_kind"] == "material"
+    assert (table > 0).any()
+    assert "wrote" in capsys.readouterr().err
+
+
+def test_tabulate_unknown_source(tmp_path: Path):
+    from slicejax.io.sources import SourceError
+
+    with pytest.raises(SourceError, match="not in the library"):
+        sjm.tabulate_source("no-such-material", tmp_path / "x.h5", GRID)
+
+
+# -- rendering ----------------------------------------------------------------------------
+
+
+def _covered(size: int, theta_deg: float) -> np.ndarray:
+    """(size, size) pixels whose view and light elevations are below theta_deg, so the
+    directions of all their rays lie within the table (theta_max 80, clamped beyond)."""
+    from slicejax.render.scene import default_lights
+
+    c = (2 * np.arange(size) + 1) / size - 1
+    x, y = np.meshgrid(c, -c)
+    r2 = x * x + y * y
+    n = np.stack([x, y, np.sqrt(np.clip(1 - r2, 0, 1))], axis=-1)
+    to_l = np.asarray(default_lights("point").position)[0] - n
+    to_l /= np.linalg.norm(to_l, axis=-1, keepdims=True)
+    cut = np.cos(np.deg2rad(theta_deg))
+    return (r2 < 1 - cut**2) & ((n * to_l).sum(-1) > cut)
+
+
+@pytest.mark.skipif(not RGL_FILE.is_file(), reason=f"{RGL_FILE} is not there")
+def test_render_matches_measured_plugin(tmp_path: Path):
+    from slicejax.render.mitsuba_render import render_sphere
+
+    h5 = sjm.tabulate_source(str(RGL_FILE), tmp_path / "satin.h5", Grid(5.0, 10.0, 80.0))
+    size, spp, seed = 32, 4, 1
+    ours = render_sphere({"type": "slicejax", "filename": str(h5)}, size, spp, seed, variant="scalar_rgb")
+    ref = render_sphere({"type": "measured", "filename": str(RGL_FILE)}, size, spp, seed, variant="scalar_rgb")
+    mask = _covered(size, 75.0)
+    assert mask.sum() > 400 and (ref[mask] > 0).all()
+    rel = np.abs(ours - ref)[mask] / ref[mask]
+    assert rel.mean() < 0.02, f"mean relative pixel error {rel.mean():.4f}"
