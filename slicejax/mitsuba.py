@@ -10,7 +10,8 @@ anisotropy axis, bitangent t = y), and ``si.wi`` is slicejax's (theta_i, phi_i),
 (theta_v, phi_v): the reading under which Mitsuba's ``measured`` plugin and slicejax's RGL
 reader agree (tests/test_measured.py). Lookup is :class:`slicejax.render.lookup.GridBRDF`'s
 multilinear interpolation, written in Dr.Jit so it traces into vectorised variants.
-Sampling is cosine-weighted over the upper hemisphere.
+Sampling draws from tabulated distributions of the table over cells of directions
+(:func:`sampling_tables`); ``"sampling": "cosine"`` draws cosine-weighted instead.
 """
 
 from __future__ import annotations
@@ -37,6 +38,48 @@ def load_table(path):
     return np.ascontiguousarray(table, np.float32), grid
 
 
+def sampling_tables(table: np.ndarray, grid, swap: bool = False):
+    """Importance-sampling tables of a BRDF table: for every grid node of the conditioning
+    direction (theta_i, phi_i; with ``swap`` theta_v, phi_v), a distribution over the cells
+    of the other direction proportional to the cell's mean channel-averaged value times its
+    integral of cos theta d omega. Cells span neighbouring grid nodes (phi periodic) plus,
+    when theta_max < 90, one ring [theta_max, 90] holding the values at theta_max (the
+    lookup's clamp). Within a cell directions are drawn cosine-weighted, so the pdf there is
+    ``q[node, cell] * cos theta``.
+
+    Returns (cdf, q, sin2_edges): cdf and q float32 (nodes, cells), flattened per node in
+    (theta cell, phi cell) order; sin2_edges float64 (theta cells + 1,) the cells' sin^2
+    theta bounds.
+    """
+    G, P = table.shape[0], table.shape[2]
+    edges = list(np.asarray(grid.theta, np.float64))
+    if grid.theta_max < 90.0:
+        edges.append(90.0)
+    s2 = np.sin(np.deg2rad(np.asarray(edges))) ** 2
+    K = len(edges) - 1
+    cos_measure = np.repeat(0.5 * np.deg2rad(grid.phi_step) * np.diff(s2), P)  # per cell: integral of cos
+    cdf = np.empty((G * P, K * P), np.float32)
+    q = np.empty((G * P, K * P), np.float32)
+    for g in range(G):  # one conditioning elevation at a time: peak memory ~ the outputs
+        slab = table[:, g] if swap else table[g]  # (theta, phi_i, phi_v, 3) of the other theta
+        # lum[p_cond, t, p]: the channel mean of the other direction's values
+        lum = (slab.mean(-1, dtype=np.float64).transpose(2, 0, 1) if swap
+               else slab.mean(-1, dtype=np.float64).transpose(1, 0, 2))
+        if K == G:  # the ring beyond theta_max holds the values at theta_max
+            lum = np.concatenate([lum, lum[:, -1:]], axis=1)
+        nxt = np.roll(lum, -1, axis=2)
+        mean = 0.25 * (lum[:, :-1] + lum[:, 1:] + nxt[:, :-1] + nxt[:, 1:])  # (P, K, P)
+        w = mean.reshape(P, -1) * cos_measure
+        total = w.sum(1, keepdims=True)
+        w = np.where(total > 0, w, cos_measure)  # an all-zero node: cosine sampling
+        pmf = w / w.sum(1, keepdims=True)
+        c = np.cumsum(pmf, axis=1)
+        c[:, -1] = 1.0
+        cdf[g * P:(g + 1) * P] = c
+        q[g * P:(g + 1) * P] = pmf / cos_measure
+    return cdf, q, s2
+
+
 def _bsdf_class(mi, dr):
     """The plugin class for the variant set now (Mitsuba classes are per variant)."""
     scalar = mi.variant().startswith("scalar")
@@ -58,6 +101,16 @@ def _bsdf_class(mi, dr):
                 raise ValueError(f"{self.filename}: {flat.size} values exceed 32-bit indexing")
             # scalar variants index NumPy per call; vectorised ones gather from one JIT array
             self._table = flat if scalar else mi.Float(flat)
+            self.sampling = str(props["sampling"]) if "sampling" in props else "importance"
+            if self.sampling not in ("importance", "cosine"):
+                raise ValueError(f"slicejax BSDF: sampling = {self.sampling!r}; expected 'importance' or 'cosine'")
+            if self.sampling == "importance":
+                cdf, q, s2 = sampling_tables(table, grid, self.swap)
+                self._M = cdf.shape[1]
+                self._K = len(s2) - 1
+                self._cdf, self._q, self._s2 = ((cdf.reshape(-1), q.reshape(-1), s2) if scalar else
+                                                (mi.Float(cdf.reshape(-1)), mi.Float(q.reshape(-1)),
+                                                 mi.Float(s2.astype(np.float32))))
             self.m_flags = (mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
                             | mi.BSDFFlags.Anisotropic)
             self.m_components = [self.m_flags]
@@ -68,10 +121,63 @@ def _bsdf_class(mi, dr):
             phi = dr.atan2(w.y, w.x) * _RAD2DEG
             return theta, dr.select(phi < 0, phi + 360.0, phi)
 
-        def _gather(self, idx, active):
+        def _gather(self, idx, active, source=None):
+            source = self._table if source is None else source
             if scalar:
-                return float(self._table[int(idx)])
-            return dr.gather(mi.Float, self._table, idx, active)
+                return float(source[int(idx)])
+            return dr.gather(mi.Float, source, idx, active)
+
+        def _nodes(self, wi):
+            """The four grid nodes of the conditioning direction wi with their lookup
+            weights: [(node index, weight)], node = theta node * P + phi node."""
+            G, P = self._G, self._P
+            t, p = self._angles(wi)
+            ti = dr.clip(t / self._ts, 0.0, G - 1.0)
+            pi = p / self._ps
+            i0 = dr.minimum(dr.floor(ti), G - 2.0)
+            p0 = dr.floor(pi)
+            fi, fp = ti - i0, pi - p0
+            i0, p0 = mi.UInt32(i0), mi.UInt32(p0)
+            return [((i0 + bi) * P + (p0 + bp) % P, (fi if bi else 1 - fi) * (fp if bp else 1 - fp))
+                    for bi in (0, 1) for bp in (0, 1)]
+
+        def _cell(self, wo):
+            """The sampling cell (theta cell * P + phi cell) of a direction."""
+            t, p = self._angles(wo)
+            k = dr.minimum(dr.floor(t / self._ts), self._K - 1.0)
+            j = dr.floor(p / self._ps)
+            return mi.UInt32(k) * self._P + mi.UInt32(j) % self._P
+
+        def _importance_pdf(self, si, wo, active):
+            cell = self._cell(wo)
+            dens = 0.0
+            for node, w in self._nodes(si.wi):
+                dens = dens + w * self._gather(node * self._M + cell, active, self._q)
+            return dens * mi.Frame3f.cos_theta(wo)
+
+        def _importance_sample(self, si, u, sample2, active):
+            """A direction drawn from the nodes' mixture: node by u, cell by u reused,
+            the point in the cell cosine-weighted by sample2."""
+            nodes = self._nodes(si.wi)
+            node, lo, hi = nodes[0][0], 0.0, nodes[0][1]
+            acc = nodes[0][1]
+            for n, w in nodes[1:]:
+                take = u >= acc
+                node = dr.select(take, n, node)
+                lo = dr.select(take, acc, lo)
+                hi = dr.select(take, acc + w, hi)
+                acc = acc + w
+            u = dr.clip((u - lo) / dr.maximum(hi - lo, 1e-12), 0.0, 1.0)
+            base = node * self._M
+            cell = dr.binary_search(0, self._M - 1,
+                                    lambda i: self._gather(base + i, active, self._cdf) <= u)
+            k, j = cell // self._P, cell % self._P
+            s2a = self._gather(k, active, self._s2)
+            s2b = self._gather(k + 1, active, self._s2)
+            s2 = s2a + (s2b - s2a) * sample2.y
+            phi = (mi.Float(j) + sample2.x) * (self._ps / _RAD2DEG)
+            st = dr.sqrt(dr.maximum(s2, 0.0))
+            return mi.Vector3f(st * dr.cos(phi), st * dr.sin(phi), dr.sqrt(dr.maximum(1.0 - s2, 0.0)))
 
         def lookup(self, wi, wo, active=True):
             """The table's RGB value in 1/sr at the pair (wi, wo), no cosine: GridBRDF's
@@ -113,6 +219,8 @@ def _bsdf_class(mi, dr):
 
         def pdf(self, ctx, si, wo, active=True):
             ok = self._active(ctx, si, wo, active)
+            if self.sampling == "importance":
+                return dr.select(ok, self._importance_pdf(si, wo, ok), 0.0)
             return dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
 
         def eval_pdf(self, ctx, si, wo, active=True):
@@ -120,16 +228,20 @@ def _bsdf_class(mi, dr):
 
         def sample(self, ctx, si, sample1, sample2, active=True):
             bs = dr.zeros(mi.BSDFSample3f)
-            wo = mi.warp.square_to_cosine_hemisphere(sample2)
+            up = active & (mi.Frame3f.cos_theta(si.wi) > 0)
+            if self.sampling == "importance":
+                wo = self._importance_sample(si, sample1, sample2, up)
+            else:
+                wo = mi.warp.square_to_cosine_hemisphere(sample2)
             ok = self._active(ctx, si, wo, active)
             bs.wo = wo
-            bs.pdf = dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
+            bs.pdf = self.pdf(ctx, si, wo, ok)
             bs.eta = 1.0
             bs.sampled_type = mi.UInt32(+mi.BSDFFlags.GlossyReflection)
             bs.sampled_component = mi.UInt32(0)
-            # f cos / pdf with pdf = cos / pi
-            value = self.lookup(si.wi, wo, ok) * math.pi
-            return bs, dr.select(ok & (bs.pdf > 0), value, 0.0)
+            ok = ok & (bs.pdf > 0)
+            value = self.lookup(si.wi, wo, ok) * mi.Frame3f.cos_theta(wo) / dr.select(ok, bs.pdf, 1.0)
+            return bs, dr.select(ok, value, 0.0)
 
         def traverse(self, callback):
             pass
@@ -140,7 +252,8 @@ def _bsdf_class(mi, dr):
         def to_string(self):
             g = self.grid
             return (f"SlicejaxBSDF[filename={self.filename!r}, theta_step={g.theta_step:g}, "
-                    f"phi_step={g.phi_step:g}, theta_max={g.theta_max:g}, swap={self.swap}]")
+                    f"phi_step={g.phi_step:g}, theta_max={g.theta_max:g}, swap={self.swap}, "
+                    f"sampling={self.sampling!r}]")
 
     return SlicejaxBSDF
 

@@ -80,22 +80,24 @@ def _eval_scalar(bsdf, dirs: np.ndarray, swap: bool = False):
 def test_eval_equals_slicejax_lookup(scalar, random_table: Path, swap: bool):
     table, grid, _ = read_brdf(random_table)
     ours = evaluate(grid_brdf(table, grid), _pairs(2000))
-    bsdf = mi.load_dict({"type": "slicejax", "filename": str(random_table), "swap": swap})
+    bsdf = mi.load_dict({"type": "slicejax", "filename": str(random_table), "swap": swap,
+                         "sampling": "cosine"})
     raw, pdf, wo = _eval_scalar(bsdf, _pairs(2000), swap=swap)
     cos_o = wo[:, 2:3]
     np.testing.assert_allclose(raw / cos_o, ours, rtol=5e-6, atol=0)  # float32 vectors in Mitsuba: ~6e-7 seen
     np.testing.assert_allclose(pdf, wo[:, 2] / np.pi, rtol=1e-5)
 
 
-def test_below_horizon_and_sample(scalar, random_table: Path):
-    bsdf = mi.load_dict({"type": "slicejax", "filename": str(random_table)})
+@pytest.mark.parametrize("sampling", ["importance", "cosine"])
+def test_below_horizon_and_sample(scalar, random_table: Path, sampling: str):
+    bsdf = mi.load_dict({"type": "slicejax", "filename": str(random_table), "sampling": sampling})
     ctx, si = mi.BSDFContext(), mi.SurfaceInteraction3f()
     si.wi = mi.Vector3f(0.6, 0.0, 0.8)
     assert np.allclose(bsdf.eval(ctx, si, mi.Vector3f(0.0, 0.6, -0.8)), 0.0)
     assert bsdf.pdf(ctx, si, mi.Vector3f(0.0, 0.6, -0.8)) == 0.0
     rng = np.random.default_rng(5)
-    for u in rng.uniform(0, 1, (50, 2)):
-        bs, weight = bsdf.sample(ctx, si, 0.5, mi.Point2f(*u))
+    for u in rng.uniform(0, 1, (50, 3)):
+        bs, weight = bsdf.sample(ctx, si, float(u[0]), mi.Point2f(*u[1:]))
         assert bs.wo.z > 0 and bs.pdf > 0
         value, pdf = bsdf.eval_pdf(ctx, si, bs.wo)
         np.testing.assert_allclose(np.array(weight), np.array(value) / pdf, rtol=1e-5)
@@ -103,6 +105,47 @@ def test_below_horizon_and_sample(scalar, random_table: Path):
     si.wi = mi.Vector3f(0.6, 0.0, -0.8)  # seen from below: nothing
     bs, weight = bsdf.sample(ctx, si, 0.5, mi.Point2f(0.3, 0.4))
     assert np.allclose(weight, 0.0)
+
+
+def _bin(wo) -> int:
+    """One of 4 x 8 bins of the hemisphere, not aligned with the table's cells."""
+    theta = np.degrees(np.arctan2(np.hypot(wo[0], wo[1]), wo[2]))
+    phi = (np.degrees(np.arctan2(wo[1], wo[0])) - 10.0) % 360.0
+    return int(min(theta // 22.5, 3)) * 8 + int(phi // 45.0)
+
+
+@pytest.mark.parametrize("swap", [False, True])
+def test_importance_sampling(scalar, random_table: Path, swap: bool):
+    """The pdf integrates to 1 over the hemisphere, the sampled directions follow it
+    (chi-square over 32 bins; expected counts by quadrature), and the mean of the sample
+    weights matches the albedo's quadrature. Quadrature: stratified cosine-distributed
+    directions of equal measure, each weighing pdf / (cos / pi)."""
+    bsdf = mi.load_dict({"type": "slicejax", "filename": str(random_table), "swap": swap})
+    ctx, si = mi.BSDFContext(), mi.SurfaceInteraction3f()
+    n_strata, n_samples = 80, 4000
+    u = (np.arange(n_strata) + 0.5) / n_strata
+    for theta, phi in [(20.0, 35.0), (84.0, 200.0)]:
+        si.wi = mi.Vector3f(*_vec(np.deg2rad(theta), np.deg2rad(phi)))
+        expected, albedo_q = np.zeros(32), np.zeros(3)
+        for a in u:
+            for b in u:
+                wo = mi.warp.square_to_cosine_hemisphere(mi.Point2f(a, b))
+                value, pdf = bsdf.eval_pdf(ctx, si, wo)
+                expected[_bin(wo)] += pdf * np.pi / wo.z
+                albedo_q += np.array(value) * np.pi / wo.z
+        expected, albedo_q = expected / n_strata**2, albedo_q / n_strata**2
+        assert abs(expected.sum() - 1.0) < 0.01, expected.sum()
+        rng = np.random.default_rng(11)
+        counts, w = np.zeros(32), np.empty((n_samples, 3))
+        for k, x in enumerate(rng.uniform(0, 1, (n_samples, 3))):
+            bs, weight = bsdf.sample(ctx, si, float(x[0]), mi.Point2f(*x[1:]))
+            counts[_bin(bs.wo)] += 1
+            w[k] = np.array(weight)
+        e = expected / expected.sum() * n_samples
+        chi2 = float((((counts - e) ** 2) / e)[e > 5].sum())
+        assert chi2 < 62.0, (chi2, counts, e)  # 31 degrees of freedom: p = 0.001
+        err = w.std(0) / np.sqrt(n_samples)
+        assert (np.abs(w.mean(0) - albedo_q) < 4 * err + 0.01 * albedo_q).all(), (w.mean(0), albedo_q, err)
 
 
 def test_bad_file(scalar, tmp_path: Path):
