@@ -245,3 +245,27 @@ def test_render_matches_measured_plugin(tmp_path: Path):
     assert mask.sum() > 400 and (ref[mask] > 0).all()
     rel = np.abs(ours - ref)[mask] / ref[mask]
     assert rel.mean() < 0.02, f"mean relative pixel error {rel.mean():.4f}"
+
+
+def test_mitsuba_views_match_slicejax_renderer(tmp_path: Path):
+    """The same table through slicejax's renderer and through Mitsuba's (swap: the light at
+    theta_i, as slicejax renders): the scenes agree in geometry, lights and units."""
+    from slicejax.render.mitsuba_render import bsdf_dict, mitsuba_views
+    from slicejax.render.shading import render_sphere
+
+    mi.set_variant("scalar_rgb")
+    grid = GRID
+    ti, tv = np.meshgrid(grid.theta / 80.0, grid.theta / 80.0, indexing="ij")
+    f = (0.2 + 0.5 * ti) * (1.0 + 0.3 * tv) / np.pi  # smooth, isotropic (tangent sign moot), not reciprocal
+    smooth = np.broadcast_to(f[:, :, None, None, None] * [1.0, 0.8, 0.6], grid.shape).astype(np.float32)
+    h5 = write_brdf(tmp_path / "smooth.h5", smooth, grid, {"source": "smooth"})
+    assert bsdf_dict(str(h5)) == {"type": "slicejax", "filename": str(h5), "swap": True}
+    assert bsdf_dict(str(RGL_FILE))["type"] == "measured"
+    size = 24
+    ours = render_sphere(grid_brdf(smooth, grid), size, "point")
+    theirs = mitsuba_views(str(h5), size, "point", spp=16, seed=2, variant="scalar_rgb")["sphere"]
+    mask = np.asarray(ours.mask) & np.asarray(theirs.mask) & _covered(size, 70.0)
+    a, b = np.asarray(theirs.radiance)[mask], np.asarray(ours.radiance)[mask]
+    assert mask.sum() > 200
+    rel = np.abs(a - b) / b
+    assert rel.mean() < 0.015, rel.mean()  # pixel footprint vs centre: ~0.5 % seen

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["sphere_scene", "render_sphere", "pick_variant"]
+__all__ = ["sphere_scene", "render_sphere", "pick_variant", "bsdf_dict", "mitsuba_views"]
 
 
 def pick_variant(prefer: tuple[str, ...] = ("llvm_ad_rgb", "scalar_rgb")) -> str:
@@ -70,3 +70,49 @@ def render_sphere(bsdf: dict, size: int = 64, spp: int = 4, seed: int = 0, light
     scene = mi.load_dict(sphere_scene(bsdf, size, spp, seed, lights))
     img = mi.render(scene, spp=int(spp), seed=int(seed))
     return np.asarray(img, np.float32)[..., :3]
+
+
+def bsdf_dict(spec: str, grid=None, workdir=None, swap: bool = True) -> dict:
+    """The Mitsuba BSDF dict for a command-line source: a BRDF.h5 through the slicejax
+    plugin, a measured RGL .bsdf through Mitsuba's ``measured`` plugin, anything else
+    (:func:`slicejax.mitsuba.resolve_any`) tabulated on ``grid`` (default the full grid)
+    into ``workdir`` (default a temporary folder) and then through the plugin. ``swap``
+    (the plugin's property; default True) puts the light at (theta_i, phi_i) as
+    slicejax's own renderer does; the ``measured`` plugin keeps Mitsuba's roles."""
+    import tempfile
+    from pathlib import Path
+
+    from slicejax.fit.io import FitFormatError, input_kind
+
+    p = Path(spec)
+    if p.suffix.lower() == ".bsdf" and p.is_file():
+        return {"type": "measured", "filename": str(p)}
+    if p.suffix.lower() in (".h5", ".hdf5") and p.is_file():
+        try:
+            if input_kind(p) == "brdf":
+                return {"type": "slicejax", "filename": str(p), "swap": swap}
+        except FitFormatError:
+            pass
+    from slicejax.mitsuba import tabulate_source
+
+    folder = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="slicejax-mitsuba-"))
+    out = tabulate_source(spec, folder / f"{p.stem or 'source'}.h5", grid)
+    return {"type": "slicejax", "filename": str(out), "swap": swap}
+
+
+def mitsuba_views(spec: str, size: int = 512, lights: str = "point", spp: int = 16, seed: int = 0,
+                  grid=None, variant: str | None = None) -> dict:
+    """``{"sphere": Rendering}`` of a source rendered by Mitsuba (the counterpart of
+    :func:`slicejax.render.render_views` for ``slicejax render --engine mitsuba``; no
+    patch view). The mask is the pixels whose centre shows the sphere, as in
+    :func:`slicejax.render.scene.sphere_surface`."""
+    import jax.numpy as jnp
+
+    from slicejax.render.scene import default_lights
+    from slicejax.render.shading import Rendering
+
+    img = render_sphere(bsdf_dict(spec, grid), size, spp, seed, default_lights(lights), variant)
+    c = (2 * np.arange(size) + 1) / size - 1
+    x, y = np.meshgrid(c, -c)
+    mask = x * x + y * y < 1.0
+    return {"sphere": Rendering(jnp.asarray(np.where(mask[..., None], img, 0.0)), jnp.asarray(mask))}
