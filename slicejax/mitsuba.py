@@ -8,7 +8,9 @@ whose ``eval`` is the table's value times cos theta_o (docs/mitsuba.md).
 Frame: Mitsuba's local shading frame is slicejax's (n = z, tangent s = x = phi 0, the
 anisotropy axis, bitangent t = y), and ``si.wi`` is slicejax's (theta_i, phi_i), ``wo`` its
 (theta_v, phi_v): the reading under which Mitsuba's ``measured`` plugin and slicejax's RGL
-reader agree (tests/test_measured.py). Lookup is :class:`slicejax.render.lookup.GridBRDF`'s
+reader agree (tests/test_measured.py); the ``swap`` property exchanges the roles, so that
+a Mitsuba render (``si.wi`` towards the sensor) puts the light at theta_i as slicejax's own
+renderer does. Lookup is :class:`slicejax.render.lookup.GridBRDF`'s
 multilinear interpolation, written in Dr.Jit so it traces into vectorised variants.
 Sampling draws from tabulated distributions of the table over cells of directions
 (:func:`sampling_tables`); ``"sampling": "cosine"`` draws cosine-weighted instead.
@@ -22,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["PLUGIN", "register", "load_table", "resolve_any", "tabulate_source", "tabulate_cmd"]
+__all__ = ["PLUGIN", "register", "load_table", "sampling_tables", "resolve_any", "tabulate_source", "tabulate_cmd"]
 
 PLUGIN = "slicejax"
 _RAD2DEG = 180.0 / math.pi
@@ -322,18 +324,29 @@ def tabulate_source(spec, out, grid=None, progress: bool = False) -> Path:
 
 
 def tabulate_cmd(args) -> int:
-    """``slicejax tabulate SRC --out BRDF.h5 [--theta-step D] [--phi-step D] [--theta-max D]``.
-    Bad input raises the CLI's one-line errors (SourceError, RunFormatError, OneLineError)."""
+    """``slicejax tabulate SRC --out BRDF.h5 [--theta-step D] [--phi-step D] [--theta-max D]
+    [--json]``: prints ``wrote OUT (shape) (s)`` or, with --json, one JSON object. Bad input
+    raises the CLI's one-line errors (SourceError, RunFormatError, OneLineError)."""
+    import json
+    import time
+
     from slicejax.errors import OneLineError
     from slicejax.grid import Grid
     from slicejax.io.files import check_output
 
+    t0 = time.perf_counter()
     try:
         grid = Grid(args.theta_step, args.phi_step, args.theta_max)
     except ValueError as e:
-        raise OneLineError(f"--theta-step/--phi-step/--theta-max: {e}") from None
-    check_output(args.out, inputs=(args.src,), name="--out")
-    path = tabulate_source(args.src, args.out, grid, progress=not getattr(args, "quiet", False))
-    print(f"wrote {path} ({grid.size:,} values, {grid.theta_step:g} x {grid.phi_step:g} deg, "
-          f"theta_max {grid.theta_max:g})", file=sys.stderr)
+        raise OneLineError(f"evaluation grid: {e}") from None
+    check_output(args.out, (args.src,), "--out")
+    src = resolve_any(args.src)
+    print(f"tabulate {src.name} ({src.kind}): {grid.size:,} values", file=sys.stderr, flush=True)
+    path = tabulate_source(src, args.out, grid, progress=True)
+    out = {"path": str(path), "shape": list(grid.shape), "source": src.name, "kind": src.kind,
+           "seconds": time.perf_counter() - t0}
+    if getattr(args, "json", False):
+        print(json.dumps(out))
+    else:
+        print(f"wrote {path} {grid.shape} ({out['seconds']:.1f} s)")
     return 0

@@ -199,13 +199,17 @@ def test_tabulate_brdf_h5_round_trip(random_table: Path, tmp_path: Path):
 
 def test_tabulate_cmd_material(tmp_path: Path, capsys):
     args = argparse.Namespace(src="kurt-purple-satin", out=str(tmp_path / "satin.h5"),
-                              theta_step=20.0, phi_step=60.0, theta_max=80.0, quiet=True)
+                              theta_step=20.0, phi_step=60.0, theta_max=80.0, json=False)
     assert sjm.tabulate_cmd(args) == 0
     table, grid, attrs = read_brdf(tmp_path / "satin.h5")
     assert grid == Grid(20.0, 60.0, 80.0) and table.shape == (5, 5, 6, 6, 3)
     assert attrs["source"] == "kurt-purple-satin" and attrs["source_kind"] == "material"
     assert (table > 0).any()
-    assert "wrote" in capsys.readouterr().err
+    assert capsys.readouterr().out.startswith(f"wrote {tmp_path / 'satin.h5'} (5, 5, 6, 6, 3)")
+    from slicejax.errors import OneLineError
+
+    with pytest.raises(OneLineError, match="evaluation grid"):
+        sjm.tabulate_cmd(argparse.Namespace(**{**vars(args), "theta_step": 7.0}))
 
 
 def test_tabulate_unknown_source(tmp_path: Path):
