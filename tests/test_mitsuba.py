@@ -11,8 +11,6 @@ file tabulated on a coarse grid and rendered through the plugin must match Mitsu
 from __future__ import annotations
 
 import argparse
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -154,19 +152,10 @@ def test_bad_file(scalar, tmp_path: Path):
         mi.load_dict({"type": "slicejax", "filename": str(tmp_path / "missing.h5")})
 
 
-def _llvm_works() -> bool:
-    """Whether Dr.Jit's LLVM backend compiles here (LLVM 15's x86 backend cannot lower the
-    fminimum/fmaximum Dr.Jit emits, and aborts the process): probed in a subprocess."""
-    code = ("import mitsuba as mi, drjit as dr; mi.set_variant('llvm_ad_rgb'); "
-            "x = dr.maximum(mi.Float([1, 2]), 1.5) + dr.atan2(mi.Float([1.0]), mi.Float([2.0])); dr.eval(x)")
-    try:
-        return subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120).returncode == 0
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-
-
 def test_llvm_variant_matches_scalar(random_table: Path):
-    if "llvm_ad_rgb" not in mi.variants() or not _llvm_works():
+    from slicejax.render.mitsuba_render import variant_works
+
+    if "llvm_ad_rgb" not in mi.variants() or not variant_works("llvm_ad_rgb"):
         pytest.skip("Mitsuba's llvm_ad_rgb variant does not run on this machine's LLVM")
     dirs = _pairs(500, seed=7)
     mi.set_variant("scalar_rgb")

@@ -12,20 +12,47 @@ latitude round that axis, as slicejax's sphere's does (up to its sign, i.e. phi 
 
 from __future__ import annotations
 
+import functools
+import os
+
 import numpy as np
 
-__all__ = ["sphere_scene", "render_sphere", "pick_variant", "bsdf_dict", "mitsuba_views"]
+__all__ = ["sphere_scene", "render_sphere", "pick_variant", "variant_works", "bsdf_dict", "mitsuba_views"]
 
 
-def pick_variant(prefer: tuple[str, ...] = ("llvm_ad_rgb", "scalar_rgb")) -> str:
-    """The first installed Mitsuba variant of ``prefer``."""
+_PROBE = ("import mitsuba as mi, drjit as dr; mi.set_variant({v!r}); "
+          "x = dr.maximum(mi.Float([1, 2]), 1.5) + dr.atan2(mi.Float([1.0]), mi.Float([2.0])); dr.eval(x)")
+
+
+@functools.cache
+def variant_works(variant: str) -> bool:
+    """Whether a vectorised Mitsuba variant compiles a kernel here, probed in a subprocess:
+    Dr.Jit's LLVM backend aborts the process on an LLVM that cannot lower fminimum /
+    fmaximum (LLVM 15's x86 backend), built-in plugins included."""
+    import subprocess
+    import sys
+
+    if variant.startswith("scalar"):
+        return True
+    try:
+        return subprocess.run([sys.executable, "-c", _PROBE.format(v=variant)], capture_output=True,
+                              timeout=120).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+def pick_variant(prefer: tuple[str, ...] = ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")) -> str:
+    """``$SLICEJAX_MITSUBA_VARIANT`` if set, else the first installed variant of ``prefer``
+    that runs here (:func:`variant_works`)."""
     import mitsuba as mi
 
+    if os.environ.get("SLICEJAX_MITSUBA_VARIANT"):
+        return os.environ["SLICEJAX_MITSUBA_VARIANT"]
     have = mi.variants()
     for v in prefer:
-        if v in have:
+        if v in have and variant_works(v):
             return v
-    raise RuntimeError(f"none of the Mitsuba variants {prefer} is installed (have {have})")
+    raise RuntimeError(f"none of the Mitsuba variants {prefer} runs here (installed: {have})")
 
 
 def sphere_scene(bsdf: dict, size: int = 64, spp: int = 4, seed: int = 0, lights=None) -> dict:
