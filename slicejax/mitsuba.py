@@ -5,7 +5,7 @@ After ``mi.set_variant("scalar_rgb")`` (or ``"llvm_ad_rgb"``, any ``*_rgb`` vari
 :func:`register`, ``mi.load_dict({"type": "slicejax", "filename": "brdf.h5"})`` is a BSDF
 whose ``eval`` is the table's value times cos theta_o (docs/mitsuba.md).
 
-Frame: Mitsuba's local shading frame is slicejax's (n = z, tangent s = x = phi 0, the
+Frame: Mitsuba's local shading frame is slicejax's (docs/conventions.md: n = z, tangent s = x = phi 0, the
 anisotropy axis, bitangent t = y), and ``si.wi`` is slicejax's (theta_i, phi_i), ``wo`` its
 (theta_v, phi_v): the reading under which Mitsuba's ``measured`` plugin and slicejax's RGL
 reader agree (tests/test_measured.py); the ``swap`` property exchanges the roles, so that
@@ -326,11 +326,11 @@ def tabulate_source(spec, out, grid=None, progress: bool = False) -> Path:
 def tabulate_cmd(args) -> int:
     """``slicejax tabulate SRC --out BRDF.h5 [--theta-step D] [--phi-step D] [--theta-max D]
     [--json]``: prints ``wrote OUT (shape) (s)`` or, with --json, one JSON object. Bad input
-    raises the CLI's one-line errors (SourceError, RunFormatError, OneLineError)."""
+    raises :class:`slicejax.errors.InputError` subclasses, which the CLI prints as one line."""
     import json
     import time
 
-    from slicejax.errors import OneLineError
+    from slicejax.errors import UsageError
     from slicejax.grid import Grid
     from slicejax.io.files import check_output
 
@@ -338,7 +338,7 @@ def tabulate_cmd(args) -> int:
     try:
         grid = Grid(args.theta_step, args.phi_step, args.theta_max)
     except ValueError as e:
-        raise OneLineError(f"evaluation grid: {e}") from None
+        raise UsageError(f"evaluation grid: {e}") from None
     check_output(args.out, (args.src,), "--out")
     src = resolve_any(args.src)
     print(f"tabulate {src.name} ({src.kind}): {grid.size:,} values", file=sys.stderr, flush=True)

@@ -195,9 +195,9 @@ def test_tabulate_cmd_material(tmp_path: Path, capsys):
     assert attrs["source"] == "kurt-purple-satin" and attrs["source_kind"] == "material"
     assert (table > 0).any()
     assert capsys.readouterr().out.startswith(f"wrote {tmp_path / 'satin.h5'} (5, 5, 6, 6, 3)")
-    from slicejax.errors import OneLineError
+    from slicejax.errors import UsageError
 
-    with pytest.raises(OneLineError, match="evaluation grid"):
+    with pytest.raises(UsageError, match="evaluation grid"):
         sjm.tabulate_cmd(argparse.Namespace(**{**vars(args), "theta_step": 7.0}))
 
 
