@@ -95,11 +95,8 @@ class Cache:
         file under ``root`` is in the namespace of its top folder, or ``capacity`` at the top."""
         top = next(k for k, v in _FOLDERS.items() if v == "")  # the namespace of top-level files
         out = []
-        if namespace is not None:
-            base = self.folder(namespace)
-            files = base.glob("*") if base == self.root else base.rglob("*")
-        else:
-            files = self.root.rglob("*")
+        base = self.root if namespace is None else self.folder(namespace)
+        files = _walk(base, recursive=namespace is None or base != self.root)
         for p in sorted(files):
             if p.name.startswith(".") or not p.is_file():
                 continue
@@ -117,3 +114,14 @@ class Cache:
     def size(self, namespace: str | None = None) -> int:
         """Bytes held, by one namespace or by all."""
         return sum(e.size for e in self.list(namespace))
+
+
+def _walk(base: Path, recursive: bool) -> list[Path]:
+    """Files under ``base``; folders another process removes meanwhile are skipped (os.walk
+    ignores them, where Path.rglob raises)."""
+    out = []
+    for folder, dirs, names in os.walk(base):
+        out += [Path(folder) / n for n in names]
+        if not recursive:
+            break
+    return out
