@@ -262,3 +262,22 @@ def test_mitsuba_views_match_slicejax_renderer(tmp_path: Path):
     assert mask.sum() > 200
     rel = np.abs(a - b) / b
     assert rel.mean() < 0.015, rel.mean()  # pixel footprint vs centre: ~0.5 % seen
+
+
+def test_cli_tabulate_then_render_with_the_mitsuba_engine(tmp_path, capsys):
+    """`slicejax tabulate` writes a BRDF.h5 that `slicejax render --engine mitsuba` draws."""
+    import json
+
+    from slicejax.cli import main
+
+    brdf = tmp_path / "wood.h5"
+    assert main(["tabulate", "kurt-wood", "--theta-step", "10", "--phi-step", "30",
+                 "--out", str(brdf), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert brdf.is_file() and info
+    png = tmp_path / "wood.png"
+    assert main(["render", str(brdf), "--engine", "mitsuba", "--size", "32", "--spp", "2",
+                 "--out", str(png), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["path"] == str(png) and png.stat().st_size > 0
+    assert main(["render", str(brdf), "--engine", "mitsuba", "--spp", "0", "--out", str(png)]) == 2
+    assert "--spp 0" in capsys.readouterr().err

@@ -470,6 +470,14 @@ def _add_source(p) -> None:
     g.add_argument("--bsdf", help="measured RGL .bsdf file")
 
 
+def _tabulate(args) -> int:
+    from slicejax.io.files import check_output
+    from slicejax.mitsuba import tabulate_cmd
+
+    check_output(args.out, [args.src], "--out")
+    return tabulate_cmd(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = OneLineParser(
         prog="slicejax",
@@ -525,6 +533,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_grid(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("tabulate", help="a source tabulated on a grid as a dense BRDF.h5 "
+                       "(for renderers: the Mitsuba 3 plugin, docs/mitsuba.md)")
+    p.add_argument("src", metavar="SRC", help="library material name or .toml, measured RGL .bsdf, "
+                   "FIT.h5 or BRDF.h5")
+    p.add_argument("--out", required=True, metavar="BRDF.h5")
+    p.add_argument("--theta-step", type=float, default=2.0, help="grid step in theta, degrees (default 2)")
+    p.add_argument("--phi-step", type=float, default=2.0, help="grid step in phi, degrees (default 2)")
+    p.add_argument("--theta-max", type=float, default=80.0,
+                   help="last tabulated elevation, degrees (default 80; the lookup clamps beyond it)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_tabulate)
 
     for mod in _COMMAND_MODULES:
         importlib.import_module(mod).register(sub)

@@ -16,6 +16,7 @@ from slicejax.io.files import atomic_path, check_output
 __all__ = ["register", "cmd_render", "load_brdf"]
 
 MAX_SIZE = 4096
+MAX_SPP = 4096
 
 
 def load_brdf(spec: str, option: str = "--material"):
@@ -24,7 +25,7 @@ def load_brdf(spec: str, option: str = "--material"):
     from slicejax.cli.main import source
 
     p = Path(spec)
-    if p.suffix.lower() in (".h5", ".hdf5"):
+    if p.suffix.lower() in (".h5", ".hdf5") and _h5_kind(p) == "brdf":
         from slicejax.io.runs import read_brdf
         from slicejax.render.lookup import grid_brdf
 
@@ -35,6 +36,27 @@ def load_brdf(spec: str, option: str = "--material"):
     else:
         src = source(material=spec, option=option)
     return src.name, src.brdf
+
+
+def _views(args, spec: str, brdf):
+    """The renderings of one BRDF with the chosen engine."""
+    if args.engine == "mitsuba":
+        from slicejax.render.mitsuba_render import mitsuba_views
+
+        return mitsuba_views(spec, args.size, args.lights, spp=args.spp)
+    from slicejax.render import render_views
+
+    return render_views(brdf, args.size, args.lights, args.patch_theta)
+
+
+def _h5_kind(p: Path) -> str | None:
+    """"brdf" for a dense BRDF.h5, else None (a FIT.h5 is a material): by the format attribute."""
+    from slicejax.fit.io import FitFormatError, input_kind
+
+    try:
+        return input_kind(p)
+    except FitFormatError:
+        return None
 
 
 def _log(msg: str) -> None:
@@ -48,7 +70,7 @@ def cmd_render(args) -> int:
 
     from slicejax.cli import UserError
     from slicejax.plotting import render_figure
-    from slicejax.render import auto_exposure, compare, render_views, tonemap
+    from slicejax.render import auto_exposure, compare, tonemap
 
     t0 = time.perf_counter()
     given = [x for x in (args.brdf, args.material, args.bsdf) if x is not None]
@@ -59,6 +81,8 @@ def cmd_render(args) -> int:
         raise UserError(f"--out {args.out}: the output must be a .png file")
     if not 16 <= args.size <= MAX_SIZE:
         raise UserError(f"--size {args.size}: must be between 16 and {MAX_SIZE} pixels")
+    if not 1 <= args.spp <= MAX_SPP:
+        raise UserError(f"--spp {args.spp}: must be between 1 and {MAX_SPP} samples per pixel")
     if not 0.0 <= args.patch_theta < 90.0:
         raise UserError(f"--patch-theta {args.patch_theta:g}: must be in [0, 90) degrees")
     if not 0 < args.scale < float("inf"):
@@ -91,7 +115,7 @@ def cmd_render(args) -> int:
 
     _log(f"render {name}: {args.size}x{args.size}, lights {args.lights}"
          + (f", reference {ref_name}" if ref is not None else ""))
-    views = render_views(brdf, args.size, args.lights, args.patch_theta)
+    views = _views(args, args.brdf or args.material or args.bsdf, brdf)
     labels = {"sphere": "sphere", "patch": f"patch seen at {args.patch_theta:g} deg"}
     result = {"path": str(out), "source": name, "size": args.size, "lights": args.lights}
     def backdrop(img, mask):  # grey behind the object, so dark materials keep a silhouette
@@ -102,7 +126,7 @@ def cmd_render(args) -> int:
         fig = render_figure([(name, imgs)], row_labels=[labels[k] for k in views],
                             title=f"{name} ({args.lights} lights)")
     else:
-        ref_views = render_views(ref, args.size, args.lights, args.patch_theta)
+        ref_views = _views(args, args.reference, ref)
         cols = {"reference": [], "test": [], "diff": []}
         lines = []
         result.update(reference=ref_name, delta_e2000={}, psnr_db={})
@@ -154,5 +178,9 @@ def register(subparsers) -> None:
     p.add_argument("--scale", type=float, default=8.0, help="gain of the difference image (default 8)")
     p.add_argument("--background", type=float, default=0.15,
                    help="grey level behind the sphere, display value in [0, 1] (default 0.15)")
+    p.add_argument("--engine", choices=("jax", "mitsuba"), default="jax",
+                   help="renderer: slicejax's JAX shading (default) or Mitsuba 3 through the slicejax "
+                   "plugin (sphere only; a material or fit is tabulated first, docs/mitsuba.md)")
+    p.add_argument("--spp", type=int, default=16, help="samples per pixel with --engine mitsuba (default 16)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_render)
