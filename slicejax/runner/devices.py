@@ -17,7 +17,8 @@ Failures raise :class:`DeviceTimeout` or :class:`DeviceDisconnected` (both
 Implementations: :class:`SimulatedDevice` (a library material or measured file, noise,
 latency, injectable faults, optional clock kept by a device profile) and :class:`TcpDevice`
 (the line protocol; ``slicejax device-emulator`` serves it). :func:`from_uri` builds either
-from ``sim:MATERIAL[?noise=σ&seed=s&...]`` or ``tcp://HOST:PORT[?timeout=S]``.
+from ``sim:MATERIAL[?noise=σ&seed=s&...]`` or ``tcp://HOST:PORT[?timeout=S]``, or an
+instrument driver from ``driver:MODULE.CLASS[?params]`` (:mod:`slicejax.runner.drivers`).
 """
 
 from __future__ import annotations
@@ -597,7 +598,7 @@ _SIM_PARAMS = {
 _TCP_PARAMS = {"timeout": f"read timeout, seconds in (0, {MAX_TIMEOUT_S:g}]",
                "connect_timeout": f"seconds in (0, {MAX_TIMEOUT_S:g}]"}
 URI_FORMS = ("sim:MATERIAL[?noise=σ&seed=s&latency=S&faults=...] or "
-             "tcp://HOST:PORT[?timeout=S&connect_timeout=S]")
+             "tcp://HOST:PORT[?timeout=S&connect_timeout=S] or driver:MODULE.CLASS[?params]")
 
 
 def _params(uri: str, query: str, allowed: dict) -> dict:
@@ -704,4 +705,8 @@ def from_uri(uri: str):
         p = _params(uri, query, _TCP_PARAMS)
         return TcpDevice(host, port, timeout=_seconds(uri, "timeout", p.get("timeout", "60")),
                          connect_timeout=_seconds(uri, "connect_timeout", p.get("connect_timeout", "5")))
+    if uri.startswith("driver:"):
+        from slicejax.runner.drivers import driver_from_uri  # lazy: the drivers import this module
+
+        return driver_from_uri(uri)
     raise DeviceURIError(f"unknown device URI {uri!r}; expected {URI_FORMS}")
