@@ -138,6 +138,33 @@ class InstrumentDriver:
                 last = GarbledReply(f"{self.name}: garbled answer to {command!r}: {line[:60]!r}")
         raise last
 
+    # -- ready-made answer parsers
+    @staticmethod
+    def refused(line: str, prefix: str = "ERR") -> None:
+        """Raise :class:`InstrumentError` when ``line`` is a refusal (starts with ``prefix``)."""
+        if line.startswith(prefix):
+            raise InstrumentError(f"the instrument refused: {line[:120]}")
+
+    @classmethod
+    def expect(cls, want: str) -> Callable[[str], str]:
+        """A parser accepting exactly ``want`` (a refusal raises InstrumentError)."""
+        def parse(line: str) -> str:
+            cls.refused(line)
+            if line != want:
+                raise ValueError(line)
+            return line
+        return parse
+
+    @classmethod
+    def expect_prefix(cls, prefix: str) -> Callable[[str], str]:
+        """A parser accepting a line starting with ``prefix``; returns the rest."""
+        def parse(line: str) -> str:
+            cls.refused(line)
+            if not line.startswith(prefix):
+                raise ValueError(line)
+            return line[len(prefix):]
+        return parse
+
     @property
     def name(self) -> str:
         return type(self).__name__

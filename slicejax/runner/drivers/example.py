@@ -30,7 +30,7 @@ import math
 import numpy as np
 
 from slicejax.runner.devices import DeviceDisconnected, DeviceProtocolError, DeviceURIError
-from slicejax.runner.drivers.base import InstrumentDriver, InstrumentError
+from slicejax.runner.drivers.base import InstrumentDriver
 from slicejax.runner.drivers.transport import FakeTransport
 
 __all__ = ["ExampleGoniometer", "ExampleGoniometerSim"]
@@ -59,7 +59,7 @@ class ExampleGoniometer(InstrumentDriver):
         return info
 
     def home(self) -> None:
-        self.query("HOME", self._expect("OK HOMED"), timeout=self.move_timeout)
+        self.query("HOME", self.expect("OK HOMED"), timeout=self.move_timeout)
 
     def move_to(self, theta_i: float, phi_i: float, theta_v: float, phi_v: float) -> None:
         target = (theta_i, phi_i % 360.0, theta_v, phi_v % 360.0)
@@ -80,22 +80,8 @@ class ExampleGoniometer(InstrumentDriver):
 
         return self.query("READ?", parse)
 
-    # -- answer parsers
-    @staticmethod
-    def _refusal(line: str) -> None:
-        if line.startswith("ERR "):
-            raise InstrumentError(f"the instrument refused: {line[4:][:100]}")
-
-    def _expect(self, want: str):
-        def parse(line: str) -> str:
-            self._refusal(line)
-            if line != want:
-                raise ValueError(line)
-            return line
-        return parse
-
     def _parse_at(self, line: str) -> tuple[float, ...]:
-        self._refusal(line)
+        self.refused(line)
         ok, at, *xs = line.split()
         if (ok, at) != ("OK", "AT") or len(xs) != 4:
             raise ValueError(line)
