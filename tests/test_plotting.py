@@ -3,6 +3,7 @@
 
 import io
 
+import matplotlib
 import numpy as np
 import pytest
 from matplotlib.figure import Figure
@@ -174,3 +175,145 @@ def test_study_figures():
     _png(bars)
     with pytest.raises(ValueError, match="expected"):
         pl.mre_bars_figure([("x", ["m1", "m2"], {"slices": np.array([3.0])})])
+
+
+# --------------------------------------------------------------------------- paper style
+
+METHODS = ("barycentric", "rbf", "ref2", "slices")
+LABELS = {"slices": "Ours (slices)", "ref2": "Ref. [2]", "barycentric": "Baryc.", "rbf": "RBF"}
+BUDGETS = (1000, 8911, 18721)
+
+
+def _cells():
+    rng = np.random.default_rng(1)
+    return [{"material": m, "method": meth, "n": n, "mre_percent": float(rng.uniform(1, 50))}
+            for m in ("m1", "m2") for meth in METHODS for n in BUDGETS]
+
+
+def _comparisons(size=16):
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(2)
+    ref = rng.uniform(size=(size, size, 3))
+    return {m: SimpleNamespace(reference=ref, test=np.clip(ref + 0.05 * k, 0, 1),
+                               delta_e=rng.uniform(0, k + 1, size=(size, size)), delta_e_mean=1.0 + k,
+                               psnr_db=30.0 - k)
+            for k, m in enumerate(("barycentric", "rbf", "slices"))}
+
+
+def _hex(c):
+    from matplotlib.colors import to_hex
+
+    return to_hex(c)
+
+
+def _texts(fig):
+    from matplotlib.text import Text
+
+    fig.draw_without_rendering()  # tick labels exist once drawn
+    return [t for t in fig.findobj(Text) if t.get_visible() and t.get_text().strip()]
+
+
+def test_one_colour_per_method_across_figures():
+    from slicejax.plotting import style
+    from slicejax.study import figures
+
+    assert figures.METHOD_COLOURS is pl.METHOD_COLOURS is style.METHOD_COLOURS
+    want = {LABELS[m]: _hex(pl.METHOD_COLOURS[m]) for m in METHODS}
+    f8 = figures.fig8(_cells(), ["m1", "m2"], METHODS, LABELS, BUDGETS)
+    lines = {ln.get_label(): ln for ln in f8.axes[0].get_lines() if not ln.get_label().startswith("_")}
+    assert {k: _hex(v.get_color()) for k, v in lines.items()} == want
+    # the method under test: thickest, on top, and dark enough to read on white (not yellow)
+    ours = lines[LABELS["slices"]]
+    assert ours.get_linewidth() == max(v.get_linewidth() for v in lines.values())
+    assert ours.get_zorder() == max(v.get_zorder() for v in lines.values())
+    r, g, b = matplotlib.colors.to_rgb(ours.get_color())
+    assert 0.2126 * r + 0.7152 * g + 0.0722 * b < 0.6
+    f9 = figures.fig9(_cells(), ["m1", "m2"], METHODS, LABELS, BUDGETS[1:])
+    bars = {h.get_label(): _hex(h.patches[0].get_facecolor()) for h in f9.axes[0].containers}
+    assert bars == want
+    f10 = figures.fig10("m1", 8911, _comparisons(), LABELS)
+    heads = {a.get_title(): _hex(a.title.get_color()) for a in f10.axes if a.get_title() in want}
+    assert heads == {LABELS[m]: want[LABELS[m]] for m in ("barycentric", "rbf", "slices")}
+
+
+def test_fig9_shows_the_ratio_to_slices():
+    from slicejax.study import figures
+
+    cells = _cells()
+    f9 = figures.fig9(cells, ["m1", "m2"], METHODS, LABELS, [8911])
+    assert len(f9.axes) == 2 and "ratio to Ours (slices)" in f9.axes[1].get_title()
+    mre = {(c["material"], c["method"]): c["mre_percent"] for c in cells if c["n"] == 8911}
+    got = {h.get_label().split(" / ")[0]: [p.get_height() for p in h.patches] for h in f9.axes[1].containers}
+    for m in ("barycentric", "rbf", "ref2"):
+        assert got[LABELS[m]] == pytest.approx([mre[(k, m)] / mre[(k, "slices")] for k in ("m1", "m2")])
+    assert 1.0 in [ln.get_ydata()[0] for ln in f9.axes[1].get_lines()]  # parity marked
+
+
+def test_every_text_is_at_least_8_pt(acq):
+    from slicejax.study import figures
+
+    b = np.array([100, 300, 1000, 3000])
+    curves = {"a_s = 20": np.array([40.0, 20, 10, np.nan]), "a_s = 36": np.array([30.0, 25, 12, 8])}
+    rows = {"all": ["28/180", "20/180", "20/60", "14/36"], "- wood": ["28/180", "", "16/60", "14/36"]}
+    brdf, st, s = acq
+    smp = pl.subspace_samples(st, s.measured, 40, 80, s.step_of)
+    imgs = pl.subspace_images(40, 80, brdf=brdf, phi_step=45)
+    rng = np.random.default_rng(0)
+    figs = {"fig8": figures.fig8(_cells(), ["m1", "m2"], METHODS, LABELS, BUDGETS),
+            "fig9": figures.fig9(_cells(), ["m1", "m2"], METHODS, LABELS, BUDGETS[1:]),
+            "fig10": figures.fig10("m1", 8911, _comparisons(), LABELS),
+            "curves": pl.mre_curves_figure([("x", b, curves)]),
+            "placement": pl.placement_map_figure(b, rows),
+            "corner": pl.corner_figure(rng.normal(size=(500, 12)), [f"p{i}" for i in range(12)]),
+            "subspace": pl.subspace_figure(imgs, smp),
+            "allocation": pl.allocation_figure(pl.allocation(st, s.measured, s.step_of))}
+    texts = {k: _texts(f) for k, f in figs.items()}
+    assert all(len(t) > 5 for t in texts.values())
+    small = {k: sorted({(round(t.get_fontsize(), 1), t.get_text()[:20]) for t in ts
+                        if t.get_fontsize() < pl.MIN_FONT_PT})[:3] for k, ts in texts.items()}
+    assert small == {k: [] for k in figs}
+
+
+def test_log_axes_label_minor_ticks_and_outliers_do_not_set_the_range():
+    from matplotlib.ticker import NullFormatter
+
+    b = np.array([1500, 2700, 4700, 8300, 14700, 26000])
+    curves = {"e_s = 16": np.array([np.nan, 160.0, 27, 15, 11, 10]),
+              "e_s = 28": np.array([80.0, 28, 16, 15, 15, 3000])}  # one outlier
+    fig = pl.mre_curves_figure([("(b)", b, curves)], width=6.4, clip_outliers=True)
+    ax = fig.axes[0]
+    fig.draw_without_rendering()
+    for axis in (ax.xaxis, ax.yaxis):
+        assert not isinstance(axis.get_minor_formatter(), NullFormatter)
+        lo, hi = sorted(axis.get_view_interval())
+        labels = [t.get_text() for t in axis.get_minorticklabels() + axis.get_majorticklabels()
+                  if t.get_text() and lo <= t.get_position()[axis is ax.yaxis] <= hi]
+        assert len(labels) >= 4, labels  # never a lone labelled tick
+    top = ax.get_ylim()[1]
+    assert 160 < top < 3000 and "clipped" in ax.get_title() and "1 point above" in ax.get_title()
+
+
+def test_corner_draws_every_parameter():
+    names = [f"p{i}" for i in range(12)]
+    fig = pl.corner_figure(np.random.default_rng(0).normal(size=(400, 12)), names, truths=np.zeros(12))
+    on = [a for a in fig.axes if a.axison]
+    assert len(on) == 12 * 13 // 2 and fig.dpi >= 150
+    assert [a.get_xlabel() for a in on[-12:]] == names  # the bottom row names every parameter
+    assert len(pl.corner_figure(np.zeros((50, 12)) + np.arange(12), names, max_params=3).axes) == 9
+
+
+def test_sphere_coverage_and_backdrop():
+    from slicejax.plotting.renders import on_backdrop
+    from slicejax.render.scene import sphere_surface
+
+    n = 32
+    cov = pl.sphere_coverage(n)
+    assert cov.sum() == pytest.approx(np.pi * n * n / 4, rel=2e-3)
+    mask = np.asarray(sphere_surface(n).mask)
+    assert np.all(cov[mask] > 0) and np.all(cov[~mask] < 0.5)
+    assert ((cov > 0) & (cov < 1)).sum() < 4 * n  # only the silhouette is partial
+    img = on_backdrop(np.where(mask[..., None], 1.0, 0.0), cov, background=0.15)
+    assert np.all(img[cov == 0] == 0.15) and np.all(img[cov == 1] == 1.0)
+    edge = (cov > 0) & (cov < 1)
+    assert np.allclose(img[edge], (0.15 + 0.85 * cov[edge])[:, None])  # blended by coverage

@@ -58,7 +58,7 @@ def slice_figure(curve: SliceCurve, *, channels=(0, 1, 2), log: bool = False, ax
     ax.set_xlabel(_TEX.get(curve.parameter, curve.parameter) + ", deg")
     ax.set_ylabel("BRDF, 1/sr")
     ax.set_title(title or curve.label, fontsize=9, color=SLICE_COLOURS.get(curve.kind, "black"))
-    ax.legend(fontsize=7, ncol=2, loc="best", framealpha=0.8)
+    ax.legend(fontsize=8, ncol=2, loc="best", framealpha=0.8)
     ax.grid(alpha=0.3)
     return fig
 
@@ -90,17 +90,17 @@ def allocation_figure(alloc: Allocation, *, title: str | None = None, width: flo
     ax_t.set_ylabel("adaptive samples on slices of the type")
     ax_t.set_title("per slice type and batch", fontsize=9)
     if B <= 12:
-        ax_t.legend(fontsize=6, ncol=2)
+        ax_t.legend(fontsize=8, ncol=2)
 
     E = len(alloc.elev)
     im = ax_s.imshow(alloc.per_subspace, cmap="viridis", origin="upper")
-    for a in range(E):
+    for a in range(E if E <= 10 else 0):  # more elevations: cells too small for 8 pt counts
         for b in range(E):
             v = alloc.per_subspace[a, b]
-            ax_s.text(b, a, str(v), ha="center", va="center", fontsize=7 if E <= 8 else 5,
+            ax_s.text(b, a, str(v), ha="center", va="center", fontsize=8,
                       color="white" if v < 0.6 * max(alloc.per_subspace.max(), 1) else "black")
-    ax_s.set_xticks(range(E), [f"{e:g}" for e in alloc.elev], fontsize=7)
-    ax_s.set_yticks(range(E), [f"{e:g}" for e in alloc.elev], fontsize=7)
+    ax_s.set_xticks(range(E), [f"{e:g}" for e in alloc.elev], fontsize=8)
+    ax_s.set_yticks(range(E), [f"{e:g}" for e in alloc.elev], fontsize=8)
     ax_s.set_xlabel(r"$\theta_v$, deg")
     ax_s.set_ylabel(r"$\theta_i$, deg")
     ax_s.set_title("axial + diagonal, per subspace", fontsize=9)
@@ -109,7 +109,7 @@ def allocation_figure(alloc: Allocation, *, title: str | None = None, width: flo
     if alloc.per_horizontal.sum() or alloc.by_type["horizontal"].sum():
         im = ax_h.imshow(alloc.per_horizontal, aspect="auto", cmap="viridis", origin="upper",
                          extent=(alloc.h_edges[0], alloc.h_edges[-1], E - 0.5, -0.5), interpolation="nearest")
-        ax_h.set_yticks(range(E), [f"{e:g}" for e in alloc.elev], fontsize=7)
+        ax_h.set_yticks(range(E), [f"{e:g}" for e in alloc.elev], fontsize=8)
         for e in alloc.elev:
             ax_h.axvline(e, color="white", lw=0.4, alpha=0.6)
         fig.colorbar(im, ax=ax_h, shrink=0.8)

@@ -106,7 +106,7 @@ def subspace_figure(images: SubspaceImages, samples: SubspaceSamples | None = No
         ax.set_xlabel(r"$\phi_v$, deg")
         ax.set_ylabel(r"$\phi_i$, deg")
     if samples is not None:
-        axes[0].legend(loc="upper right", fontsize=7, framealpha=0.8)
+        axes[0].legend(loc="upper right", fontsize=8, framealpha=0.8)
     fig.suptitle(title or rf"subspace $\theta_i$ = {images.theta_i:g}°, $\theta_v$ = {images.theta_v:g}°")
     return fig
 
@@ -178,6 +178,6 @@ def mosaic_figure(thetas_i, thetas_v, phi, reference=None, reconstruction=None, 
         ax.set_yticks([i * (P + gap) + (P - 1) / 2 for i in range(ni)], [f"{t:g}" for t in thetas_i])
         ax.set_xlabel(r"$\theta_v$, deg (each tile: $\phi_v$ across)")
         ax.set_ylabel(r"$\theta_i$, deg (each tile: $\phi_i$ up)")
-        ax.tick_params(length=0, labelsize=7)
+        ax.tick_params(length=0, labelsize=8)
     fig.suptitle(title or "BRDF mosaic of subspaces")
     return fig

@@ -4,7 +4,11 @@
 * :func:`fig6`: placement study, mean MRE against n per a_s (a) or per e_s (b);
 * :func:`fig17`: placement study, the optimal e_s/a_s per budget and its leave-one-out rows;
 * :func:`fig8`, :func:`fig9`: comparison study, MRE against n per material and per method,
-  and bars at the table budgets.
+  and bars at the table budgets with their ratio to slices;
+* :func:`fig10`: comparison study, sphere renderings per method and their per-pixel ΔE00.
+
+Every method has one colour in all of them (:data:`slicejax.plotting.METHOD_COLOURS`); the
+method under test (slices) is drawn thicker, on top, outlined.
 """
 
 from __future__ import annotations
@@ -15,8 +19,10 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from slicejax import plotting
+from slicejax.plotting import METHOD_COLOURS, series_colours
+from slicejax.plotting.style import UNDER_TEST
 
-__all__ = ["fig6", "fig17", "fig8", "fig9"]
+__all__ = ["fig6", "fig17", "fig8", "fig9", "fig10", "METHOD_COLOURS"]
 
 
 def _nearest(values, x) -> tuple[int, bool]:
@@ -36,7 +42,9 @@ def fig6(results, which: str = "a") -> Figure:
 
     A point is drawn where every material has a value; the band is +-2 standard errors of
     the material mean from the subset evaluation (it does not include the spread between
-    materials; zero with the full grid).
+    materials; zero with the full grid). Outliers (a placement far from its optimum at a
+    small budget can reach thousands of percent) do not set the MRE range: points above it
+    are marked on the top edge and the panel's title gives the clip.
     """
     cfg = results.config
     err, se = np.asarray(results.err, float), np.asarray(results.se, float)
@@ -57,7 +65,7 @@ def fig6(results, which: str = "a") -> Figure:
     curves = {label: mean[ix] for label, ix in keys}
     bands = {label: band[ix] for label, ix in keys}
     return plotting.mre_curves_figure([(f"Fig. 6{title}", np.asarray(cfg.budgets), curves)], se=[bands],
-                                      title=f"mean MRE over {M} materials", width=6.4)
+                                      title=f"mean MRE over {M} materials", width=6.4, clip_outliers=True)
 
 
 def fig17(results, opt, loo) -> Figure:
@@ -95,12 +103,42 @@ def fig8(cells, materials, methods, labels, budgets) -> Figure:
     panels = [(m, budgets, {labels[meth]: np.array([_mre(cells, m, meth, n) for n in budgets])
                             for meth in methods}) for m in materials]
     return plotting.mre_curves_figure(panels, ncols=4, width=13.0,
-                                      title="Fig. 8: MRE against the number of samples")
+                                      title="Fig. 8: MRE against the number of samples",
+                                      colours=series_colours(methods, labels),
+                                      emphasis=labels.get(UNDER_TEST))
 
 
 def fig9(cells, materials, methods, labels, budgets) -> Figure:
-    """Fig. 9: MRE per material and method as bars, one panel per budget."""
+    """Fig. 9: MRE per material and method as bars, one panel per budget, each followed by
+    the other methods' MRE divided by slices' (the paper's claim is a ratio)."""
     groups = [(f"{int(n):,} samples", list(materials),
                {labels[meth]: np.array([_mre(cells, m, meth, n) for m in materials]) for meth in methods})
               for n in budgets]
-    return plotting.mre_bars_figure(groups, title="Fig. 9: MRE at the table budgets")
+    return plotting.mre_bars_figure(groups, title="Fig. 9: MRE at the table budgets",
+                                    colours=series_colours(methods, labels),
+                                    ratio_to=labels.get(UNDER_TEST) if UNDER_TEST in methods else None)
+
+
+def fig10(material: str, n: int, comparisons, labels, *, background: float = 0.15) -> Figure:
+    """Fig. 10: the reference sphere and one per method (point lights), anti-aliased on the
+    renderer's grey backdrop, above each method's per-pixel ΔE00 on one colour scale for
+    the row; the caption gives mean ΔE00 and PSNR (the numbers of ``fig10_*.json``).
+
+    Args:
+        material: the material's name (title).
+        n: the budget (title).
+        comparisons: {method: :class:`slicejax.render.Comparison`} against the same
+            reference, in drawing order.
+        labels: method -> heading.
+        background: the backdrop's grey (display value; ``slicejax render``'s default).
+    """
+    if not comparisons:
+        raise ValueError("no renderings to show")
+    comps = [(m, c) for m, c in comparisons.items()]
+    ref = np.asarray(comps[0][1].reference)
+    cov = plotting.sphere_coverage(ref.shape[0]) if ref.shape[0] == ref.shape[1] else None
+    cap = "   ".join(f"{labels[m]}: dE {float(c.delta_e_mean):.2f} / {float(c.psnr_db):.1f} dB" for m, c in comps)
+    return plotting.render_comparison_figure(
+        ref, [(labels[m], np.asarray(c.test)) for m, c in comps], [np.asarray(c.delta_e) for _, c in comps],
+        coverage=cov, background=background, colours=[plotting.method_colour(m) for m, _ in comps],
+        caption=cap, title=f"{material}: {n} samples (point lights)")
