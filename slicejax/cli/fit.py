@@ -283,7 +283,8 @@ def cmd_fit(args) -> int:
     if corner and post is not None:
         from slicejax.plotting import corner_figure
 
-        corner_figure(post.samples, post.names, truths=res.x).savefig(corner, dpi=80)
+        fig_c = corner_figure(post.samples, post.names, truths=res.x)
+        fig_c.savefig(corner, dpi=fig_c.dpi)
         out["corner"] = corner
     out["seconds"] = time.perf_counter() - t0
 
