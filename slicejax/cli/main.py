@@ -555,7 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
 # parsers with ``set_defaults(func=...)``; a func returns the exit status and raises a
 # ``slicejax.errors.InputError`` (``slicejax.cli.UserError`` for its options) for bad input.
 _COMMAND_MODULES: list[str] = ["slicejax.cli.acquire", "slicejax.cli.baseline", "slicejax.cli.render",
-                              "slicejax.cli.fit"]
+                              "slicejax.cli.fit", "slicejax.cli.files"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,6 +1,6 @@
 """slicejax's on-disk caches, all behind one object: :class:`Cache`.
 
-Location: ``$SLICEJAX_CACHE`` (default ``~/.cache/slicejax``). Every entry is a file named
+Location: ``$SLICEJAX_CACHE`` (default ``$XDG_CACHE_HOME/slicejax``, else ``~/.cache/slicejax``). Every entry is a file named
 by a namespace (its folder) and a key (a tuple of parts joined by ``-``, plus an
 extension); the cache composes the name, so a reader and a writer cannot disagree on it.
 Namespaces in use:
@@ -33,8 +33,13 @@ _FOLDERS = {"capacity": ""}
 
 
 def cache_dir() -> Path:
-    """The cache's root: ``$SLICEJAX_CACHE`` or ``~/.cache/slicejax``."""
-    return Path(os.environ.get("SLICEJAX_CACHE", Path.home() / ".cache" / "slicejax"))
+    """The cache's root: ``$SLICEJAX_CACHE``, else ``$XDG_CACHE_HOME/slicejax``, else
+    ``~/.cache/slicejax`` (the XDG base-directory rule, three lines that need no dependency)."""
+    if os.environ.get("SLICEJAX_CACHE"):
+        return Path(os.environ["SLICEJAX_CACHE"])
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".cache"
+    return base / "slicejax"
 
 
 def cache() -> Cache:
