@@ -66,7 +66,11 @@ def test_eval_csv_and_json(capsys, tmp_path):
     vals = np.array(json.loads(out)["values"])
     np.testing.assert_allclose(vals, 0.5 / np.pi, rtol=1e-6)  # kd = 0.5 grey
     rc, out, _ = run_cli(capsys, "eval", "--material", "lambert-grey", str(f))
-    assert out.splitlines()[0] == "r,g,b" and len(out.splitlines()) == 3
+    assert out.splitlines()[0] == "theta_i,phi_i,theta_v,phi_v,r,g,b" and len(out.splitlines()) == 3
+    assert out.splitlines()[2].startswith("10,20,50,80,")  # each row echoes its directions
+    f.write_text("theta_i,phi_i,theta_v,phi_v\n")
+    rc, out, err = run_cli(capsys, "eval", "--material", "lambert-grey", str(f))
+    assert rc == 2 and out == "" and "no direction pairs" in err  # a header alone is no data
     f.write_text("30,0,30\n")
     rc, _, err = run_cli(capsys, "eval", "--material", "lambert-grey", str(f))
     assert rc == 2 and "expected 4" in err

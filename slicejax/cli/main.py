@@ -229,12 +229,12 @@ def cmd_eval(args) -> int:
     else:
         vals = evaluate(source(args.material, args.bsdf).brdf, dirs).astype(np.float64)
     if args.json:
-        print(json.dumps({"values": vals.tolist()}))
-    else:
+        print(json.dumps({"directions": dirs.tolist(), "values": vals.tolist()}))
+    else:  # each row echoes its direction pair, so the output stands on its own
         buf = io.StringIO()
         w = csv.writer(buf)
-        w.writerow(["r", "g", "b"])
-        w.writerows([[f"{x:.9g}" for x in row] for row in vals])
+        w.writerow(["theta_i", "phi_i", "theta_v", "phi_v", "r", "g", "b"])
+        w.writerows([[f"{x:.9g}" for x in d] + [f"{x:.9g}" for x in row] for d, row in zip(dirs, vals)])
         sys.stdout.write(buf.getvalue())
     return 0
 
