@@ -4,18 +4,24 @@
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
+BASE   := $(VENV)/.installed-base
 STAMP  := $(VENV)/.installed-stamp
 DEMO   ?= demo
 
 .PHONY: demo test test-all lint bench placement-table clean
 
-$(STAMP): pyproject.toml
+# the demo needs slicejax and its dependencies only; the tests add the test extras
+$(BASE): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e .
+	touch $(BASE)
+
+$(STAMP): $(BASE)
 	$(BIN)/python -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
-demo: $(STAMP)
+demo: $(BASE)
 	@mkdir -p $(DEMO)
 	$(BIN)/slicejax simulate --material kurt-brushed-aluminium --n 8911 --out $(DEMO)/run.h5
 	$(BIN)/slicejax reconstruct $(DEMO)/run.h5 --out $(DEMO)/brdf.h5
@@ -30,7 +36,7 @@ test-all: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check slicejax tests notebooks studies
 
-bench: $(STAMP)
+bench: $(BASE)
 	$(BIN)/python -m slicejax.study bench
 
 # The placement table slicejax ships (the default of plan/simulate --table) is a copy of the
