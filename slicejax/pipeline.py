@@ -25,7 +25,7 @@ __all__ = [
     "MAX_BATCHES",
     "check_algorithm",
     "structure_for",
-    "sampler_inputs",
+    "sampler_for",
     "simulate",
     "samples",
     "state_from_samples",
@@ -90,15 +90,22 @@ def recon_geometry(placement: Placement, grid: Grid) -> rec.ReconGeometry:
     return rec.recon_geometry(structure_for(placement), grid)
 
 
-def sampler_inputs(placement: Placement, n: int, algo: AlgorithmParams = AlgorithmParams(),
-                   transform: TransformSpec = TransformSpec()):
-    """(geometry, cumulative targets) of an acquisition of n samples, as :func:`simulate`
-    and the hardware runner give them to the sampler: the geometry's top-k bound covers
-    every scheduled batch. Raises BudgetError when n < n0."""
+def sampler_for(placement: Placement, n: int, algo: AlgorithmParams = AlgorithmParams(),
+                transform: TransformSpec = TransformSpec()) -> sampling.Sampler:
+    """The sampler of an acquisition of n samples, as :func:`simulate` and the hardware
+    runner use it: its geometry's top-k bound covers every scheduled batch. Raises
+    BudgetError when n < n0."""
     n0 = structure_for(placement).n0
     targets = sampling.schedule(n, n0, algo.k, algo.p1, algo.p2)
     geom = _geometry(placement, sampling.batch_cap_for(targets, n0), transform)
-    return geom, device_array(targets, np.int32)
+    return sampling.Sampler(geom, device_array(targets, np.int32), device_array(n, np.int32))
+
+
+def sampler_inputs(placement: Placement, n: int, algo: AlgorithmParams = AlgorithmParams(),
+                   transform: TransformSpec = TransformSpec()):
+    """(geometry, targets) of :func:`sampler_for`, for callers of :func:`sampling.simulate`."""
+    s = sampler_for(placement, n, algo, transform)
+    return s.geom, s.targets
 
 
 def simulate(brdf: BRDF, n: int, placement: Placement, algo: AlgorithmParams = AlgorithmParams(),
@@ -109,9 +116,9 @@ def simulate(brdf: BRDF, n: int, placement: Placement, algo: AlgorithmParams = A
     Returns the final :class:`slicejax.sampling.SamplerState`.
     Raises BudgetError when n < n0.
     """
-    geom, targets = sampler_inputs(placement, n, algo, transform)
+    sampler = sampler_for(placement, n, algo, transform)
     table = device_array(evaluate(brdf, structure_for(placement).dirs))
-    return sampling.simulate_jit(geom, targets, device_array(n, np.int32), table)
+    return sampling.run_jit(sampler, table)
 
 
 def samples(structure: SliceStructure, state) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

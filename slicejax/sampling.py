@@ -1,12 +1,15 @@
 """Adaptive sampling along the slices (paper Sec. 4, Algorithms 1 and 2; docs/decisions.md decision 3).
 
-Shaped like an Optax transformation: :func:`init` builds a state whose ``pending`` mask holds
-the first requests (all slice intersections); :func:`step` absorbs the values measured for
-the pending samples and returns a state whose ``pending`` mask holds the next batch (one ASI
-iteration). Everything is pure and works on fixed-capacity arrays over the ``U`` canonical
-samples a placement can reach, so a simulated acquisition (:func:`simulate`) runs wholly
-inside ``jit`` and ``vmap``s across materials, while the hardware runner calls the same
-:func:`step` from a host loop.
+One acquisition's sampler is one object, :class:`Sampler`: the placement's geometry (with
+its top-k bound and value transform), the cumulative batch targets of Algorithm 1 and the
+budget. Shaped like an Optax transformation: :meth:`Sampler.init` builds a state whose
+``pending`` mask holds the first requests (all slice intersections); :meth:`Sampler.step`
+absorbs the values measured for the pending samples and returns a state whose ``pending``
+mask holds the next batch (one ASI iteration); :meth:`Sampler.done` says when to stop.
+Everything is pure and works on fixed-capacity arrays over the ``U`` canonical samples a
+placement can reach, so a simulated acquisition (:func:`run`, with a table of values or a
+traceable model as the measurement) runs wholly inside ``jit`` and ``vmap``s across
+materials, while the hardware runner calls the same ``step`` from a host loop.
 
 Decisions (documented in docs/reconstruction.md and docs/decisions.md):
 
@@ -28,9 +31,10 @@ Decisions (documented in docs/reconstruction.md and docs/decisions.md):
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -43,6 +47,8 @@ from slicejax.slices import SliceStructure
 from slicejax.transform import TransformSpec, ValueTransform, offset_from
 
 __all__ = [
+    "Sampler",
+    "ModelMeasure",
     "SamplerGeometry",
     "SamplerState",
     "BudgetError",
@@ -51,6 +57,7 @@ __all__ = [
     "init",
     "step",
     "is_done",
+    "run",
     "simulate",
     "batch_cap_for",
 ]
@@ -391,19 +398,126 @@ def is_done(state: SamplerState, n) -> Bool[Array, ""]:
     return ~jnp.any(state.pending) & ((state.measured.sum() >= n) | state.exhausted)
 
 
+class Sampler(eqx.Module):
+    """The sampler of one acquisition: what :func:`step` needs besides the state.
+
+    A pytree of device arrays (its static parts in the geometry), so it passes into ``jit``
+    and ``vmap`` like any argument: budgets of one geometry share one compilation.
+
+    Attributes:
+        geom: the placement's geometry, with its top-k bound and value transform.
+        targets: (P,) cumulative count targets (:func:`schedule`).
+        n: the budget.
+    """
+
+    geom: SamplerGeometry
+    targets: Int[Array, " P"]
+    n: Int[Array, ""]
+
+    @property
+    def transform(self) -> TransformSpec:
+        return self.geom.transform
+
+    @property
+    def max_batches(self) -> int:
+        """Batches a host loop may need: ``step`` gives up after P + MAX_EXTRA_ITERATIONS,
+        and one more absorbs the last."""
+        return int(self.targets.shape[-1]) + MAX_EXTRA_ITERATIONS + 2
+
+    def init(self, dtype=None) -> SamplerState:
+        """A fresh state whose pending batch is the set of slice intersections."""
+        return init(self.geom, dtype)
+
+    def step(self, state: SamplerState, values: Float[Array, "U 3"]) -> SamplerState:
+        """Absorb the values (U, 3) measured at ``state.pending`` (other entries are
+        ignored) and request the next batch (:func:`step`)."""
+        return step(self.geom, self.targets, self.n, state, values)
+
+    def done(self, state: SamplerState) -> Bool[Array, ""]:
+        """True when nothing is pending and the budget is reached or no candidate is left."""
+        return is_done(state, self.n)
+
+
+class ModelMeasure(eqx.Module):
+    """A traceable measurement for :func:`run`: ``model`` (a pytree mapping a (4,)
+    direction pair to (3,) values, e.g. a BRDF) at the directions of the requested ids.
+
+    Attributes:
+        model: the simulated material.
+        dirs: (U, 4) canonical direction pairs, in the units ``model`` takes.
+    """
+
+    model: Any
+    dirs: Float[Array, "U 4"]
+
+    def __call__(self, ids: Int[Array, " C"]) -> Float[Array, "C 3"]:
+        return jax.vmap(self.model)(self.dirs[ids])
+
+
+def _measure_pending(measure, chunk: int, state: SamplerState) -> Float[Array, "U 3"]:
+    """``state.values`` with the pending samples measured by ``measure`` (ids -> values),
+    ``chunk`` pending ids at a time (ranked in id order; a last partial chunk is padded
+    with the id U - 1 and its values dropped)."""
+    pend = state.pending
+    U = pend.shape[0]
+    rank = jnp.cumsum(pend) - 1
+    total = pend.sum()
+
+    def one_chunk(carry):
+        j, vals = carry
+        sel = pend & (rank >= j * chunk) & (rank < (j + 1) * chunk)
+        idx = jnp.nonzero(sel, size=chunk, fill_value=U)[0]
+        got = measure(jnp.minimum(idx, U - 1)).astype(vals.dtype)
+        return j + 1, vals.at[idx].set(got, mode="drop")
+
+    return lax.while_loop(lambda c: c[0] * chunk < total, one_chunk, (0, state.values))[1]
+
+
+def run(sampler: Sampler, measure, chunk: int = 0, dtype=None) -> SamplerState:
+    """A whole simulated acquisition; pure (jit it, vmap it over tables or models).
+
+    Args:
+        sampler: the acquisition's sampler.
+        measure: the simulated device: either a (U, 3) table of the values at every
+            canonical sample, or a traceable function from (chunk,) sample ids to their
+            (chunk, 3) values, called only for pending samples, so a model is evaluated
+            where the sampler asks instead of at all U samples first (U is 0.03-11 M; a
+            budget is far fewer).
+        chunk: ids per call of a function ``measure`` (static; bounds its memory).
+        dtype: dtype of the state's values (default: the table's, else the default float).
+
+    Returns:
+        The final state.
+    """
+    if callable(measure):
+        if chunk <= 0:
+            raise ValueError("a measurement function needs chunk > 0 (ids per call)")
+        dtype = dtype or jnp.zeros(()).dtype
+
+        def body(s):
+            return sampler.step(s, _measure_pending(measure, chunk, s))
+    else:
+        dtype = dtype or measure.dtype
+
+        def body(s):
+            return sampler.step(s, measure)
+
+    # the loop body is the only place step (and a model) is traced: its first pass absorbs
+    # init's pending batch, the intersections (tracing that step apart would compile it twice)
+    return lax.while_loop(lambda s: ~sampler.done(s), body, sampler.init(dtype))
+
+
 def simulate(
     geom: SamplerGeometry,
     targets: Int[Array, " P"],
     n: Int[Array, ""],
     table: Float[Array, "U 3"],
 ) -> SamplerState:
-    """A whole simulated acquisition: measurement = lookup in ``table`` (the material's
-    values at every canonical sample). Pure; jit and vmap over tables (materials)."""
-    # the first step absorbs the intersections (init's pending batch, never empty)
-    return lax.while_loop(
-        lambda s: ~is_done(s, n), lambda s: step(geom, targets, n, s, table), init(geom, table.dtype)
-    )
+    """:func:`run` of ``Sampler(geom, targets, n)`` on a table (the material's values at
+    every canonical sample)."""
+    return run(Sampler(geom, targets, n), table)
 
 
-# default compiler options (CPU_KERNEL_OPTIONS make this loop slower); the trace kept on disk
+# default compiler options (CPU_KERNEL_OPTIONS make these loops slower); the traces kept on disk
+run_jit = backend_jit(run, cpu_options={}, static_argnames=("chunk", "dtype"), persist=True)
 simulate_jit = backend_jit(simulate, cpu_options={}, persist=True)

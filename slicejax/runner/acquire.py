@@ -1,10 +1,10 @@
 """The hardware runner: a plan, a device and a journal in, a measured table out.
 
-The runner drives the same pure :func:`slicejax.sampling.step` that the simulation runs in
-a ``lax.while_loop``, from a host loop (:class:`HostSampler`): the pending batch is ordered
-for travel (:func:`slicejax.runner.plan.order_batch`), measured request by request, every
-reading journaled (:class:`slicejax.runner.journal.Journal`) before the next request, and
-the batch's values handed to ``step`` for the next batch.
+The runner drives the same :class:`slicejax.sampling.Sampler` that a simulation runs in a
+``lax.while_loop``, from a host loop (:class:`slicejax.runner._host.HostSampler`): the
+pending batch is ordered for travel (:func:`slicejax.runner.plan.order_batch`), measured
+request by request, every reading journaled (:class:`slicejax.runner.journal.Journal`)
+before the next request, and the batch's values handed to ``step`` for the next batch.
 
 Resume is a replay: the journaled values are fed batch by batch through the same ``step``,
 which reproduces the sampler state exactly; inside the batch that was interrupted the
@@ -46,12 +46,11 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from slicejax import sampling
 from slicejax.errors import UsageError
-from slicejax.pipeline import AlgorithmParams, sampler_inputs, structure_for
+from slicejax.pipeline import structure_for
+from slicejax.runner._host import HostSampler
 from slicejax.runner.devices import MAX_BATCH, DeviceError, DeviceProtocolError, Reading
 from slicejax.runner.journal import (
     FLAG_INVALID,
@@ -65,10 +64,8 @@ from slicejax.runner.journal import (
 )
 from slicejax.runner.plan import Plan, check_budget, order_batch
 from slicejax.runner.profile import axis_positions
-from slicejax.slices import Placement
-from slicejax.transform import TransformSpec
 
-__all__ = ["HostSampler", "AcquireOptions", "AcquireResult", "AcquireError", "acquire", "reading_valid",
+__all__ = ["AcquireOptions", "AcquireResult", "AcquireError", "acquire", "reading_valid",
            "INVALID_CHECK_AFTER"]
 
 INVALID_CHECK_AFTER = 50  # rows before the invalid share is judged (a few bad ones early mean little)
@@ -87,65 +84,6 @@ def reading_valid(values, status) -> np.ndarray:
     with np.errstate(invalid="ignore"):
         ok = np.all(np.isfinite(v) & (v >= 0) & (v <= _F32_MAX), axis=1)
     return ok & (np.asarray(status).reshape(-1) == 0)
-
-_step_jit = jax.jit(sampling.step)
-_done_jit = jax.jit(sampling.is_done)  # one compile instead of one per primitive
-
-
-class HostSampler:
-    """The adaptive sampler (Algorithms 1-2) stepped from a host loop.
-
-    Args:
-        placement: slice placement.
-        algo: Algorithm 1's parameters.
-        n: sample budget.
-        transform: the value transform of the decisions (its offset is fixed by the first
-            batch, so a replay of the journal decides the same).
-    """
-
-    def __init__(self, placement: Placement, algo: AlgorithmParams, n: int,
-                 transform: TransformSpec = TransformSpec()):
-        self.structure = structure_for(placement)
-        self.geom, self.targets = sampler_inputs(placement, n, algo, transform)
-        self.n = int(n)
-        self._n = jnp.asarray(n)
-        self.state = sampling.init(self.geom)
-        # step() gives up after P + MAX_EXTRA_ITERATIONS batches; one more for the last absorb
-        self.max_batches = len(self.targets) + sampling.MAX_EXTRA_ITERATIONS + 2
-
-    @property
-    def dtype(self) -> str:
-        return str(self.state.values.dtype)
-
-    @property
-    def batch(self) -> int:
-        """Index of the pending batch (0 = the intersections)."""
-        return int(self.state.it)
-
-    @property
-    def done(self) -> bool:
-        return bool(_done_jit(self.state, self._n))
-
-    @property
-    def exhausted(self) -> bool:
-        return bool(self.state.exhausted)
-
-    @property
-    def measured(self) -> int:
-        return int(np.asarray(self.state.measured).sum())
-
-    def pending_ids(self) -> np.ndarray:
-        return np.flatnonzero(np.asarray(self.state.pending))
-
-    def absorb(self, ids, values) -> None:
-        """Hand the values (B, 3) measured at the pending samples ``ids`` to ``step``."""
-        ids = np.asarray(ids, np.int64)
-        pend = self.pending_ids()
-        if not np.array_equal(np.sort(ids), pend):
-            raise RuntimeError("absorb() needs exactly the pending samples")
-        table = np.zeros((self.structure.n_samples, 3), self.dtype)
-        table[ids] = np.asarray(values, np.float64)
-        self.state = _step_jit(self.geom, self.targets, self._n, self.state, jnp.asarray(table))
 
 
 @dataclass(frozen=True)

@@ -49,6 +49,7 @@ from slicejax.errors import InputError
 from slicejax.io.files import atomic_path, atomic_write
 from slicejax.pipeline import MAX_BATCHES, AlgorithmError, AlgorithmParams, structure_for
 from slicejax.pipeline import check_algorithm as _check_algorithm
+from slicejax.runner._host import HostSampler
 from slicejax.runner.profile import (
     DeviceProfile,
     ProfileError,
@@ -483,7 +484,6 @@ def _estimate(placement, algo, n, profile, material: str, progress=None,
               transform: TransformSpec = TransformSpec()) -> dict:
     """Run the acquisition on a noise-free simulated device of ``material`` and price each
     batch in the optimised and the naive order (seconds, degrees)."""
-    from slicejax.runner.acquire import HostSampler
     from slicejax.runner.devices import SimulatedDevice
 
     dev = SimulatedDevice(material)

@@ -464,44 +464,6 @@ def _brdf_groups(specs, idx):
     return out
 
 
-def _simulate_lazy(geom, dirs_rad, targets, n, brdf, chunk: int):
-    """Simulated acquisition that evaluates the BRDF only where the sampler asks, instead of
-    tabulating it at all U reachable samples first (U is 0.03-11 M; a budget is far fewer).
-    Same result as :func:`slicejax.sampling.simulate` with the full table: ``step`` reads
-    ``values_in`` only at pending samples. Pending batches (the intersections first) are
-    evaluated ``chunk`` at a time. The loop body is the only place ``step`` and the model are
-    traced, as in ``sampling.simulate`` (tracing the first step separately would compile it
-    twice).
-    """
-    import jax
-    import jax.numpy as jnp
-    from jax import lax
-
-    from slicejax import sampling
-
-    U = geom.initial.shape[0]
-    f = jax.vmap(brdf)
-
-    def measure(s):
-        pend = s.pending
-        rank = jnp.cumsum(pend) - 1
-        total = pend.sum()
-
-        def one_chunk(carry):
-            j, vals = carry
-            sel = pend & (rank >= j * chunk) & (rank < (j + 1) * chunk)
-            idx = jnp.nonzero(sel, size=chunk, fill_value=U)[0]
-            got = f(dirs_rad[jnp.minimum(idx, U - 1)]).astype(vals.dtype)
-            return j + 1, vals.at[idx].set(got, mode="drop")
-
-        _, vals = lax.while_loop(lambda c: c[0] * chunk < total, one_chunk, (0, s.values))
-        return sampling.step(geom, targets, n, s, vals)
-
-    # a fresh state's pending batch is the intersections, so the first pass measures them
-    state = sampling.init(geom, dirs_rad.dtype)
-    return lax.while_loop(lambda s: ~sampling.is_done(s, n), measure, state)
-
-
 def _subset_terms(ref, rec):
     """(MRE %, its standard error %) over the subset points: a ratio estimator
     sum(s_p) / sum(c_p) of per-point sums s_p of relative errors over the c_p channels with
@@ -522,10 +484,12 @@ def _subset_terms(ref, rec):
 
 
 def _cells(geom, dirs_rad, pg, ref, brdfs, targets, n, *, chunk, interp, batching):
-    """The cells of one task: materials x budgets (pure; jit it).
+    """The cells of one task: materials x budgets (pure; jit it). Each cell is one
+    :func:`slicejax.sampling.run` of the material's model, evaluated ``chunk`` pending
+    samples at a time.
 
     Args:
-        geom: the placement's sampler geometry.
+        geom: the placement's sampler geometry (shared by its budgets).
         dirs_rad: (U, 4) canonical direction pairs in radians.
         pg: point geometry of the subset points.
         ref: (M, Q, 3) reference values at the subset points (1/sr).
@@ -543,11 +507,13 @@ def _cells(geom, dirs_rad, pg, ref, brdfs, targets, n, *, chunk, interp, batchin
     import jax
     from jax import lax
 
+    from slicejax import sampling
     from slicejax.reconstruct import pointwise
     from slicejax.transform import ValueTransform
 
     def one(brdf, ref_m, tg, nn):
-        st = _simulate_lazy(geom, dirs_rad, tg, nn, brdf, chunk)
+        st = sampling.run(sampling.Sampler(geom, tg, nn), sampling.ModelMeasure(brdf, dirs_rad), chunk,
+                          dirs_rad.dtype)
         tf = None if geom.transform.kind == "none" else ValueTransform(st.offset, geom.transform.kind)
         rec = pointwise.reconstruct_at(pg, st.measured, st.values, interp, tf)
         mre, se = _subset_terms(ref_m, rec.astype(ref_m.dtype))
@@ -563,15 +529,44 @@ def _cells(geom, dirs_rad, pg, ref, brdfs, targets, n, *, chunk, interp, batchin
     return lax.map(per_material, (brdfs, ref))
 
 
-def _simulate_only(geom, dirs_rad, targets, n, brdf, *, chunk):
-    st = _simulate_lazy(geom, dirs_rad, targets, n, brdf, chunk)
-    return st.measured, st.values, st.exhausted, st.offset
-
-
 EVAL_CHUNK = 2048
 """BRDF evaluations per pass over a pending batch: a batch of b samples costs
 ceil(b / 2048) * 2048 evaluations (about 4 ms each pass for a Kurt model on one CPU core),
 close to b without a recompilation per batch size."""
+
+
+class _Placed(NamedTuple):
+    """What the tasks of one placement share.
+
+    Attributes:
+        structure: the slice structure.
+        geom: the sampler geometry, with one static top-k bound (the largest feasible
+            budget's) so that one compilation serves all the placement's budgets.
+        dirs: (U, 4) canonical direction pairs, radians (the models' input).
+        points: point geometry of the subset points (subset mode), else None.
+        chunk: model evaluations per pass over a pending batch.
+    """
+
+    structure: Any
+    geom: Any
+    dirs: Any
+    points: Any
+    chunk: int
+
+    def schedules(self, budgets, algo: dict) -> tuple[np.ndarray, np.ndarray]:
+        """(B, P) cumulative targets and (B,) budgets of the sampler of each budget."""
+        from slicejax import sampling
+
+        n0 = self.structure.n0
+        return np.stack([sampling.schedule(b, n0, **algo) for b in budgets]), np.asarray(budgets, np.int64)
+
+    def sampler(self, targets, n):
+        """The sampler of one budget (``targets`` and ``n`` from :meth:`schedules`)."""
+        import jax.numpy as jnp
+
+        from slicejax import sampling
+
+        return sampling.Sampler(self.geom, jnp.asarray(targets), jnp.asarray(n))
 
 
 class _StudyContext:
@@ -606,8 +601,8 @@ class _StudyContext:
                                 for pos, b in _brdf_groups(self.cfg.material_specs, list(im))]
         return self._groups[im]
 
-    def placement(self, ia: int, ie: int):
-        """(structure, geometry, dirs_rad, point geometry or None, cap)."""
+    def placement(self, ia: int, ie: int) -> _Placed:
+        """The inputs of placement (ia, ie), kept until another placement is asked for."""
         if self._placement_key != (ia, ie):
             import jax.numpy as jnp
 
@@ -629,7 +624,7 @@ class _StudyContext:
             pg = None
             if cfg.evaluation.mode == "subset":
                 pg = pointwise.point_geometry(st, self.subset_dirs())
-            self._placement = (st, geom, dirs, pg, cap)
+            self._placement = _Placed(st, geom, dirs, pg, min(EVAL_CHUNK, cap))
             self._placement_key = (ia, ie)
         return self._placement
 
@@ -685,26 +680,24 @@ def _run_task(cfg_json: str, task: Task) -> TaskResult:
     t0, c0 = time.perf_counter(), time.process_time()
     ctx = _context(cfg_json)
     cfg = ctx.cfg
-    st, geom, dirs, pg, cap = ctx.placement(task.ia, task.ie)
+    pc = ctx.placement(task.ia, task.ie)
+    st, geom, dirs = pc.structure, pc.geom, pc.dirs
     budgets = [cfg.budgets[i] for i in task.ib]
     from slicejax import pipeline, sampling
 
-    algo = cfg.algorithm
-    tg = np.stack([sampling.schedule(b, st.n0, **algo) for b in budgets])
-    nn = np.asarray(budgets, np.int64)
+    tg, nn = pc.schedules(budgets, cfg.algorithm)
     M, B = len(task.im), len(budgets)
     err = np.full((M, B), np.nan)
     se = np.full((M, B), np.nan)
     used = np.zeros((M, B), np.int64)
     exh = np.zeros((M, B), bool)
-    chunk = min(EVAL_CHUNK, cap)
     compile_s = 0.0
     pos_of = {m: j for j, m in enumerate(task.im)}
     if cfg.evaluation.mode == "subset":
         for ims, brdfs in ctx.groups(tuple(task.im)):
             ref = jnp.asarray(np.stack([ctx.ref(m) for m in ims]))
-            args = (geom, dirs, pg, ref, brdfs, jnp.asarray(tg), jnp.asarray(nn))
-            f, dt = _compiled("cells", args, dict(chunk=chunk, interp=cfg.evaluation.interp,
+            args = (geom, dirs, pc.points, ref, brdfs, jnp.asarray(tg), jnp.asarray(nn))
+            f, dt = _compiled("cells", args, dict(chunk=pc.chunk, interp=cfg.evaluation.interp,
                                                   batching=cfg.batching))
             compile_s += dt
             r = [np.asarray(x) for x in f(*args)]
@@ -717,21 +710,18 @@ def _run_task(cfg_json: str, task: Task) -> TaskResult:
             for j, m in enumerate(ims):
                 brdf = jax.tree.map(lambda x, j=j: x[j], brdfs)
                 ref = _full_reference(cfg, m)
+                measure = sampling.ModelMeasure(brdf, dirs)
                 for k in range(B):
-                    args = (geom, dirs, jnp.asarray(tg[k]), jnp.asarray(nn[k]), brdf)
-                    f, dt = _compiled("simulate", args, dict(chunk=chunk))
+                    args = (pc.sampler(tg[k], nn[k]), measure)
+                    f, dt = _compiled("run", args, dict(chunk=pc.chunk, dtype=dirs.dtype))
                     compile_s += dt
-                    meas, vals, ex, offset = f(*args)
-                    tf = None
-                    if geom.transform.kind != "none":
-                        from slicejax.transform import ValueTransform
-
-                        tf = ValueTransform(offset, geom.transform.kind)
-                    mre, _ = pipeline.grid_mre(st.placement, meas, vals, ref, grid,
+                    s = f(*args)
+                    tf = pipeline.value_transform(geom.transform, s)
+                    mre, _ = pipeline.grid_mre(st.placement, s.measured, s.values, ref, grid,
                                                cfg.evaluation.interp, tf)
                     p = pos_of[m]
                     err[p, k], se[p, k] = mre, 0.0
-                    used[p, k], exh[p, k] = int(np.asarray(meas).sum()), bool(ex)
+                    used[p, k], exh[p, k] = int(np.asarray(s.measured).sum()), bool(s.exhausted)
     return TaskResult(task, err, se, used, exh, time.perf_counter() - t0,
                       time.process_time() - c0, compile_s, st.n_samples)
 
@@ -740,7 +730,7 @@ _executables: dict = {}
 
 
 def _compiled(name: str, args, static: dict):
-    """The compiled executable of ``_cells`` / ``_simulate_only`` for these argument shapes
+    """The compiled executable of ``_cells`` / :func:`slicejax.sampling.run` for these argument shapes
     (ahead-of-time, so the compile time can be reported apart from the run time), and the
     CPU seconds spent compiling it now (0 when it was already compiled in this process; the
     persistent compilation cache makes a recompile in a new process cheap)."""
@@ -756,7 +746,10 @@ def _compiled(name: str, args, static: dict):
     if len(_executables) > 64:  # more than a study's placements: they recur in full mode
         _executables.clear()
     t = time.process_time()
-    fn = _cells if name == "cells" else _simulate_only
+    if name == "cells":
+        fn = _cells
+    else:
+        from slicejax.sampling import run as fn
     exe = jax.jit(fn, static_argnames=tuple(static)).lower(*args, **static).compile()
     _executables[key] = exe
     return exe, time.process_time() - t
