@@ -133,6 +133,20 @@ def test_plan_estimate_reports_naive_and_optimised(plan):
     assert sum(b["samples"] for b in e["batches"]) == N
 
 
+def test_plan_and_runner_share_one_host_sampler_below_both():
+    """The estimate and the runner step the same host driver of the sampler, which sits
+    below both modules: the plan module imports neither the runner nor it lazily."""
+    import subprocess
+    import sys
+
+    from slicejax.runner import _host
+    from slicejax.runner import acquire as A
+
+    assert P.HostSampler is _host.HostSampler is A.HostSampler
+    code = "import sys, slicejax.runner.plan; sys.exit('slicejax.runner.acquire' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
+
+
 # --------------------------------------------------------------------------- devices
 
 

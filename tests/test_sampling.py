@@ -39,7 +39,7 @@ def _run(placement, n, table=None, **kw):
     tab = jnp.asarray(smooth_table(st.dirs) if table is None else table(st.dirs))
     targets = jnp.asarray(S.schedule(n, st.n0, **kw))
     g = S.geometry(st, batch_cap=S.batch_cap_for(targets, st.n0))
-    return st, g, S.simulate_jit(g, targets, n, tab), tab
+    return st, g, S.run_jit(S.Sampler(g, targets, jnp.asarray(n)), tab), tab
 
 
 @pytest.mark.parametrize("placement, n", [(Placement(28, 180), 55), (Placement(28, 180), 700),
@@ -101,8 +101,8 @@ def test_asi_on_a_periodic_1d_signal_picks_hand_computed_midpoints():
     assert np.flatnonzero(S.select_top(w, jnp.asarray(2))).tolist() == [6, 10]
     assert np.flatnonzero(S.select_top(w, jnp.asarray(3))).tolist() == [2, 6, 10]
     # through step(): batch 1 of a schedule 4 -> 6 -> 7
-    st = S.init(g)
-    st = S.step(g, jnp.array([6, 7]), jnp.asarray(7), st, vals)
+    sampler = S.Sampler(g, jnp.array([6, 7]), jnp.asarray(7))
+    st = sampler.step(sampler.init(), vals)
     assert np.flatnonzero(st.pending).tolist() == [6, 10]
 
 
@@ -159,35 +159,67 @@ def test_exhausted_when_no_candidate_left():
 def test_jit_and_nojit_agree_and_vmap_matches_loop():
     placement, n = Placement(28, 180), 300
     st = build_structure(placement)
-    g = S.geometry(st)
-    targets = jnp.asarray(S.schedule(n, st.n0))
+    sampler = S.Sampler(S.geometry(st), jnp.asarray(S.schedule(n, st.n0)), jnp.asarray(n))
     tabs = jnp.stack([jnp.asarray(smooth_table(st.dirs, scale=s, width=w))
                       for s, w in ((1.0, 0.2), (3.0, 0.1))])
-    batched = jax.jit(jax.vmap(S.simulate, in_axes=(None, None, None, 0)))(g, targets, n, tabs)
+    batched = jax.jit(jax.vmap(S.run, in_axes=(None, 0)))(sampler, tabs)
     for i in range(2):
-        single = S.simulate_jit(g, targets, n, tabs[i])
+        single = S.run_jit(sampler, tabs[i])
         assert (np.asarray(batched.measured[i]) == np.asarray(single.measured)).all()
         assert (np.asarray(batched.step_of[i]) == np.asarray(single.step_of)).all()
     with jax.disable_jit():
-        eager = S.simulate(g, targets, jnp.asarray(n), tabs[1])
+        eager = S.run(sampler, tabs[1])
     assert (np.asarray(eager.measured) == np.asarray(batched.measured[1])).all()
     assert (np.asarray(eager.step_of) == np.asarray(batched.step_of[1])).all()
+    # the function-level form (geometry, targets, budget, table) is the same run
+    old = S.simulate_jit(sampler.geom, sampler.targets, sampler.n, tabs[0])
+    np.testing.assert_array_equal(np.asarray(old.step_of), np.asarray(batched.step_of[0]))
+
+
+@pytest.mark.parametrize("chunk", [7, 64])
+def test_measurement_function_in_chunks_equals_table(chunk):
+    """run() with a function measured only at pending ids, a few at a time (the placement
+    study's lazy model evaluation), decides exactly as with the whole table: step reads
+    values at pending samples only."""
+    placement, n = Placement(20, 60), 1500
+    st, g, s_tab, tab = run(placement, n)
+    sampler = S.Sampler(g, jnp.asarray(S.schedule(n, st.n0)), jnp.asarray(n))
+    calls = []
+
+    def measure(ids):
+        calls.append(ids.shape)
+        return tab[ids]
+
+    s = jax.jit(lambda smp: S.run(smp, measure, chunk))(sampler)
+    assert calls and all(c == (chunk,) for c in calls)
+    for k in ("measured", "step_of", "values", "offset"):
+        np.testing.assert_array_equal(np.asarray(getattr(s, k)), np.asarray(getattr(s_tab, k)), err_msg=k)
+    with pytest.raises(ValueError, match="chunk"):
+        S.run(sampler, measure)
+
+
+def test_model_measure_evaluates_at_the_requested_ids():
+    dirs = jnp.asarray(np.random.default_rng(1).random((10, 4)))
+    m = S.ModelMeasure(lambda d: jnp.stack([d.sum(), d[0], d[3]]), dirs)
+    got = m(jnp.array([3, 0, 3]))
+    np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(got[2]))
+    np.testing.assert_allclose(np.asarray(got[1]), [float(dirs[0].sum()), float(dirs[0, 0]), float(dirs[0, 3])])
 
 
 def test_host_loop_replays_simulation():
     """The hardware runner's shape: step() from a host loop, values only at pending ids."""
     placement, n = Placement(20, 60), 1500
     st, g, s_sim, tab = run(placement, n)
-    targets = jnp.asarray(S.schedule(n, st.n0))
-    step = jax.jit(S.step)
-    state = S.init(g)
+    sampler = S.Sampler(g, jnp.asarray(S.schedule(n, st.n0)), jnp.asarray(n))
+    step = jax.jit(S.Sampler.step)
+    state = sampler.init()
     full = np.asarray(tab)
-    while True:
+    for _ in range(sampler.max_batches):
         ids = np.flatnonzero(np.asarray(state.pending))
         meas = np.zeros_like(full)
         meas[ids] = full[ids]  # the "device" only answers the requests
-        state = step(g, targets, jnp.asarray(n), state, jnp.asarray(meas))
-        if bool(S.is_done(state, n)):
+        state = step(sampler, state, jnp.asarray(meas))
+        if bool(sampler.done(state)):
             break
     assert (np.asarray(state.measured) == np.asarray(s_sim.measured)).all()
     np.testing.assert_array_equal(np.asarray(state.step_of), np.asarray(s_sim.step_of))

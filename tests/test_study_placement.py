@@ -180,6 +180,25 @@ def test_missing_results_is_one_line(tmp_path, capsys):
 # --------------------------------------------------------------------------- running
 
 
+@pytest.mark.parametrize("mode", ["subset", "full"])
+def test_one_compilation_per_placement(tmp_path, mode):
+    """Every cell is one sampling.run of a sampler sharing its placement's geometry (one
+    static top-k bound): a placement compiles once, whatever its budgets, in either mode."""
+    coarse = TINY.replace('a_s = [60, 180]', 'a_s = [180]').replace(
+        'names = ["kurt-purple-satin", "kurt-red-velvet"]', 'names = ["kurt-red-velvet"]')
+    coarse = coarse.replace("n_points = 500", "n_points = 200\ntheta_step = 20\nphi_step = 30")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(coarse.replace('mode = "subset"', f'mode = "{mode}"'))
+    pl._executables.clear()
+    res = pl.read_results(pl.run_study(pl.load_config(cfg), tmp_path / "out", quiet=True)["results"])
+    assert res.complete
+    assert len(pl._executables) == 2  # placements (180, 20) and (180, 28)
+    compiled = res.task_compile[0] > 0  # (E, B): budgets whose task compiled
+    done = ~res.skipped[0]
+    assert done.sum(axis=1).tolist() == [2, 3]  # (180, 20) skips n = 60
+    assert compiled.sum(axis=1).tolist() == [1, 1]
+
+
 def test_tiny_study_end_to_end(tiny_cfg, baseline, tmp_path, capsys):
     import json
 
