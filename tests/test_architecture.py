@@ -31,14 +31,13 @@ CORE = (
     "slicejax.metrics",
     "slicejax.models",
     "slicejax.pipeline",
-    "slicejax.pointwise",
     "slicejax.reconstruct",
     "slicejax.sampling",
     "slicejax.slices",
     "slicejax.transform",
 )
-"""Core modules; a name also covers its submodules (``slicejax.models.kurt``, a future
-``slicejax.reconstruct`` package), except for ``slicejax`` itself."""
+"""Core modules; a name also covers its submodules (``slicejax.models.kurt``,
+``slicejax.reconstruct.pointwise``), except for ``slicejax`` itself."""
 
 EDGE_LIBRARIES = ("h5py", "matplotlib", "argparse", "socket", "dask")
 EDGE_MODULES = ("slicejax.io", "slicejax.cli", "slicejax.study", "slicejax.runner",
@@ -262,7 +261,7 @@ def test_the_core_touches_no_file():
 
 def test_the_graph_reader():
     """A function-level import counts; a relative one resolves; a name resolves to its module."""
-    assert "slicejax.reconstruct" in GRAPH["slicejax.pointwise"] or "slicejax.reconstruct" not in MODULES
+    assert "slicejax.reconstruct.lattice" in GRAPH["slicejax.reconstruct.pointwise"]  # a package-internal import
     assert "slicejax.models.kurt" in GRAPH["slicejax.models"]  # from .kurt import ...
     assert "slicejax._jit" in GRAPH["slicejax.brdf"]  # from slicejax._jit import backend_jit
     assert is_edge("slicejax.render.cli") and is_edge("h5py._hl") and not is_edge("slicejax.render")

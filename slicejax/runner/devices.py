@@ -28,12 +28,18 @@ import math
 import os
 import socket
 import time
-from dataclasses import dataclass
 from urllib.parse import parse_qsl
 
 import numpy as np
 
-from slicejax.errors import DeviceError, SlicejaxError, UsageError
+from slicejax.errors import DeviceError
+from slicejax.runner.device_types import (  # re-exported: the runner's device vocabulary
+    DeviceDisconnected,
+    DeviceProtocolError,
+    DeviceTimeout,
+    DeviceURIError,
+    Reading,
+)
 from slicejax.runner.profile import DeviceProfile
 
 __all__ = [
@@ -66,35 +72,6 @@ FAULT_KINDS = {
 MAX_LINE = 1 << 16  # bytes; a protocol line is far shorter
 MAX_BATCH = 100_000  # pairs per MEASURE request
 EVAL_BLOCK = 64  # pairs per BRDF evaluation (a multiple of any SIMD width)
-
-
-class DeviceTimeout(DeviceError):
-    """The device did not answer in time."""
-
-
-class DeviceDisconnected(DeviceError):
-    """The connection to the device is gone."""
-
-
-class DeviceProtocolError(SlicejaxError):
-    """The peer does not speak this protocol (version); retrying will not help."""
-
-
-class DeviceURIError(UsageError):
-    """A device URI that names no known device or has bad parameters (one line)."""
-
-
-@dataclass(frozen=True)
-class Reading:
-    """What a device returns for a batch.
-
-    Attributes:
-        values: (B, 3) RGB in 1/sr, float64.
-        status: (B,) int, 0 where the device considers the reading good.
-    """
-
-    values: np.ndarray
-    status: np.ndarray
 
 
 # --------------------------------------------------------------------------- simulation
@@ -703,7 +680,7 @@ def from_uri(uri: str):
         return TcpDevice(host, port, timeout=_seconds(uri, "timeout", p.get("timeout", "60")),
                          connect_timeout=_seconds(uri, "connect_timeout", p.get("connect_timeout", "5")))
     if uri.startswith("driver:"):
-        from slicejax.runner.drivers import driver_from_uri  # lazy: the drivers import this module
+        from slicejax.runner.drivers import driver_from_uri  # lazy: only driver: URIs need it
 
         return driver_from_uri(uri)
     raise DeviceURIError(f"unknown device URI {uri!r}; expected {URI_FORMS}")

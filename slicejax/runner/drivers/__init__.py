@@ -17,7 +17,7 @@ import importlib
 import re
 from urllib.parse import parse_qsl
 
-from slicejax.runner.devices import DeviceURIError
+from slicejax.runner.device_types import DeviceURIError
 from slicejax.runner.drivers.base import GarbledReply, InstrumentDriver, InstrumentError
 from slicejax.runner.drivers.transport import (
     FAKE_FAULTS,

@@ -26,7 +26,7 @@ from typing import TypeVar
 
 import numpy as np
 
-from slicejax.runner.devices import (
+from slicejax.runner.device_types import (
     DeviceError,
     DeviceProtocolError,
     DeviceTimeout,

@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-from slicejax.runner.devices import DeviceDisconnected, DeviceProtocolError, DeviceURIError
+from slicejax.runner.device_types import DeviceDisconnected, DeviceProtocolError, DeviceURIError
 from slicejax.runner.drivers.base import InstrumentDriver
 from slicejax.runner.drivers.transport import FakeTransport
 
@@ -106,7 +106,7 @@ class ExampleGoniometerSim:
     """
 
     def __init__(self, material: str, serial: str = "SIM-0001"):
-        from slicejax.runner.devices import SimulatedDevice
+        from slicejax.runner.device_types import SimulatedDevice
 
         self._dev = SimulatedDevice(material)
         self.serial = serial

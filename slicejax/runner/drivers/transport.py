@@ -22,7 +22,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Iterable
 
-from slicejax.runner.devices import DeviceDisconnected, DeviceTimeout
+from slicejax.runner.device_types import DeviceDisconnected, DeviceTimeout
 
 __all__ = ["Transport", "TransportTimeout", "TransportClosed", "MissingTransport", "SerialTransport",
            "VisaTransport", "FakeTransport", "FAKE_FAULTS"]
