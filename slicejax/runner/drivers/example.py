@@ -106,7 +106,7 @@ class ExampleGoniometerSim:
     """
 
     def __init__(self, material: str, serial: str = "SIM-0001"):
-        from slicejax.runner.device_types import SimulatedDevice
+        from slicejax.runner.devices import SimulatedDevice
 
         self._dev = SimulatedDevice(material)
         self.serial = serial
