@@ -55,6 +55,9 @@ def register(subparsers) -> None:
     p.add_argument("--starts", type=int, default=8, help="seeded starts (default 8)")
     p.add_argument("--seed", type=int, default=0, help="seed of subsampling, starts and MCMC (default 0)")
     p.add_argument("--max-steps", type=int, default=400, help="Levenberg-Marquardt step cap (default 400)")
+    p.add_argument("--agree", type=int, default=3, metavar="K",
+                   help="stop once K starts agree on the best loss (relative 1e-4; starts run K at a time; "
+                   "default 3; 0: run all starts)")
     p.add_argument("--mcmc", action="store_true", help="also sample the posterior with emcee")
     p.add_argument("--walkers", type=int, default=None, help="emcee walkers (default max(32, 2P+2))")
     p.add_argument("--steps", type=int, default=2000, help="emcee steps (default 2000)")
@@ -200,6 +203,7 @@ def cmd_fit(args) -> int:
 
     from slicejax.cli import UserError
     from slicejax.fit import FitInputError, fit, layout_for, prepare_data
+    from slicejax.io.progress import progress
 
     t0 = time.perf_counter()
     if args.lobes > MAX_LOBES:
@@ -214,6 +218,7 @@ def cmd_fit(args) -> int:
     _positive("--holdout", args.holdout, zero_ok=True, most=MAX_POINTS)
     _positive("--starts", args.starts, most=MAX_STARTS)
     _positive("--max-steps", args.max_steps, most=MAX_LM_STEPS)
+    _positive("--agree", args.agree, zero_ok=True, most=MAX_STARTS)
     _positive("--seed", args.seed, zero_ok=True, most=2**32 - 2)
     if args.mcmc:
         _positive("--steps", args.steps, most=MAX_MCMC_STEPS)
@@ -233,13 +238,15 @@ def cmd_fit(args) -> int:
     _log(f"fit {args.model} to {source['kind']} {source.get('path')}: {len(d)} direction pairs, "
          f"{args.starts} starts")
     try:
-        res = fit(d, v, args.model, lobes=args.lobes, shared_shape=args.shared_shape, free_gamma=args.free_gamma,
-                  gamma_deg=args.gamma_deg, starts=args.starts, seed=args.seed, max_steps=args.max_steps)
+        with progress("fit", args.starts, unit="starts") as bar:
+            res = fit(d, v, args.model, lobes=args.lobes, shared_shape=args.shared_shape,
+                      free_gamma=args.free_gamma, gamma_deg=args.gamma_deg, starts=args.starts, seed=args.seed,
+                      max_steps=args.max_steps, agree=args.agree, progress=_fit_progress(bar, args))
     except FitInputError as e:
         raise UserError(f"{where}: {e}") from None
     t_fit = time.perf_counter() - t0
     _log(f"  MRE {res.mre_percent:.2f} % on the fitted points, {res.iterations} LM steps, "
-         f"converged={res.converged} ({t_fit:.1f} s)")
+         f"{describe_termination(res.termination, res.iterations)} ({t_fit:.1f} s)")
     out = res.to_dict()
     out["source"] = source
     extra = {}
@@ -259,14 +266,15 @@ def cmd_fit(args) -> int:
             raise UserError(f"--burn {burn} must be in [0, --steps {args.steps})")
         if args.walkers is not None and args.walkers < 2 * res.layout.size:
             raise UserError(f"--walkers {args.walkers} must be >= 2 x {res.layout.size} parameters")
-        _log(f"  emcee: {args.steps} steps ...")
-        post = sample_posterior(res, prepare_data(d, v), nwalkers=args.walkers, nsteps=args.steps, burn=burn,
-                                seed=args.seed)
+        with progress("  emcee", args.steps, unit="steps") as bar:
+            post = sample_posterior(res, prepare_data(d, v), nwalkers=args.walkers, nsteps=args.steps, burn=burn,
+                                    seed=args.seed, progress=bar.callback)
         out["posterior"] = post.to_dict()
         _log(f"  emcee: acceptance {post.acceptance:.2f}, max autocorrelation time "
              f"{np.nanmax(post.autocorr):.0f} steps")
 
-    attrs = {"source": source, "command": "slicejax " + " ".join(sys.argv[1:]) if sys.argv else "", **extra}
+    attrs = {"starts_run": res.starts_run, "starts_agreeing": res.starts_agreeing, "agree": args.agree,
+             "source": source, "command": "slicejax " + " ".join(sys.argv[1:]) if sys.argv else "", **extra}
     if args.out:
         from slicejax.fit import io as fio
 
@@ -290,10 +298,55 @@ def cmd_fit(args) -> int:
 
     text = (f"{args.model} fit to {source.get('path')}: MRE {res.mre_percent:.2f} % (fitted points)"
             + (f", {out['mre_holdout_percent']:.2f} % (held out)" if "mre_holdout_percent" in out else "")
-            + f", converged={res.converged}, {out['seconds']:.1f} s"
+            + f", {describe_termination(res.termination, res.iterations)}"
+            + (f", stopped after {res.starts_run} of {args.starts} starts ({res.starts_agreeing} agree)"
+               if res.stopped_early else "")
+            + f", {out['seconds']:.1f} s"
             + (f"\nwrote {args.out}" if args.out else ""))
     print(json.dumps(_jsonable(out)) if args.json else text)
     return 0
+
+
+_TERMINATION = {
+    "tolerance": "converged by tolerance",
+    "loss_stalled": "converged (loss stalled)",
+    "max_steps": "step cap reached",
+    "non_finite": "non-finite loss",
+    "unfinished": "unfinished (the best start converged first)",
+}
+
+
+def describe_termination(reason: str, steps: int) -> str:
+    """Why a start stopped, in words ("converged by tolerance", "step cap reached (400 steps)")."""
+    text = _TERMINATION.get(reason, reason)
+    return f"{text} ({steps} steps)" if reason == "max_steps" else text
+
+
+def _fit_progress(bar, args):
+    """The fit's progress callback: the bar counts finished starts, a round sets its note,
+    each start gets a line of its own."""
+    from slicejax.fit._fit import AGREE_RTOL
+
+    state = {"done": 0}
+
+    def on(ev: dict) -> None:
+        if ev["event"] == "round":
+            starts = (f"start {ev['first']}" if ev["last"] - ev["first"] == 1
+                      else f"starts {ev['first']}-{ev['last'] - 1}")
+            bar.note(f"{starts}: step {ev['steps']}/{ev['max_steps']}, best loss {ev['best_loss']:.6g}")
+        elif ev["event"] == "start":
+            state["done"] += 1
+            bar.write(f"  start {ev['index']}: loss {ev['loss']:.6g}, {ev['steps']} steps, "
+                      f"{describe_termination(ev['termination'], ev['steps'])}")
+            bar.note("")
+            bar.set(state["done"])
+        elif ev["event"] == "done" and ev["stopped_early"]:
+            bar.write(f"  {ev['starts_agreeing']} starts agree on the best loss (relative {AGREE_RTOL:g}): "
+                      f"stopped after {ev['starts_run']} of {ev['starts']} starts (--agree {args.agree}; "
+                      "0 runs all)")
+            bar.set(ev["starts_run"], ev["starts_run"])
+
+    return on
 
 
 def _jsonable(obj):

@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -103,6 +104,12 @@ EPS_FRACTION = 1e-3
 """ε_c as a fraction of the channel's mean value (see the module docstring)."""
 
 _CHANNELS = ("r", "g", "b")
+
+AGREE_RTOL = 1e-4
+"""Starts "agree" when their losses are within this of the best, relative (`fit_prepared`)."""
+
+AGREE_RMS = 1e-8
+"""...or closer than a loss of this RMS residual: far below any measurement's noise."""
 
 FIT_MODELS = fit_models()
 """The library's models `fit` accepts (a model registered later is accepted too)."""
@@ -477,13 +484,21 @@ class FitResult:
         mre_percent: mean relative error |f_model − f_data| / f_data over the fitted
             samples and channels with f_data > 0, percent.
         iterations: LM steps of the winning start (both phases).
-        converged: whether the winning start converged within `max_steps`.
+        converged: whether the winning start met Optimistix's criterion or stalled
+            before `max_steps` (termination "tolerance" or "loss_stalled"); never at the cap.
         n_points: number of direction pairs fitted.
-        start_losses: final loss of every start (S,).
+        start_losses: final loss of every start run (starts_run,).
         seed: seed of the starts.
         termination: "tolerance" (Optimistix's criterion), "loss_stalled" (loss changed
-            < stall_rtol relative over a round; see `fit_prepared`) or "max_steps".
+            < stall_rtol relative over a round; see `fit_prepared`), "max_steps" (the step
+            cap) or "non_finite".
         extra: further JSON-friendly entries for `to_dict` (callers may add provenance).
+        start_steps: LM steps of every start run (starts_run,).
+        start_terminations: why every start run stopped (`fit_prepared`).
+        starts_total: starts asked for (None: as many as were run).
+        starts_agreeing: starts run whose loss is within `AGREE_RTOL` of the best (or
+            closer than a loss of `AGREE_RMS` residuals: exact fits).
+        stopped_early: the fit skipped starts because `agree` of them agreed.
     """
 
     model: str
@@ -502,6 +517,15 @@ class FitResult:
     seed: int
     termination: str = "tolerance"
     extra: dict = field(default_factory=dict)
+    start_steps: np.ndarray | None = None
+    start_terminations: tuple[str, ...] = ()
+    starts_total: int | None = None
+    starts_agreeing: int = 0
+    stopped_early: bool = False
+
+    @property
+    def starts_run(self) -> int:
+        return len(self.start_losses)
 
     @property
     def brdf(self) -> BRDF:
@@ -528,7 +552,9 @@ class FitResult:
             "converged": self.converged,
             "termination": self.termination,
             "n_points": self.n_points,
-            "starts": len(self.start_losses),
+            "starts": self.starts_total or len(self.start_losses),
+            "starts_run": len(self.start_losses),
+            "starts_agreeing": self.starts_agreeing,
             "seed": self.seed,
             "stderr": {n: float(s) for n, s in zip(self.names, self.stderr)},
             **self.extra,
@@ -649,6 +675,9 @@ def fit(
     atol: float = 1e-10,
     explore_steps: int = 40,
     stall_rtol: float = 1e-6,
+    agree: int = 0,
+    agree_rtol: float = AGREE_RTOL,
+    progress: Callable[[dict], None] | None = None,
 ) -> FitResult:
     """Fit a model to BRDF samples by Levenberg–Marquardt from several seeded starts.
 
@@ -668,6 +697,10 @@ def fit(
         explore_steps: LM steps per round (all starts together; see `fit_prepared`).
         stall_rtol: a round that lowers the best loss by less than this (relative) ends
             the fit as converged ("loss_stalled").
+        agree: stop after K starts agree on the best loss (run in groups of K; 0: run
+            all starts together; see `fit_prepared`).
+        agree_rtol: relative tolerance of that agreement.
+        progress: called with a dict after every round and start (`fit_prepared`).
 
     Returns:
         The `FitResult` of the start with the lowest loss.
@@ -679,6 +712,8 @@ def fit(
     layout = layout_for(model, lobes, shared_shape, free_gamma, gamma_deg)
     if isinstance(starts, bool) or not isinstance(starts, int | np.integer) or starts < 1:
         raise FitInputError(f"starts = {starts!r} must be an integer >= 1")
+    if isinstance(agree, bool) or not isinstance(agree, int | np.integer) or agree < 0:
+        raise FitInputError(f"agree = {agree!r} must be an integer >= 0")
     data = prepare_data(dirs_deg, values)
     if 3 * data.n <= layout.size:
         raise FitInputError(
@@ -686,12 +721,14 @@ def fit(
             f"{model} (lobes={lobes}); give more samples or fewer parameters"
         )
     return fit_prepared(layout, data, starts=starts, seed=seed, max_steps=max_steps, rtol=rtol, atol=atol,
-                        explore_steps=explore_steps, stall_rtol=stall_rtol)
+                        explore_steps=explore_steps, stall_rtol=stall_rtol, agree=agree, agree_rtol=agree_rtol,
+                        progress=progress)
 
 
 def fit_prepared(layout: Layout, data: FitData, *, starts: int = 8, seed: int = 0, max_steps: int = 400,
                  rtol: float = 1e-8, atol: float = 1e-10, explore_steps: int = 40,
-                 stall_rtol: float = 1e-6) -> FitResult:
+                 stall_rtol: float = 1e-6, agree: int = 0, agree_rtol: float = AGREE_RTOL,
+                 progress: Callable[[dict], None] | None = None) -> FitResult:
     """`fit` on already prepared data and layout (same arguments).
 
     The starts run together under `vmap` in rounds of at most `explore_steps` LM steps,
@@ -706,24 +743,59 @@ def fit_prepared(layout: Layout, data: FitData, *, starts: int = 8, seed: int = 
     (1e-6) relative over a whole round: far below what moves the MRE, whose square-law
     counterpart the loss is. The second catches parameters going to a bound of their range
     (Kurt's F0 → 1 or α → 1 on real data): their z creeps towards ±∞ with ever smaller
-    effect, so the step criterion in z is never met although the fit is done.
+    effect, so the step criterion in z is never met although the fit is done. A fit whose
+    best start spent `max_steps` without meeting Optimistix's criterion is "max_steps", not
+    converged, even when its last round stalled.
+
+    With `agree` = K > 0 the starts run in groups of K, in order, and the fit stops after
+    the first group at which K of the starts run so far end within `agree_rtol` (relative)
+    of the best loss: several starts finding the same optimum is the evidence the other
+    starts are there to give. `agree` = 0 runs all starts in one group.
+
+    `progress`, when given, is called with a dict after every round ({"event": "round",
+    "group", "first", "last", "steps", "max_steps", "best_loss"}), for every start at the
+    end of its group ({"event": "start", "index", "loss", "steps", "termination"}) and
+    once at the end ({"event": "done", "starts_run", "starts", "starts_agreeing",
+    "stopped_early"}).
     """
-    z = initial_points(layout, data, int(starts), int(seed))
+    z_all = initial_points(layout, data, int(starts), int(seed))
+    S = len(z_all)
+    agree = max(0, int(agree))
+    size = S if agree == 0 or agree >= S else agree
     per_round = max(1, min(int(explore_steps), int(max_steps)))
-    total = np.zeros(len(z), dtype=int)
-    previous = np.inf
-    while True:
-        z, losses, steps, ok = solve(layout, data, z, per_round, rtol, atol)
-        total += steps
-        losses = np.where(np.isfinite(losses), losses, np.inf)
+    z_run, loss_run, steps_run, term_run = [], [], [], []
+    floor = 0.5 * 3 * data.n * AGREE_RMS**2  # exact fits agree however tiny their losses
+    agreeing, stopped_early = 0, False
+    for group, first in enumerate(range(0, S, size)):
+        zg = z_all[first:first + size]
+        n_real = len(zg)
+        if n_real < size:  # pad with copies of the last start: one compiled solve for every group
+            zg = np.concatenate([zg, np.repeat(zg[-1:], size - n_real, axis=0)])
+        z, losses, total, ok, termination = _rounds(layout, data, zg, per_round, max_steps, rtol, atol,
+                                                     stall_rtol, progress, group, first, first + n_real)
         best = int(np.argmin(losses))
-        converged = bool(ok[best])  # met the tolerances (else: stopped at the round's cap)
-        termination = "tolerance" if converged else "max_steps"
-        if not converged and previous - losses[best] <= stall_rtol * losses[best]:
-            converged, termination = True, "loss_stalled"
-        if converged or total[best] + per_round > max_steps or not np.isfinite(losses[best]):
+        for i in range(n_real):
+            reason = _start_termination(i, best, losses, total, ok, termination, per_round, max_steps)
+            z_run.append(z[i])
+            loss_run.append(float(losses[i]))
+            steps_run.append(int(total[i]))
+            term_run.append(reason)
+            if progress is not None:
+                progress({"event": "start", "index": first + i, "loss": float(losses[i]),
+                          "steps": int(total[i]), "termination": reason})
+        all_losses = np.asarray(loss_run)
+        agreeing = _agreeing(all_losses, agree_rtol, floor)
+        if agree and agreeing >= agree and first + n_real < S:
+            stopped_early = True
             break
-        previous = losses[best]
+    losses = np.asarray(loss_run)
+    best = int(np.argmin(losses))
+    termination = term_run[best]
+    converged = termination in ("tolerance", "loss_stalled")
+    if progress is not None:
+        progress({"event": "done", "starts_run": len(loss_run), "starts": S, "starts_agreeing": agreeing,
+                  "stopped_early": stopped_early})
+    z, total = np.asarray(z_run), np.asarray(steps_run)
     z_best, n_steps = z[best], int(total[best])
     x = canonical(layout, np.asarray(to_physical(layout, jnp.asarray(z_best)), np.float64))
     params, gamma = params_from_physical(layout, x)
@@ -752,4 +824,59 @@ def fit_prepared(layout: Layout, data: FitData, *, starts: int = 8, seed: int = 
         start_losses=losses,
         seed=int(seed),
         termination=termination,
+        start_steps=total,
+        start_terminations=tuple(term_run),
+        starts_total=S,
+        starts_agreeing=agreeing,
+        stopped_early=stopped_early,
     )
+
+
+def _agreeing(losses: np.ndarray, agree_rtol: float, floor: float = 0.0) -> int:
+    """How many finite losses lie within agree_rtol (relative; at least `floor`) of the lowest."""
+    fin = losses[np.isfinite(losses)]
+    if not fin.size:
+        return 0
+    best = float(fin.min())
+    return int(np.sum(fin <= best + max(agree_rtol * abs(best), floor)))
+
+
+def _rounds(layout, data, z, per_round, max_steps, rtol, atol, stall_rtol, progress, group, first, last):
+    """The rounds of one group of starts (`fit_prepared`): (z, losses, steps, ok, termination
+    of the best)."""
+    total = np.zeros(len(z), dtype=int)
+    previous = np.inf
+    while True:
+        z, losses, steps, ok = solve(layout, data, z, per_round, rtol, atol)
+        total += steps
+        losses = np.where(np.isfinite(losses), losses, np.inf)
+        best = int(np.argmin(losses))
+        converged = bool(ok[best])  # met the tolerances (else: stopped at the round's cap)
+        capped = total[best] + per_round > max_steps
+        termination = "tolerance" if converged else "max_steps"
+        stalled = not converged and previous - losses[best] <= stall_rtol * losses[best]
+        if stalled and total[best] < max_steps:
+            converged, termination = True, "loss_stalled"
+        if progress is not None:
+            progress({"event": "round", "group": group, "first": first, "last": last, "steps": int(total[best]),
+                      "max_steps": int(max_steps), "best_loss": float(losses[best])})
+        if not np.isfinite(losses[best]):
+            termination = "non_finite"
+        if converged or stalled or capped or not np.isfinite(losses[best]):
+            break
+        previous = losses[best]
+    return z, losses, total, ok, termination
+
+
+def _start_termination(i, best, losses, total, ok, termination, per_round, max_steps) -> str:
+    """Why start i of a group stopped: "tolerance", "loss_stalled" (the best only),
+    "max_steps", "non_finite" or "unfinished" (its group stopped when its best was done)."""
+    if not np.isfinite(losses[i]):
+        return "non_finite"
+    if ok[i]:
+        return "tolerance"
+    if i == best:
+        return termination
+    if total[i] + per_round > max_steps:
+        return "max_steps"
+    return "unfinished"

@@ -54,6 +54,9 @@ from ._fit import (
 
 __all__ = ["Posterior", "log_posterior", "run_ensemble", "sample_posterior", "summarize"]
 
+PROGRESS_EVERY = 50
+"""Ensemble steps between two calls of a progress callback."""
+
 
 def log_posterior(layout: Layout, z: Float[Array, " p"], data: FitData, gamma_center_deg=0.0) -> Float[Array, ""]:
     """Log posterior density (up to a constant) in unconstrained coordinates z.
@@ -81,7 +84,7 @@ def run_ensemble(
     p0: np.ndarray,
     nsteps: int,
     seed: int = 0,
-    progress: bool = False,
+    progress: bool | Callable[[int, int], None] = False,
 ) -> emcee.EnsembleSampler:
     """Run emcee's stretch-move ensemble from given walker positions.
 
@@ -90,7 +93,8 @@ def run_ensemble(
         p0: (W, D) initial positions (W ≥ 2 D, all distinct).
         nsteps: number of ensemble steps.
         seed: seeds emcee's random state, so a run is reproducible.
-        progress: emcee's progress bar (on stderr).
+        progress: emcee's progress bar (on stderr; needs tqdm), or a function called with
+            (steps done, nsteps) every `PROGRESS_EVERY` steps and at the end.
 
     Returns:
         The sampler, its in-memory backend holding the chain.
@@ -99,7 +103,14 @@ def run_ensemble(
     nwalkers, ndim = p0.shape
     sampler = emcee.EnsembleSampler(nwalkers, ndim, log_prob, vectorize=True)
     sampler.random_state = np.random.RandomState(seed).get_state()
-    sampler.run_mcmc(p0, int(nsteps), progress=progress)
+    if not callable(progress):
+        sampler.run_mcmc(p0, int(nsteps), progress=progress)
+        return sampler
+    n = int(nsteps)
+    # what run_mcmc does, with a look at the count between steps
+    for i, _ in enumerate(sampler.sample(p0, iterations=n), 1):
+        if i % PROGRESS_EVERY == 0 or i == n:
+            progress(i, n)
     return sampler
 
 
@@ -176,7 +187,7 @@ def sample_posterior(
     nsteps: int = 2000,
     burn: int | None = None,
     seed: int = 0,
-    progress: bool = False,
+    progress: bool | Callable[[int, int], None] = False,
 ) -> Posterior:
     """emcee posterior of a fit's parameters (noise model and priors: module docstring).
 
@@ -191,7 +202,8 @@ def sample_posterior(
         nsteps: ensemble steps.
         burn: steps discarded for the summaries (default nsteps // 2).
         seed: seeds the initial ball and emcee.
-        progress: show emcee's progress bar on stderr.
+        progress: emcee's progress bar on stderr, or a (done, total) callback
+            (`run_ensemble`).
 
     Returns:
         The `Posterior` (chains, summaries, acceptance, autocorrelation times).
