@@ -38,15 +38,23 @@ def load_brdf(spec: str, option: str = "--material"):
     return src.name, src.brdf
 
 
-def _views(args, spec: str, brdf):
-    """The renderings of one BRDF with the chosen engine."""
+def _views(args, spec: str, brdf, bar=None):
+    """The renderings of one BRDF with the chosen engine (each view one unit of ``bar``)."""
     if args.engine == "mitsuba":
         from slicejax.render.mitsuba_render import mitsuba_views
 
-        return mitsuba_views(spec, args.size, args.lights, spp=args.spp)
+        views = mitsuba_views(spec, args.size, args.lights, spp=args.spp)
+        if bar is not None:
+            bar.update(len(views))
+        return views
     from slicejax.render import render_views
 
-    return render_views(brdf, args.size, args.lights, args.patch_theta)
+    return render_views(brdf, args.size, args.lights, args.patch_theta,
+                        progress=None if bar is None else lambda done, total: bar.update())
+
+
+def _view_count(args) -> int:
+    return 1 if args.engine == "mitsuba" else 2
 
 
 def _h5_kind(p: Path) -> str | None:
@@ -69,6 +77,7 @@ def cmd_render(args) -> int:
     import numpy as np
 
     from slicejax.cli import UserError
+    from slicejax.io.progress import progress
     from slicejax.plotting import render_figure
     from slicejax.render import auto_exposure, compare, tonemap
 
@@ -115,18 +124,23 @@ def cmd_render(args) -> int:
 
     _log(f"render {name}: {args.size}x{args.size}, lights {args.lights}"
          + (f", reference {ref_name}" if ref is not None else ""))
-    views = _views(args, args.brdf or args.material or args.bsdf, brdf)
+    # views of the test (and the reference), then the figure
+    bar = progress("render", _view_count(args) * (1 if ref is None else 2) + 1, unit="steps")
+    bar.note("views")
+    views = _views(args, args.brdf or args.material or args.bsdf, brdf, bar)
     labels = {"sphere": "sphere", "patch": f"patch seen at {args.patch_theta:g} deg"}
     result = {"path": str(out), "source": name, "size": args.size, "lights": args.lights}
     def backdrop(img, mask):  # grey behind the object, so dark materials keep a silhouette
         return np.where(np.asarray(mask)[..., None], np.asarray(img), args.background)
 
+    bar.note("figure")
     if ref is None:
         imgs = [backdrop(tonemap(r.radiance, auto_exposure(r)), r.mask) for r in views.values()]
         fig = render_figure([(name, imgs)], row_labels=[labels[k] for k in views],
                             title=f"{name} ({args.lights} lights)")
     else:
-        ref_views = _views(args, args.reference, ref)
+        bar.note("reference views")
+        ref_views = _views(args, args.reference, ref, bar)
         cols = {"reference": [], "test": [], "diff": []}
         lines = []
         result.update(reference=ref_name, delta_e2000={}, psnr_db={})
@@ -147,6 +161,8 @@ def cmd_render(args) -> int:
         )
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png")
+    bar.update(note="")
+    bar.close()
     result["seconds"] = time.perf_counter() - t0
     if args.json:
         print(json.dumps(result))

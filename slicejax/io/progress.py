@@ -6,12 +6,15 @@ is one line, at most one per `interval` seconds, plus the last. Both read
 
     fit: 3/8 starts (38 %), 00:12 elapsed, ETA 00:20, best loss 1.234e+01
 
-(done/total, elapsed, ETA, then an optional note). A job of unknown length shows the count
-and the elapsed time; `step` times a job without a count. `quiet=True` prints nothing.
+(done/total, elapsed, ETA, then an optional note). The ETA extrapolates the work done since
+the start (a resumed job's earlier units do not count), from the count or from a work
+fraction the caller gives when units differ in cost. A job of unknown length shows the
+count and the elapsed time; `step` times a job without a count. `quiet=True` prints nothing.
 """
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -24,9 +27,26 @@ __all__ = ["DEFAULT_INTERVAL", "Progress", "progress", "step"]
 DEFAULT_INTERVAL = 10.0
 """Seconds between two lines when stderr is not a terminal (a CI log stays readable)."""
 
-_LINE = "{desc}: {n_fmt}/{total_fmt} {unit} ({percentage:.0f} %), {elapsed} elapsed, ETA {remaining}{postfix}"
+_LINE = "{desc}: {n_fmt}/{total_fmt} {unit} ({percentage:.0f} %), {elapsed} elapsed, ETA {eta}{postfix}"
 _LINE_OPEN = "{desc}: {n_fmt} {unit}, {elapsed} elapsed{postfix}"
-_BAR = "{desc}: {n_fmt}/{total_fmt} {unit} |{bar:20}| {percentage:3.0f} %, {elapsed} elapsed, ETA {remaining}{postfix}"
+_BAR = "{desc}: {n_fmt}/{total_fmt} {unit} |{bar:20}| {percentage:3.0f} %, {elapsed} elapsed, ETA {eta}{postfix}"
+
+
+class _Bar(tqdm):
+    """tqdm with the ETA of its `Progress` (weighted work, resumed jobs)."""
+
+    owner: Progress | None = None
+
+    @property
+    def format_dict(self):
+        d = super().format_dict
+        if self.owner is not None:
+            d["eta"] = self.owner.eta()
+        return d
+
+
+def _interval(seconds: float | None) -> str:
+    return "?" if seconds is None or not math.isfinite(seconds) else tqdm.format_interval(seconds)
 
 
 class Progress:
@@ -39,20 +59,24 @@ class Progress:
     """
 
     def __init__(self, desc: str, total: int | None = None, *, unit: str = "steps", quiet: bool = False,
-                 interval: float | None = None, file=None, tty: bool | None = None):
+                 interval: float | None = None, file=None, tty: bool | None = None, initial: int = 0,
+                 initial_work: float | None = None):
         self.desc, self.total, self.unit, self.quiet = desc, total, unit, quiet
+        self.n = self.n0 = int(initial)
+        self._work = self._work0 = initial_work
         self.file = sys.stderr if file is None else file
         self.tty = bool(getattr(self.file, "isatty", lambda: False)()) if tty is None else tty
         self.interval = DEFAULT_INTERVAL if interval is None else float(interval)
-        self.n = 0
         self._note = ""
         self._t0 = self._last = time.monotonic()
         self._printed: tuple | None = None
         self._closed = False
         self._bar = None
         if not quiet and self.tty:
-            self._bar = tqdm(total=total, desc=desc, unit=unit, file=self.file, mininterval=0.5, leave=True,
-                             dynamic_ncols=True, bar_format=_BAR if total is not None else _LINE_OPEN)
+            self._bar = _Bar(total=total, desc=desc, unit=unit, file=self.file, mininterval=0.5, leave=True,
+                             dynamic_ncols=True, initial=self.n, bar_format=_BAR if total is not None else _LINE_OPEN,
+                             delay=0)
+            self._bar.owner = self
 
     def __enter__(self) -> Progress:
         return self
@@ -60,10 +84,29 @@ class Progress:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def fraction(self) -> float | None:
+        """Share of the whole job done (the caller's work fraction, else the count's)."""
+        if self._work is not None:
+            return self._work
+        return self.n / self.total if self.total else None
+
+    def eta(self) -> str:
+        """Time left, extrapolated from the work done since the start ("?" before any)."""
+        frac = self.fraction()
+        if frac is None:
+            return "?"
+        frac0 = self._work0 if self._work is not None and self._work0 is not None else (
+            self.n0 / self.total if self.total else 0.0)
+        el = time.monotonic() - self._t0
+        if frac >= 1.0:
+            return _interval(0.0)
+        rate = (frac - frac0) / el if el > 0 else 0.0
+        return _interval((1.0 - frac) / rate) if rate > 0 else "?"
+
     def line(self) -> str:
         """The current state in the common format (what a non-terminal update prints)."""
         return tqdm.format_meter(self.n, self.total, time.monotonic() - self._t0, prefix=self.desc,
-                                 unit=self.unit, postfix=self._note or None,
+                                 unit=self.unit, postfix=self._note or None, eta=self.eta(),
                                  bar_format=_LINE if self.total is not None else _LINE_OPEN)
 
     def _show(self, force: bool = False) -> None:
@@ -82,7 +125,9 @@ class Progress:
             print(self.line(), file=self.file, flush=True)
             self._last, self._printed = now, state
 
-    def update(self, n: int = 1) -> None:
+    def update(self, n: int = 1, note: str | None = None) -> None:
+        if note is not None:
+            self._note = note
         self.set(self.n + n)
 
     def set(self, done: int, total: int | None = None) -> None:
@@ -90,6 +135,9 @@ class Progress:
         if total is not None:
             self.total = int(total)
         self._show(force=self.total is not None and self.n >= self.total)
+
+    def work(self, fraction: float) -> None:
+        self._work = float(fraction)
 
     def note(self, text: str) -> None:
         self._note = text

@@ -21,7 +21,6 @@ are read, then rewritten contiguously.
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import h5py
@@ -31,6 +30,7 @@ import slicejax
 from slicejax.brdf import evaluate
 from slicejax.grid import FULL_GRID, Grid
 from slicejax.io.cache import cache, cache_dir
+from slicejax.io.progress import Progress, step
 from slicejax.io.sources import Source
 
 __all__ = ["cache_dir", "tabulate", "reference_grid", "prepared_reference"]
@@ -38,19 +38,13 @@ __all__ = ["cache_dir", "tabulate", "reference_grid", "prepared_reference"]
 
 def tabulate(brdf, grid: Grid = FULL_GRID, progress: bool = False) -> np.ndarray:
     """Values of a BRDF on the whole grid, float32 (G, G, N, N, 3), one theta_i slab at a
-    time (peak memory: the result plus one slab)."""
+    time (peak memory: the result plus one slab); `progress`: a progress line on stderr."""
     G = len(grid.theta)
     out = np.empty(grid.shape, np.float32)
-    t0 = time.perf_counter()
-    for gi in range(G):
-        out[gi] = evaluate(brdf, grid.dirs_block(gi)).reshape(grid.shape[1:])
-        if progress and (gi % 8 == 7 or gi == G - 1):
-            el = time.perf_counter() - t0
-            print(
-                f"  tabulating reference: {gi + 1}/{G} slabs, {el:.1f} s, "
-                f"~{el / (gi + 1) * (G - gi - 1):.0f} s left",
-                file=sys.stderr,
-            )
+    with Progress("  tabulating reference", G, unit="slabs", quiet=not progress) as bar:
+        for gi in range(G):
+            out[gi] = evaluate(brdf, grid.dirs_block(gi)).reshape(grid.shape[1:])
+            bar.update()
     return out
 
 
@@ -117,9 +111,10 @@ def reference_grid(source: Source, grid: Grid = FULL_GRID, progress: bool = True
             print(f"reference grid for {source.name}: not cached, tabulating {grid.size:,} values",
                   file=sys.stderr)
         data = tabulate(source.brdf, grid, progress=progress)
-    _write_cache(_key(source, grid), {"brdf": data},
-                 {"source": source.name, "source_path": source.path, "fingerprint": source.fingerprint,
-                  "grid": str(grid.to_dict())})
+    with step(f"  caching the reference ({data.nbytes / 2**20:.0f} MiB)", quiet=not progress):
+        _write_cache(_key(source, grid), {"brdf": data},
+                     {"source": source.name, "source_path": source.path, "fingerprint": source.fingerprint,
+                      "grid": str(grid.to_dict())})
     return _read_cache(path, ["brdf"])[0]["brdf"]
 
 
@@ -142,10 +137,13 @@ def prepared_reference(source: Source, placement, grid: Grid = FULL_GRID, progre
     layout = (f"cells{placement.a_s:g}", key)
     got = _read_cache(_cache_path(source, grid, *layout), _PREPARED)
     if got is None:
-        prep = pipeline.prepare_reference(placement, reference_grid(source, grid, progress), grid)
-        _write_cache(_key(source, grid, *layout), {k: getattr(prep, k) for k in _PREPARED},
-                     {"source": source.name, "fingerprint": source.fingerprint,
-                      "grid": str(grid.to_dict()), "a_s": placement.a_s, "layout": key})
+        ref = reference_grid(source, grid, progress)
+        with step(f"  reordering the reference into the kernel layout (a_s={placement.a_s:g}) and caching it",
+                  quiet=not progress):
+            prep = pipeline.prepare_reference(placement, ref, grid)
+            _write_cache(_key(source, grid, *layout), {k: getattr(prep, k) for k in _PREPARED},
+                         {"source": source.name, "fingerprint": source.fingerprint,
+                          "grid": str(grid.to_dict()), "a_s": placement.a_s, "layout": key})
         return prep
     # an aligned read-only map goes to the CPU device without a copy
     return rec.CellReference(*(device_array(got[0][k]) for k in _PREPARED))

@@ -206,10 +206,19 @@ def tonemap(radiance: Float[Array, "H W 3"], exposure, white: float = 4.0,
 
 
 def render_views(brdf_fn: Callable, size: int = 512, lights: str = "point",
-                 view_theta_deg: float = 75.0) -> dict[str, Rendering]:
+                 view_theta_deg: float = 75.0,
+                 progress: Callable[[int, int], None] | None = None) -> dict[str, Rendering]:
     """The standard views of a BRDF: {"sphere": ..., "patch": ...} (the patch seen at
-    ``view_theta_deg``), each under the shipped ``lights`` set-up for it."""
-    return {
-        "sphere": render_sphere(brdf_fn, size, lights),
-        "patch": render_patch(brdf_fn, size, lights, view_theta_deg),
+    ``view_theta_deg``), each under the shipped ``lights`` set-up for it. ``progress``, when
+    given, is called with (views done, views) once each view is computed."""
+    jobs = {
+        "sphere": lambda: render_sphere(brdf_fn, size, lights),
+        "patch": lambda: render_patch(brdf_fn, size, lights, view_theta_deg),
     }
+    out = {}
+    for i, (name, job) in enumerate(jobs.items(), 1):
+        out[name] = job()
+        if progress is not None:
+            jax.block_until_ready(out[name])  # a view counts once computed, not once dispatched
+            progress(i, len(jobs))
+    return out

@@ -994,34 +994,23 @@ def _task_weight(cfg: StudyConfig, t: Task, n0) -> float:
 
 
 class _Progress:
+    """The study's progress line (slicejax.io.progress): cells done, the ETA from the tasks'
+    weights (`_task_weight`), the last task as the note."""
+
     def __init__(self, total_cells: int, done_cells: int, total_w: float, done_w: float, quiet: bool):
-        self.total, self.done0 = total_cells, done_cells
-        self.done = done_cells
-        self.tw, self.dw0, self.dw = total_w, done_w, done_w
-        self.t0 = time.perf_counter()
-        self.quiet = quiet
-        self.tty = sys.stderr.isatty()
+        from slicejax.io.progress import Progress
+
+        self.tw, self.dw = max(total_w, 1e-9), done_w
+        self.bar = Progress("placement", total_cells, unit="cells", quiet=quiet, initial=done_cells,
+                            initial_work=done_w / self.tw)
 
     def update(self, cells: int, w: float, label: str) -> None:
-        self.done += cells
         self.dw += w
-        if self.quiet:
-            return
-        el = time.perf_counter() - self.t0
-        rate = (self.done - self.done0) / el if el > 0 else 0.0
-        frac = (self.dw - self.dw0) / max(self.tw - self.dw0, 1e-9)
-        left = el / frac - el if frac > 0 else float("nan")
-        msg = (f"placement: {self.done}/{self.total} cells ({100 * self.done / max(self.total, 1):.1f}%), "
-               f"{rate:.2f} cells/s, {_fmt_time(el)} elapsed, ~{_fmt_time(left)} left [{label}]")
-        end = "\r" if self.tty and self.done < self.total else "\n"
-        print(msg.ljust(110) if self.tty else msg, end=end, file=sys.stderr, flush=True)
+        self.bar.work(self.dw / self.tw)
+        self.bar.update(cells, note=label)
 
-
-def _fmt_time(s: float) -> str:
-    if not math.isfinite(s):
-        return "?"
-    s = int(round(s))
-    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+    def close(self) -> None:
+        self.bar.close()
 
 
 def _config_diff(a: dict, b: dict, prefix: str = "") -> str | None:
@@ -1099,7 +1088,7 @@ def run_study(cfg: StudyConfig, out, scheduler=None, restart: bool = False, quie
     total = M * int((~res.skipped).sum())
     wt = {t: _task_weight(cfg, t, n0) for t in tasks}
     done_w = sum(w for t, w in wt.items() if _task_done(res, t))
-    prog = _Progress(total, int((res.done & ~res.skipped[None]).sum()), sum(wt.values()), done_w, quiet)
+    prog = _Progress(total, int((res.done & ~res.skipped[None]).sum()), sum(wt.values()), done_w, quiet or not todo)
     cfg_json = cfg.to_json()
     t0, c0 = time.perf_counter(), time.process_time()
     n_run = 0
@@ -1126,8 +1115,7 @@ def run_study(cfg: StudyConfig, out, scheduler=None, restart: bool = False, quie
             absorb(run_task(cfg_json, t))
     else:
         _run_dask(scheduler, cfg_json, todo, x64, absorb)
-    if prog.tty and not quiet and todo:
-        print(file=sys.stderr)
+    prog.close()
     skipped_cells = int(res.skipped.sum()) * M
     return {
         "results": str(path),
