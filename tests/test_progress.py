@@ -64,18 +64,35 @@ def _fake_solve(final_losses):
     return solve, calls
 
 
+def _stub_fit(monkeypatch, solve):
+    """Tiny data, starts numbered 0, 1, ... in z, the LM solve replaced by `solve`."""
+    monkeypatch.setattr(F, "solve", solve)
+    monkeypatch.setattr(F, "initial_points",
+                        lambda layout, data, s, seed: np.tile(np.arange(s)[:, None] / 1000, (1, layout.size)))
+    # the fit's tail (covariance, MRE) runs on whatever start won; its covariance is stubbed
+    monkeypatch.setattr(F, "linearised_covariance", lambda layout, x, data: (np.eye(len(x)), None))
+    d = np.array([[10.0, 0, 20, 180], [30, 0, 40, 180], [50, 0, 10, 90]])
+    return F.prepare_data(d, np.full((3, 3), 0.1))
+
+
+@pytest.mark.parametrize("max_steps, termination", [(80, "max_steps"), (400, "loss_stalled")])
+def test_a_stall_at_the_step_cap_is_not_converged(monkeypatch, max_steps, termination):
+    def solve(layout, data, z, steps, rtol, atol):  # never meets the tolerance, loss flat
+        return z, np.full(len(z), 2.0), np.full(len(z), steps), np.zeros(len(z), bool)
+
+    data = _stub_fit(monkeypatch, solve)
+    res = F.fit_prepared(F.layout_for("ward"), data, starts=2, max_steps=max_steps, explore_steps=40)
+    # the second round stalls: at the cap (80) that is the cap, below it a stall
+    assert res.iterations == 80 and res.termination == termination
+    assert res.converged == (termination == "loss_stalled")
+
+
 @pytest.mark.parametrize("agree, run", [(3, 6), (2, 4), (0, 8)])
 def test_fit_stops_once_k_starts_agree(monkeypatch, agree, run):
     losses = [1.0, 2.0, 1.00001, 3.0, 1.00002, 1.0, 1.0, 1.0]  # agreeing: 0, 2, 4, 5, ...
     solve, calls = _fake_solve(losses)
-    monkeypatch.setattr(F, "solve", solve)
-    monkeypatch.setattr(F, "initial_points",
-                        lambda layout, data, s, seed: np.tile(np.arange(s)[:, None] / 1000, (1, layout.size)))
+    data = _stub_fit(monkeypatch, solve)
     events = []
-    d = np.array([[10.0, 0, 20, 180], [30, 0, 40, 180], [50, 0, 10, 90]])
-    data = F.prepare_data(d, np.full((3, 3), 0.1))
-    # the fit's tail (covariance, MRE) runs on whatever start won; stub it out
-    monkeypatch.setattr(F, "linearised_covariance", lambda layout, x, data: (np.eye(len(x)), None))
     res = F.fit_prepared(F.layout_for("ward"), data, starts=8, agree=agree, progress=events.append)
     assert res.starts_run == run and len(res.start_losses) == run
     assert res.stopped_early == (run < 8)
@@ -106,3 +123,18 @@ def test_fit_at_the_step_cap_says_so_and_json_keeps_stdout_clean(tmp_path, capsy
 
     with h5py.File(out) as f:
         assert int(f.attrs["starts_run"]) == 2 and "starts_agreeing" in f.attrs
+
+
+def test_emcee_progress_callback_keeps_the_chain():
+    from slicejax.fit.mcmc import PROGRESS_EVERY, run_ensemble
+
+    def log_prob(x):
+        return -0.5 * np.sum(x * x, axis=1)
+
+    p0 = np.random.default_rng(0).standard_normal((8, 2))
+    calls = []
+    n = 2 * PROGRESS_EVERY + 7
+    with_cb = run_ensemble(log_prob, p0, n, seed=3, progress=lambda done, total: calls.append((done, total)))
+    plain = run_ensemble(log_prob, p0, n, seed=3)
+    np.testing.assert_array_equal(with_cb.get_chain(), plain.get_chain())
+    assert calls == [(PROGRESS_EVERY, n), (2 * PROGRESS_EVERY, n), (n, n)]
