@@ -51,7 +51,8 @@ roughnesses swapped).
 
 Several seeded starts (drawn from typical ranges of each parameter, the first one a
 deterministic "typical material") are solved together under `jax.vmap`, and the lowest loss
-wins. Results are host-side `FitResult`s; the fitted model is `result.brdf`.
+wins; with `agree` = K they run K at a time and stop once K of them agree on the best loss.
+Results are host-side `FitResult`s; the fitted model is `result.brdf`.
 
 Precision: run in float64 (`jax_enable_x64`) where possible: LM squares the condition
 number in its steps' accuracy, and float32 limits the parameters to ~1e-3 relative on
@@ -773,7 +774,7 @@ def fit_prepared(layout: Layout, data: FitData, *, starts: int = 8, seed: int = 
             zg = np.concatenate([zg, np.repeat(zg[-1:], size - n_real, axis=0)])
         z, losses, total, ok, termination = _rounds(layout, data, zg, per_round, max_steps, rtol, atol,
                                                      stall_rtol, progress, group, first, first + n_real)
-        best = int(np.argmin(losses))
+        best = int(np.argmin(losses[:n_real]))
         for i in range(n_real):
             reason = _start_termination(i, best, losses, total, ok, termination, per_round, max_steps)
             z_run.append(z[i])
