@@ -35,13 +35,14 @@ _BAR = "{desc}: {n_fmt}/{total_fmt} {unit} |{bar:20}| {percentage:3.0f} %, {elap
 class _Bar(tqdm):
     """tqdm with the ETA of its `Progress` (weighted work, resumed jobs)."""
 
-    owner: Progress | None = None
+    def __init__(self, *args, owner: Progress, **kw):
+        self.owner = owner  # before tqdm's first draw, which reads format_dict
+        super().__init__(*args, **kw)
 
     @property
     def format_dict(self):
         d = super().format_dict
-        if self.owner is not None:
-            d["eta"] = self.owner.eta()
+        d["eta"] = self.owner.eta()
         return d
 
 
@@ -75,8 +76,7 @@ class Progress:
         if not quiet and self.tty:
             self._bar = _Bar(total=total, desc=desc, unit=unit, file=self.file, mininterval=0.5, leave=True,
                              dynamic_ncols=True, initial=self.n, bar_format=_BAR if total is not None else _LINE_OPEN,
-                             delay=0)
-            self._bar.owner = self
+                             owner=self)
 
     def __enter__(self) -> Progress:
         return self
