@@ -10,6 +10,10 @@ Where the data come from:
   direction (`slicejax.fit._points`); the MRE is also reported on `--holdout` (default 4096)
   seeded random nodes of the evaluation grid (the dense file's grid, else the paper's
   2° grid), an estimate of the grid MRE (docs/decisions.md decision 5) with its standard error.
+
+The seeded starts run `--agree` K at a time (default 3) and stop once K of them agree on the
+best loss (0: all starts at once); each start's loss, steps and termination reason go to
+stderr, and FIT.h5 records `starts_run` and `starts_agreeing`.
 """
 
 from __future__ import annotations
@@ -203,7 +207,7 @@ def cmd_fit(args) -> int:
 
     from slicejax.cli import UserError
     from slicejax.fit import FitInputError, fit, layout_for, prepare_data
-    from slicejax.io.progress import progress
+    from slicejax.io.progress import progress, step
 
     t0 = time.perf_counter()
     if args.lobes > MAX_LOBES:
@@ -291,8 +295,9 @@ def cmd_fit(args) -> int:
     if corner and post is not None:
         from slicejax.plotting import corner_figure
 
-        fig_c = corner_figure(post.samples, post.names, truths=res.x)
-        fig_c.savefig(corner, dpi=fig_c.dpi)
+        with step(f"  corner plot of {len(post.names)} parameters"):
+            fig_c = corner_figure(post.samples, post.names, truths=res.x)
+            fig_c.savefig(corner, dpi=fig_c.dpi)
         out["corner"] = corner
     out["seconds"] = time.perf_counter() - t0
 
