@@ -327,9 +327,12 @@ def cmd_simulate(args) -> int:
         out["run"] = str(args.out)
         _log(f"  wrote {args.out}")
     if grid is not None:
+        from slicejax.io.progress import step as timed
+
         ref = prepared_reference(src, placement, grid)
-        mre, left_out = pipeline.grid_mre(placement, state.measured, state.values, ref, grid,
-                                          interp=args.interp, transform=tf)
+        with timed("  scoring on the grid"):
+            mre, left_out = pipeline.grid_mre(placement, state.measured, state.values, ref, grid,
+                                              interp=args.interp, transform=tf)
         out["grid"] = grid.to_dict()
         out["mre_percent"] = mre
         out["left_out"] = left_out

@@ -169,6 +169,14 @@ class Progress:
             self._show(force=True)
 
 
+def format_line(desc: str, done: int, total: int, unit: str, elapsed: float, eta: float | None,
+                note: str = "") -> str:
+    """One line in the common format, for code that routes its progress through its own log
+    (the acquisition runner's journal log)."""
+    return tqdm.format_meter(done, total, elapsed, prefix=desc, unit=unit, postfix=note or None,
+                             eta=_interval(eta), bar_format=_LINE)
+
+
 def progress(desc: str, total: int | None = None, **kw) -> Progress:
     """A `Progress` (same arguments)."""
     return Progress(desc, total, **kw)

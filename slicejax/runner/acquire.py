@@ -49,6 +49,7 @@ import jax
 import numpy as np
 
 from slicejax.errors import UsageError
+from slicejax.io.progress import format_line
 from slicejax.pipeline import structure_for
 from slicejax.runner._host import HostSampler
 from slicejax.runner.devices import MAX_BATCH, DeviceError, DeviceProtocolError, Reading
@@ -168,13 +169,6 @@ class AcquireResult:
 
 class _Stop(Exception):
     """Ends the measuring loop cleanly (reason in args[0])."""
-
-
-def _fmt_eta(s: float) -> str:
-    if not math.isfinite(s):
-        return "?"
-    s = int(round(s))
-    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
 class _Runner:
@@ -515,8 +509,8 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
                     got = len(journal) - measured_at_start
                     rate = got / max(now - t0, 1e-9)
                     eta = (plan.n - len(journal)) / rate if rate > 0 else math.inf
-                    log(f"acquire: {len(journal)}/{plan.n} samples ({100 * len(journal) / plan.n:.1f} %), "
-                        f"batch {b}, {rate:.2f} samples/s, ETA {_fmt_eta(eta)}")
+                    log(format_line("acquire", len(journal), plan.n, "samples", now - t0, eta,
+                                    f"batch {b}, {rate:.2f} samples/s"))
                 check_invalid()
                 if runner.stop_requested:
                     raise _Stop("interrupted")
