@@ -38,6 +38,7 @@ import sys
 import threading
 import time
 import tomllib
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -76,8 +77,8 @@ QUICK_CONFIG = ROOT / "configs" / "placement-quick.toml"
 DEFAULT_OUT = ROOT / "studies" / "placement"
 QUICK_OUT = ROOT / "studies" / "placement-quick"
 RESULTS = "results.h5"
-# dense references kept in memory in full mode (0.65 GB each on the paper's grid): the
-# ten materials of the protocol, so budget-major order never reloads one
+# prepared dense references kept in memory in full mode (0.65 GB each on the paper's grid):
+# the protocol's ten materials at one a_s, the budget-major order's working set
 MAX_FULL_REFERENCES = 10
 
 
@@ -709,7 +710,7 @@ def _run_task(cfg_json: str, task: Task) -> TaskResult:
         for ims, brdfs in ctx.groups(tuple(task.im)):
             for j, m in enumerate(ims):
                 brdf = jax.tree.map(lambda x, j=j: x[j], brdfs)
-                ref = _full_reference(cfg, m)
+                ref = _full_prepared(cfg, m, st.placement)
                 measure = sampling.ModelMeasure(brdf, dirs)
                 for k in range(B):
                     args = (pc.sampler(tg[k], nn[k]), measure)
@@ -755,7 +756,7 @@ def _compiled(name: str, args, static: dict):
     return exe, time.process_time() - t
 
 
-@lru_cache(maxsize=MAX_FULL_REFERENCES)
+@lru_cache(maxsize=1)
 def _full_reference_cached(name: str, fingerprint: str, grid_key: tuple):
     from slicejax.grid import Grid
     from slicejax.io.reference import reference_grid
@@ -769,6 +770,30 @@ def _full_reference(cfg: StudyConfig, im: int):
     spec = cfg.material_specs[im]
     return _full_reference_cached(spec["name"], json.dumps(spec, sort_keys=True),
                                   (g.theta_step, g.phi_step, g.theta_max))
+
+
+_prepared: OrderedDict = OrderedDict()
+
+
+def _full_prepared(cfg: StudyConfig, im: int, placement):
+    """The material's dense reference prepared for the grid kernel of this placement; the
+    last MAX_FULL_REFERENCES are kept. The layout depends on a_s, not e_s, so in budget-major
+    order each material is reordered once per (budget, a_s) instead of once per cell."""
+    from slicejax import pipeline
+    from slicejax import reconstruct as rec
+
+    g = cfg.grid()
+    spec = cfg.material_specs[im]
+    layout = rec.prepared_layout_key(pipeline.recon_geometry(placement, g))
+    key = (json.dumps(spec, sort_keys=True), g.theta_step, g.phi_step, g.theta_max,
+           layout if layout is not None else f"gather-{placement.a_s:g}")
+    if key in _prepared:
+        _prepared.move_to_end(key)
+        return _prepared[key]
+    while len(_prepared) >= MAX_FULL_REFERENCES:
+        _prepared.popitem(last=False)  # free before the next 0.65 GB arrives
+    _prepared[key] = pipeline.prepare_reference(placement, _full_reference(cfg, im), g)
+    return _prepared[key]
 
 
 # --------------------------------------------------------------------------- results file
@@ -970,7 +995,7 @@ def plan_tasks(cfg: StudyConfig, n0: np.ndarray) -> list[Task]:
     if cfg.evaluation.mode == "full":
         # budget-major, materials innermost: an interrupted run leaves whole budgets (every
         # placement and material: Table 1 rows) done, cheapest first, and each placement is
-        # built once per budget; the dense references stay in memory (_full_reference_cached)
+        # built once per budget; the prepared references stay in memory (_full_prepared)
         tasks.sort(key=lambda t: (t.ib, t.ia, t.ie, t.im))
     return tasks
 
