@@ -277,8 +277,10 @@ def cmd_fit(args) -> int:
         _log(f"  emcee: acceptance {post.acceptance:.2f}, max autocorrelation time "
              f"{np.nanmax(post.autocorr):.0f} steps")
 
+    from slicejax.io.runs import command_line
+
     attrs = {"starts_run": res.starts_run, "starts_agreeing": res.starts_agreeing, "agree": args.agree,
-             "source": source, "command": "slicejax " + " ".join(sys.argv[1:]) if sys.argv else "", **extra}
+             "source": source, "command": command_line(), **extra}
     if args.out:
         from slicejax.fit import io as fio
 

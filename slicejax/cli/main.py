@@ -190,10 +190,11 @@ def _read_dirs_csv(path: str) -> np.ndarray:
 
 
 def _brdf_lookup(path: str, dirs: np.ndarray) -> np.ndarray:
-    """Values of a dense BRDF.h5 at direction pairs: multilinear on the grid, phi periodic."""
-    from slicejax.io.runs import read_brdf
+    """Values of a dense BRDF.h5 at direction pairs: multilinear on the grid, phi periodic;
+    only the (theta_i, theta_v) subspaces of the corner nodes are read."""
+    from slicejax.io.runs import brdf_grid, read_brdf_nodes
 
-    data, grid, _ = read_brdf(path)
+    grid = brdf_grid(path)
     beyond = int((dirs[:, [0, 2]] > grid.theta_max + 1e-9).any(1).sum())
     if beyond:
         _log(f"warning: {beyond} direction pair(s) have theta beyond {path}'s theta_max = "
@@ -208,12 +209,18 @@ def _brdf_lookup(path: str, dirs: np.ndarray) -> np.ndarray:
     i0 = [np.minimum(np.floor(x).astype(int), G - 2) for x in (ti, tv)]
     j0 = [np.floor(x).astype(int) for x in (pi, pv)]
     fr = [ti - i0[0], tv - i0[1], pi - j0[0], pv - j0[1]]
+    corners = np.array([(a, b) for a in (0, 1) for b in (0, 1)])
+    nodes = (np.stack(i0, 1)[:, None, :] + corners[None]).reshape(-1, 2)
+    data, row, _, _ = read_brdf_nodes(path, nodes)
+    lut = np.full((G, G), -1, np.int64)
+    for (i, j), k in row.items():
+        lut[i, j] = k
     for c in range(16):
         bits = [(c >> k) & 1 for k in range(4)]
         w = np.ones(len(dirs))
         for k in range(4):
             w *= fr[k] if bits[k] else 1 - fr[k]
-        out += w[:, None] * data[i0[0] + bits[0], i0[1] + bits[1], (j0[0] + bits[2]) % N,
+        out += w[:, None] * data[lut[i0[0] + bits[0], i0[1] + bits[1]], (j0[0] + bits[2]) % N,
                                  (j0[1] + bits[3]) % N]
     return out
 
@@ -284,7 +291,7 @@ def cmd_simulate(args) -> int:
     from slicejax import pipeline
     from slicejax.io.files import check_output
     from slicejax.io.reference import prepared_reference
-    from slicejax.io.runs import write_run
+    from slicejax.io.runs import command_line, file_ref, write_run
 
     t0 = time.perf_counter()
     n = _check_n(args.n)
@@ -320,9 +327,11 @@ def cmd_simulate(args) -> int:
         _log(f"  note: {_exhausted_note(n, len(dirs), st, state, algo)}")
     if args.out:
         attrs = {"placement": placement.__dict__, "algorithm": {"n": n, **algo.to_dict()},
-                 "source": src.name, "source_path": src.path, "interp": args.interp,
-                 "transform": out["transform"],
-                 "command": "slicejax " + " ".join(sys.argv[1:]) if sys.argv else ""}
+                 "source": src.name, "interp": args.interp, "transform": out["transform"],
+                 "command": command_line()}
+        if src.path:
+            ref = file_ref(src.path, args.out, src.fingerprint)
+            attrs.update(source_path=ref["path"], source_sha256=ref["sha256"])
         write_run(args.out, dirs, vals, step, attrs)
         out["run"] = str(args.out)
         _log(f"  wrote {args.out}")
@@ -347,7 +356,7 @@ def cmd_simulate(args) -> int:
 def cmd_reconstruct(args) -> int:
     from slicejax import pipeline
     from slicejax.io.files import check_output
-    from slicejax.io.runs import read_run, write_brdf
+    from slicejax.io.runs import command_line, file_ref, read_run, write_brdf
 
     t0 = time.perf_counter()
     check_output(args.out, (args.run,), "--out")
@@ -368,9 +377,10 @@ def cmd_reconstruct(args) -> int:
     _log(f"reconstruct {args.run}: {len(run.directions)} samples, interp {interp}, transform {spec.kind}")
     brdf = pipeline.reconstruct_grid(placement, measured, values, grid, interp, tf)
     record = _transform_record(spec, tf)
-    write_brdf(args.out, brdf, grid, {"run": str(args.run), "interp": interp, "transform": record,
-                                          "placement": placement.__dict__,
-                                          "source": run.attrs.get("source", "")})
+    ref = file_ref(args.run, args.out)
+    write_brdf(args.out, brdf, grid, {"run": ref["path"], "run_sha256": ref["sha256"], "interp": interp,
+                                      "transform": record, "placement": placement.__dict__,
+                                      "source": run.attrs.get("source", ""), "command": command_line()})
     out = {"path": str(args.out), "shape": list(brdf.shape), "interp": interp, "transform": record,
            "seconds": time.perf_counter() - t0}
     _emit(args, out, f"wrote {args.out} {brdf.shape} ({out['seconds']:.1f} s)")

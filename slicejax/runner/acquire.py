@@ -50,6 +50,7 @@ import numpy as np
 
 from slicejax.errors import UsageError
 from slicejax.io.progress import format_line
+from slicejax.io.runs import command_line
 from slicejax.pipeline import structure_for
 from slicejax.runner._host import HostSampler
 from slicejax.runner.devices import MAX_BATCH, DeviceError, DeviceProtocolError, Reading
@@ -307,7 +308,7 @@ def _journal_attrs(plan: Plan, plan_path: str, uri: str, sampler: HostSampler) -
         "source": uri.split("?")[0][4:] if uri.startswith("sim:") else uri,
         "sampler": {"dtype": sampler.dtype, "jax": jax.__version__,
                     "x64": bool(jax.config.read("jax_enable_x64"))},
-        "command": "slicejax acquire",
+        "command": command_line(),
     }
 
 

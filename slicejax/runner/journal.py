@@ -9,9 +9,15 @@ as it is, finished or not)::
     /samples/flag        int8    (N,)    0 good; 1 first reading invalid, re-measured good;
                                          2 invalid twice (value kept as max(reading, 0);
                                          non-finite or beyond float32 range as 0)
-    attributes: format "slicejax-run", format_version, slicejax_version, placement,
-    algorithm, plan (path, fingerprint), device, device_info, device_changes, sampler,
-    journal_state ("running" | "stopped" | "complete"), stop_reason, ...
+    /samples/time        float64 (N,)    UTC time each row was journaled, POSIX seconds; NaN
+                                         for rows of a journal written before timestamps
+    /samples/sample, /samples/angle, /samples/channel  dimension scales; units per dataset
+    attributes: format "slicejax-run", format_version, slicejax_version, conventions,
+    placement, algorithm, plan (path, fingerprint), device, device_info, device_changes,
+    sampler, command, journal_state ("running" | "stopped" | "complete"), stop_reason, ...
+
+A journal written before timestamps existed resumes as it is: at its first write its HDF5
+file gains /samples/time (NaN for the rows it had) and the dimension scales.
 
 Why a write-ahead log as well. HDF5 without SWMR promises nothing about a file whose writer
 dies in the middle of a flush, and a run that is killed at a random moment will eventually
@@ -39,6 +45,7 @@ import fcntl
 import json
 import os
 import socket
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,7 +55,7 @@ import numpy as np
 import slicejax
 from slicejax.errors import InputError
 from slicejax.io.files import atomic_path, atomic_write
-from slicejax.io.runs import FORMAT_VERSION, RUN_FORMAT, _attrs_out, decode_attrs
+from slicejax.io.runs import FORMAT_VERSION, RUN_FORMAT, _attrs_out, conventions, decode_attrs, describe_samples
 
 __all__ = ["JournalError", "JournalRows", "Journal", "JournalLock", "wal_path", "lock_path", "real_path",
            "check_journal_path", "check_rows", "FLAG_OK", "FLAG_REMEASURED", "FLAG_INVALID"]
@@ -69,29 +76,40 @@ class JournalRows:
 
     Attributes:
         directions: (N, 4) degrees. values: (N, 3) 1/sr. step: (N,) int. flag: (N,) int.
+        time: (N,) float64 UTC POSIX seconds each row was journaled (NaN: not recorded).
     """
 
     directions: np.ndarray
     values: np.ndarray
     step: np.ndarray
     flag: np.ndarray
+    time: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.time is None:
+            self.time = np.full(len(self.step), np.nan)
 
     def __len__(self) -> int:
         return len(self.step)
 
     @classmethod
     def empty(cls) -> "JournalRows":
-        return cls(np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64))
+        return cls(np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+
+    def tail(self, n: int) -> "JournalRows":
+        """The rows from ``n`` on."""
+        return JournalRows(self.directions[n:], self.values[n:], self.step[n:], self.flag[n:], self.time[n:])
 
     def head(self, n: int) -> "JournalRows":
-        return JournalRows(self.directions[:n], self.values[:n], self.step[:n], self.flag[:n])
+        return JournalRows(self.directions[:n], self.values[:n], self.step[:n], self.flag[:n], self.time[:n])
 
     def equals(self, other: "JournalRows") -> bool:
         """Bit-equal rows (NaN equal to NaN)."""
         return (len(self) == len(other)
                 and np.array_equal(self.directions, other.directions)
                 and np.array_equal(self.values, other.values, equal_nan=True)
-                and np.array_equal(self.step, other.step) and np.array_equal(self.flag, other.flag))
+                and np.array_equal(self.step, other.step) and np.array_equal(self.flag, other.flag)
+                and np.array_equal(self.time, other.time, equal_nan=True))
 
 
 def real_path(path) -> Path:
@@ -208,9 +226,9 @@ def _write_all(fd: int, data: bytes) -> None:
     raise OSError("write made no progress")
 
 
-def _wal_line(i: int, d, v, s: int, f: int) -> bytes:
+def _wal_line(i: int, d, v, s: int, f: int, t: float) -> bytes:
     return (json.dumps({"i": i, "s": int(s), "f": int(f), "d": [float(x) for x in d],
-                        "v": [float(x) for x in v]}) + "\n").encode()
+                        "v": [float(x) for x in v], "t": float(t)}) + "\n").encode()
 
 
 def _read_wal(path: Path) -> tuple[dict, JournalRows, int]:
@@ -231,12 +249,13 @@ def _read_wal(path: Path) -> tuple[dict, JournalRows, int]:
     if head.get("version") != WAL_VERSION:
         raise JournalError(f"{path}: write-ahead log version {head.get('version')!r}, "
                            f"this slicejax reads {WAL_VERSION}")
-    d, v, s, f = [], [], [], []
+    d, v, s, f, t = [], [], [], [], []
     for k, raw in enumerate(lines[1:]):
         try:
             r = json.loads(raw)
             ok = r["i"] == k and len(r["d"]) == 4 and len(r["v"]) == 3
-        except (json.JSONDecodeError, KeyError, TypeError):
+            tk = float(r.get("t", np.nan))  # lines written before timestamps have none
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
             ok = False
         if not ok:
             if k == len(lines) - 2:  # a damaged final line: never journaled
@@ -247,8 +266,9 @@ def _read_wal(path: Path) -> tuple[dict, JournalRows, int]:
         v.append(r["v"])
         s.append(r["s"])
         f.append(r["f"])
+        t.append(tk)
     rows = JournalRows(np.asarray(d, np.float64).reshape(-1, 4), np.asarray(v, np.float64).reshape(-1, 3),
-                       np.asarray(s, np.int64), np.asarray(f, np.int64))
+                       np.asarray(s, np.int64), np.asarray(f, np.int64), np.asarray(t, np.float64))
     return head.get("attrs", {}), rows, good_end
 
 
@@ -271,12 +291,14 @@ def _read_h5(path: Path) -> tuple[dict, JournalRows] | None:
             rows = JournalRows(g["directions"][...].astype(np.float64), g["values"][...].astype(np.float64),
                                g["step"][...].astype(np.int64),
                                g["flag"][...].astype(np.int64) if "flag" in g else
-                               np.zeros(g["step"].shape[0], np.int64))
+                               np.zeros(g["step"].shape[0], np.int64),
+                               g["time"][...].astype(np.float64) if "time" in g else None)
             attrs = decode_attrs(f.attrs)
     except (OSError, KeyError, ValueError, RuntimeError, TypeError):
         return None
     n = len(rows.step)
-    if rows.directions.shape != (n, 4) or rows.values.shape != (n, 3) or rows.flag.shape != (n,):
+    if (rows.directions.shape != (n, 4) or rows.values.shape != (n, 3) or rows.flag.shape != (n,)
+            or rows.time.shape != (n,)):
         return None
     return attrs, rows
 
@@ -306,19 +328,40 @@ def _create_h5(path: Path, attrs: dict, rows: JournalRows) -> None:
             g.create_dataset("values", data=rows.values, maxshape=(None, 3), chunks=(_CHUNK, 3))
             g.create_dataset("step", data=rows.step.astype(np.int32), maxshape=(None,), chunks=(_CHUNK,))
             g.create_dataset("flag", data=rows.flag.astype(np.int8), maxshape=(None,), chunks=(_CHUNK,))
+            g.create_dataset("time", data=rows.time, maxshape=(None,), chunks=(_CHUNK,))
+            describe_samples(g, _DATASETS)
             _attrs_out(f, {"format": RUN_FORMAT, "format_version": FORMAT_VERSION,
-                           "slicejax_version": slicejax.__version__, **attrs})
+                           "slicejax_version": slicejax.__version__,
+                           "conventions": conventions(_theta_max(attrs)), **attrs})
+
+
+def _theta_max(attrs: dict):
+    pl = attrs.get("placement")
+    return pl.get("theta_max") if isinstance(pl, dict) else None
+
+
+def _upgrade(f, attrs: dict) -> None:
+    """Give a journal written before timestamps and dimension scales both (NaN times for
+    the rows it has)."""
+    g = f["samples"]
+    if "time" not in g:
+        g.create_dataset("time", data=np.full(g["step"].shape[0], np.nan), maxshape=(None,), chunks=(_CHUNK,))
+    if "angle" not in g:
+        describe_samples(g, _DATASETS)
+    if "conventions" not in f.attrs:
+        _attrs_out(f, {"conventions": conventions(_theta_max(attrs))})
 
 
 def _create_wal(path: Path, attrs: dict, rows: JournalRows, fsync: bool) -> None:
     head = json.dumps({"wal": WAL_FORMAT, "version": WAL_VERSION, "attrs": attrs}) + "\n"
-    body = b"".join(_wal_line(i, rows.directions[i], rows.values[i], rows.step[i], rows.flag[i])
+    body = b"".join(_wal_line(i, rows.directions[i], rows.values[i], rows.step[i], rows.flag[i], rows.time[i])
                     for i in range(len(rows)))
     with atomic_write(path, "wb", fsync=fsync) as fh:
         fh.write(head.encode() + body)
 
 
-_FILE_KEYS = ("format", "format_version", "slicejax_version")
+_FILE_KEYS = ("format", "format_version", "slicejax_version", "conventions")
+_DATASETS = ("directions", "values", "step", "flag", "time")
 
 
 def _wal_attrs(attrs: dict) -> dict:
@@ -414,8 +457,9 @@ class Journal:
             raise JournalError(f"--journal {self.path}: cannot open it for writing "
                                f"({' '.join(str(e).split())[:120]})") from None
         self._fd, self._h5 = fd, h5
+        _upgrade(h5, self.attrs)
         # dataset handles kept open: looking them up per append costs more than the write
-        self._ds = {k: h5["samples"][k] for k in ("directions", "values", "step", "flag")}
+        self._ds = {k: h5["samples"][k] for k in (*_DATASETS, "sample")}
         h5.attrs["journal_state"] = "running"
         h5.flush()
 
@@ -507,15 +551,16 @@ class Journal:
         hrows = look.h5[1]
         if len(wrows) > len(hrows):
             with h5py.File(path, "a") as f:
-                _append_h5(f["samples"], wrows.directions[len(hrows):], wrows.values[len(hrows):],
-                           wrows.step[len(hrows):], wrows.flag[len(hrows):])
+                _upgrade(f, look.attrs)
+                _append_h5(f["samples"], wrows.tail(len(hrows)))
             notes.append(f"recovered {len(wrows) - len(hrows)} samples from the write-ahead log")
         elif len(hrows) > len(wrows):
             # the WAL lost its last lines (torn, or not yet on disk at a power cut) while
             # the HDF5 file kept the rows, which are written after their WAL lines
             k = len(wrows)
             data = b"".join(_wal_line(k + i, hrows.directions[k + i], hrows.values[k + i],
-                                      hrows.step[k + i], hrows.flag[k + i]) for i in range(len(hrows) - k))
+                                      hrows.step[k + i], hrows.flag[k + i], hrows.time[k + i])
+                            for i in range(len(hrows) - k))
             fd = os.open(wal, os.O_WRONLY | os.O_APPEND)
             try:
                 _write_all(fd, data)
@@ -544,27 +589,33 @@ class Journal:
             self._rows = [JournalRows(np.concatenate([x.directions for x in r]),
                                       np.concatenate([x.values for x in r]),
                                       np.concatenate([x.step for x in r]),
-                                      np.concatenate([x.flag for x in r]))]
+                                      np.concatenate([x.flag for x in r]),
+                                      np.concatenate([x.time for x in r]))]
         return self._rows[0]
 
     def __len__(self) -> int:
         return self._n
 
-    def append(self, directions, values, step: int, flags) -> None:
+    def append(self, directions, values, step: int, flags, times=None) -> None:
         """Journal measured samples: WAL (then fsync if asked), then HDF5 (flushed). When
-        this returns the samples are safe."""
+        this returns the samples are safe.
+
+        Args:
+            times: UTC POSIX seconds of each reading (scalar or (B,)); default now."""
         self._open()
         d = np.asarray(directions, np.float64).reshape(-1, 4)
         v = np.asarray(values, np.float64).reshape(-1, 3)
         f = np.asarray(flags, np.int64).reshape(-1)
         s = np.full(len(d), int(step), np.int64)
-        data = b"".join(_wal_line(self._n + i, d[i], v[i], step, f[i]) for i in range(len(d)))
+        t = np.broadcast_to(np.asarray(time.time() if times is None else times, np.float64), (len(d),)).copy()
+        data = b"".join(_wal_line(self._n + i, d[i], v[i], step, f[i], t[i]) for i in range(len(d)))
         _write_all(self._fd, data)
         if self.fsync:
             os.fsync(self._fd)
-        _append_h5(self._ds, d, v, s, f)
+        rows = JournalRows(d, v, s, f, t)
+        _append_h5(self._ds, rows)
         self._h5.flush()
-        self._rows.append(JournalRows(d, v, s, f))
+        self._rows.append(rows)
         self._n += len(d)
 
     def close(self, state: str = "stopped", **attrs) -> None:
@@ -597,12 +648,15 @@ class Journal:
             self._lock.release()
 
 
-def _append_h5(g, d, v, s, fl) -> None:
-    """Append rows to the four datasets of ``g`` (a group or a dict of datasets)."""
-    n0, k = g["step"].shape[0], len(s)
+def _append_h5(g, rows: JournalRows) -> None:
+    """Append rows to the five datasets of ``g`` (a group or a dict of datasets)."""
+    n0, k = g["step"].shape[0], len(rows)
     if k == 0:
         return
-    for name, data in (("directions", d), ("values", v), ("step", s), ("flag", fl)):
+    for name, data in (("directions", rows.directions), ("values", rows.values), ("step", rows.step),
+                       ("flag", rows.flag), ("time", rows.time)):
         ds = g[name]
         ds.resize(n0 + k, axis=0)
         ds[n0:] = data
+    if "sample" in g:  # the rows' dimension scale: no data, only its length
+        g["sample"].resize(n0 + k, axis=0)
