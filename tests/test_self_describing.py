@@ -6,6 +6,7 @@ import hashlib
 import json
 import shlex
 import sys
+import time
 
 import h5py
 import numpy as np
@@ -13,7 +14,6 @@ import pytest
 
 from slicejax.cli import _setup_jax, main
 from slicejax.cli.main import _brdf_lookup
-from slicejax.grid import Grid
 from slicejax.io.runs import read_brdf, read_run
 from slicejax.runner import journal as J
 from slicejax.runner import plan as P
@@ -173,7 +173,6 @@ def test_journal_rows_carry_utc_timestamps_into_hdf5_wal_and_a_rebuild(tmp_path)
     j = J.Journal.create(path, attrs, fsync=False)
     d, v = _rows(5)
     j.append(d[:3], v[:3], 0, [0, 0, 0], times=[1.0e9, 1.0e9 + 0.5, 1.0e9 + 1.25])
-    import time
     t0 = time.time()
     j.append(d[3:], v[3:], 1, [0, 0])
     j.close("stopped")
@@ -239,7 +238,9 @@ def test_an_old_journal_resumes_with_nan_times_for_its_old_rows(tmp_path, lose):
     with h5py.File(path) as f:
         t = f["samples/time"][...]
         assert f["samples/directions"].shape == (6, 4)
+        resumes = json.loads(f.attrs["resumes"])
     assert np.all(np.isnan(t[:4])) and t[4:].tolist() == [2.0e9, 2.0e9]
+    assert [r["row"] for r in resumes] == [4] and resumes[0]["command"]  # the resuming session's command
     j = J.Journal.resume(path, fsync=False)  # and resumes again, both files agreeing
     assert np.array_equal(j.rows().time, t, equal_nan=True)
     j.release()

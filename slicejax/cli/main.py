@@ -226,7 +226,6 @@ def _brdf_lookup(path: str, dirs: np.ndarray) -> np.ndarray:
 
 
 def cmd_eval(args) -> int:
-    from slicejax.brdf import evaluate
     dirs = _read_dirs_csv(args.dirs)
     given = [x is not None for x in (args.material, args.bsdf, args.brdf)]
     if sum(given) != 1:
@@ -234,6 +233,8 @@ def cmd_eval(args) -> int:
     if args.brdf:
         vals = _brdf_lookup(args.brdf, dirs)
     else:
+        from slicejax.brdf import evaluate  # the models: not needed for a table lookup
+
         vals = evaluate(source(args.material, args.bsdf).brdf, dirs).astype(np.float64)
     if args.json:
         print(json.dumps({"directions": dirs.tolist(), "values": vals.tolist()}))

@@ -14,7 +14,8 @@ as it is, finished or not)::
     /samples/sample, /samples/angle, /samples/channel  dimension scales; units per dataset
     attributes: format "slicejax-run", format_version, slicejax_version, conventions,
     placement, algorithm, plan (path, fingerprint), device, device_info, device_changes,
-    sampler, command, journal_state ("running" | "stopped" | "complete"), stop_reason, ...
+    sampler, command, resumes (each later session: row, command, time), journal_state
+    ("running" | "stopped" | "complete"), stop_reason, ...
 
 A journal written before timestamps existed resumes as it is: at its first write its HDF5
 file gains /samples/time (NaN for the rows it had) and the dimension scales.
@@ -55,7 +56,15 @@ import numpy as np
 import slicejax
 from slicejax.errors import InputError
 from slicejax.io.files import atomic_path, atomic_write
-from slicejax.io.runs import FORMAT_VERSION, RUN_FORMAT, _attrs_out, conventions, decode_attrs, describe_samples
+from slicejax.io.runs import (
+    FORMAT_VERSION,
+    RUN_FORMAT,
+    _attrs_out,
+    command_line,
+    conventions,
+    decode_attrs,
+    describe_samples,
+)
 
 __all__ = ["JournalError", "JournalRows", "Journal", "JournalLock", "wal_path", "lock_path", "real_path",
            "check_journal_path", "check_rows", "FLAG_OK", "FLAG_REMEASURED", "FLAG_INVALID"]
@@ -422,7 +431,7 @@ class Journal:
     """
 
     def __init__(self, path: Path, attrs: dict, rows: JournalRows, fsync: bool, notes: list[str],
-                 lock: JournalLock, owns_lock: bool, wal_missing: bool = False):
+                 lock: JournalLock, owns_lock: bool, wal_missing: bool = False, resumed: bool = False):
         self.path = Path(path)
         self.wal = wal_path(path)
         self.attrs = attrs
@@ -432,6 +441,7 @@ class Journal:
         self._rows = [rows]
         self._n = len(rows)
         self._wal_missing = wal_missing  # a completed journal's WAL, recreated at the first write
+        self._resumed = resumed
         self._h5, self._fd, self._ds = None, None, {}
         self._closed = False
 
@@ -462,6 +472,11 @@ class Journal:
         self._ds = {k: h5["samples"][k] for k in (*_DATASETS, "sample")}
         h5.attrs["journal_state"] = "running"
         h5.flush()
+        if self._resumed:  # each later session's command line, after the creating one's (`command`)
+            prev = self.attrs.get("resumes")
+            self.update_attrs(resumes=[*(prev if isinstance(prev, list) else []),
+                                       {"row": self._n, "command": command_line(),
+                                        "time": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}])
 
     # -- opening
     @classmethod
@@ -501,7 +516,8 @@ class Journal:
             if check is not None:
                 check(look.attrs, look.rows)
             notes = cls._repair(path, look, fsync)
-            return cls(path, look.attrs, look.rows, fsync, notes, lock, own, wal_missing=look.wal is None)
+            return cls(path, look.attrs, look.rows, fsync, notes, lock, own, wal_missing=look.wal is None,
+                       resumed=True)
         except BaseException:
             if own:
                 lock.release()
