@@ -328,8 +328,8 @@ def read_run(path) -> Run:
     return Run(d, v, s, attrs, placement)
 
 
-# BRDF.h5's /brdf storage: one chunk per (theta_i, theta_v) subspace (what a point lookup
-# reads), uncompressed: compressing costs 3-30x the reconstruction (studies/bench/io.md)
+# one chunk per (theta_i, theta_v) subspace (what a point lookup reads), uncompressed: every
+# compressor costs more time than the reconstruction it stores (studies/bench/io.md)
 BRDF_STORAGE = {"compression": None, "shuffle": False}
 
 
