@@ -312,14 +312,17 @@ def tabulate_source(spec, out, grid=None, progress: bool = False) -> Path:
     evaluation grid) and write it as a BRDF.h5 at ``out``. Returns the path written."""
     from slicejax.grid import FULL_GRID
     from slicejax.io.reference import tabulate
-    from slicejax.io.runs import write_brdf
+    from slicejax.io.runs import file_ref, write_brdf
     from slicejax.io.sources import Source
 
     grid = FULL_GRID if grid is None else grid
     src = spec if isinstance(spec, Source) else resolve_any(str(spec))
     table = tabulate(src.brdf, grid, progress=progress)
-    attrs = {"source": src.name, "source_kind": src.kind, "source_path": src.path,
+    attrs = {"source": src.name, "source_kind": src.kind,
              "source_fingerprint": src.fingerprint, "tabulated": True}
+    if src.path:  # relative to the output's folder, as every file slicejax writes
+        ref = file_ref(src.path, out, src.fingerprint)
+        attrs.update(source_path=ref["path"], source_sha256=ref["sha256"])
     return write_brdf(out, table, grid, attrs)
 
 

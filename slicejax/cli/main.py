@@ -376,7 +376,10 @@ def cmd_reconstruct(args) -> int:
     spec = _run_transform(args, run)
     tf = _run_value_transform(spec, run, st, values)
     _log(f"reconstruct {args.run}: {len(run.directions)} samples, interp {interp}, transform {spec.kind}")
-    brdf = pipeline.reconstruct_grid(placement, measured, values, grid, interp, tf)
+    from slicejax.io.progress import step as timed
+
+    with timed("  reconstructing on the grid"):
+        brdf = pipeline.reconstruct_grid(placement, measured, values, grid, interp, tf)
     record = _transform_record(spec, tf)
     ref = file_ref(args.run, args.out)
     write_brdf(args.out, brdf, grid, {"run": ref["path"], "run_sha256": ref["sha256"], "interp": interp,
