@@ -1,8 +1,9 @@
 """slicejax's on-disk caches, all behind one object: :class:`Cache`.
 
-Location: ``$SLICEJAX_CACHE`` (default ``$XDG_CACHE_HOME/slicejax``, else ``~/.cache/slicejax``). Every entry is a file named
-by a namespace (its folder) and a key (a tuple of parts joined by ``-``, plus an
-extension); the cache composes the name, so a reader and a writer cannot disagree on it.
+Location: ``$SLICEJAX_CACHE`` (default ``$XDG_CACHE_HOME/slicejax``, else
+``~/.cache/slicejax``). Every entry is a file named by a namespace (its folder) and a
+key (a tuple of parts joined by ``-``, plus an extension); the cache composes the name,
+so a reader and a writer cannot disagree on it.
 Namespaces in use:
 
 * ``reference``: dense reference tabulations and their prepared, kernel-layout copies
