@@ -20,8 +20,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from slicejax.grid import Grid
+from slicejax.metrics import Score, mre_np
 
-__all__ = ["grid_directions", "slabs", "evaluate_grid", "mre_slab_terms", "grid_mre", "evaluate_pairs"]
+__all__ = ["grid_directions", "slabs", "evaluate_grid", "grid_mre", "evaluate_pairs"]
 
 
 def grid_directions(grid: Grid) -> np.ndarray:
@@ -90,42 +91,12 @@ def evaluate_grid(M, core, grid: Grid, offset=None, dtype=np.float32, out: np.nd
     return out
 
 
-def mre_slab_terms(ref: np.ndarray, rec: np.ndarray, buf: np.ndarray | None = None) -> tuple[float, int, int]:
-    """NumPy twin of ``slicejax.metrics.mre_terms`` for one slab (same definition; the tests
-    check they agree), in place so one slab costs four passes over memory.
-
-    Returns:
-        (sum of |ref - rec| / ref over ref > 0, count of ref > 0, count of ref <= 0).
-    """
-    buf = np.empty(rec.shape, np.result_type(ref, rec)) if buf is None else buf
-    np.subtract(rec, ref, out=buf)
-    np.abs(buf, out=buf)
-    ok = ref > 0
-    n_ok = int(np.count_nonzero(ok))
-    if n_ok == ok.size:
-        np.divide(buf, ref, out=buf)
-        # float32 pairwise sum within a slab (4 M terms: relative error ~1e-7), float64 across.
-        tot = float(buf.sum())
-    else:
-        np.divide(buf, ref, out=buf, where=ok)
-        tot = float(buf.sum(where=ok))
-    return tot, n_ok, ok.size - n_ok
-
-
-def grid_mre(M, core, ref: np.ndarray, grid: Grid, offset=None, dtype=np.float32, post=None) -> tuple[float, int]:
-    """(MRE in percent, points left out because ref <= 0) against ``ref`` on ``grid``,
-    computed slab by slab without storing the reconstruction."""
+def grid_mre(M, core, ref: np.ndarray, grid: Grid, offset=None, dtype=np.float32, post=None) -> Score:
+    """MRE against ``ref`` on ``grid`` (:func:`slicejax.metrics.mre_np`), computed slab by
+    slab without storing the reconstruction."""
     if ref.shape[:4] != (len(grid.theta),) * 2 + (len(grid.phi),) * 2:
         raise ValueError(f"reference shape {ref.shape} does not match grid {grid.shape}")
-    tot, cnt, left = 0.0, 0, 0
-    buf = None
-    for gv, s in slabs(M, core, grid, offset, dtype, post):
-        buf = np.empty_like(s) if buf is None else buf
-        a, b, c = mre_slab_terms(ref[:, gv], s, buf)
-        tot += a
-        cnt += b
-        left += c
-    return 100.0 * tot / max(cnt, 1), left
+    return mre_np((ref[:, gv], s) for gv, s in slabs(M, core, grid, offset, dtype, post))
 
 
 def evaluate_pairs(Mi: np.ndarray, Mv: np.ndarray, core: np.ndarray, offset=None,

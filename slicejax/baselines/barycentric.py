@@ -35,6 +35,8 @@ from scipy.spatial import ConvexHull
 from slicejax.baselines import _separable
 from slicejax.baselines.schemes import Scheme, sample_matrix
 from slicejax.grid import Grid
+from slicejax.methods import Reconstruction
+from slicejax.metrics import Score, grid_score
 
 __all__ = ["Triangulation", "triangulate", "unit_vectors", "weights", "weight_matrix",
            "Barycentric", "fit"]
@@ -128,8 +130,7 @@ def weight_matrix(tri: Triangulation, directions: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((w.ravel(), idx.ravel(), np.arange(0, 3 * Q + 1, 3)), shape=(Q, tri.H))
 
 
-@dataclass(frozen=True, eq=False)
-class Barycentric:
+class Barycentric(Reconstruction):
     """A barycentric interpolant of one scheme's samples.
 
     Attributes:
@@ -148,19 +149,23 @@ class Barycentric:
         vals = self.F[ii[:, :, None], iv[:, None, :]]  # (P, 3, 3, C)
         return np.einsum("pk,pl,pklc->pc", wi, wv, vals)
 
-    def grid(self, grid: Grid, dtype=np.float32, out: np.ndarray | None = None) -> np.ndarray:
+    def _weights(self, grid: Grid) -> sp.csr_matrix:
+        return weight_matrix(self.triangulation, _separable.grid_directions(grid))
+
+    def on_grid(self, grid: Grid, dtype=np.float32, out: np.ndarray | None = None) -> np.ndarray:
         """The interpolant on the whole grid, (G, G, N, N, C) [theta_i, theta_v, phi_i, phi_v, c].
 
         Args:
             out: optional buffer to fill (see ``_separable.evaluate_grid``).
         """
-        W = weight_matrix(self.triangulation, _separable.grid_directions(grid))
-        return _separable.evaluate_grid(W, self.F, grid, dtype=dtype, out=out)
+        return _separable.evaluate_grid(self._weights(grid), self.F, grid, dtype=dtype, out=out)
 
-    def grid_mre(self, ref: np.ndarray, grid: Grid, dtype=np.float32) -> tuple[float, int]:
-        """(MRE in percent, points left out) against ``ref`` on ``grid``, slab by slab."""
-        W = weight_matrix(self.triangulation, _separable.grid_directions(grid))
-        return _separable.grid_mre(W, self.F, ref, grid, dtype=dtype)
+    def score(self, reference: np.ndarray, grid: Grid, *, mre_only: bool = False, dtype=np.float32) -> Score:
+        """MRE and log-RMSE against ``reference`` on ``grid``; with ``mre_only`` slab by
+        slab, the grid never held whole."""
+        if mre_only:
+            return _separable.grid_mre(self._weights(grid), self.F, reference, grid, dtype=dtype)
+        return grid_score(reference, self.on_grid(grid, dtype), grid.theta)
 
 
 def fit(scheme: Scheme, values: np.ndarray) -> Barycentric:

@@ -13,8 +13,6 @@ from __future__ import annotations
 import sys
 import time
 
-import numpy as np
-
 __all__ = ["register", "cmd_baseline"]
 
 METHODS = ("barycentric", "rbf")
@@ -65,13 +63,13 @@ def cmd_baseline(args) -> int:
     """Run the baseline; returns the exit status."""
     import json
 
-    from slicejax.baselines import barycentric, rbf
+    from slicejax.baselines import rbf
     from slicejax.baselines.schemes import N_SCHEMES, THETA_MAX, nearest_scheme, scheme, scheme_sizes
-    from slicejax.brdf import evaluate
     from slicejax.cli import UserError
     from slicejax.grid import Grid
     from slicejax.io.reference import reference_grid
     from slicejax.io.sources import resolve
+    from slicejax.methods import build_method
 
     t0 = time.perf_counter()
     if args.method not in METHODS:
@@ -104,20 +102,19 @@ def cmd_baseline(args) -> int:
     sc = scheme(k)
     _log(f"baseline {args.method} {src.name}: scheme {k} (H={sc.H}, n={sc.n})"
          + (f" for --n {args.n}" if args.n is not None else ""))
-    vals = evaluate(src.brdf, sc.pairs()).astype(np.float64)
     ref = reference_grid(src, grid)
     t1 = time.perf_counter()
-    if args.method == "barycentric":
-        model = barycentric.fit(sc, vals)
-        extra = {}
-    else:
-        try:
-            model = rbf.fit(sc, vals, args.kernel, args.shape, transform=args.transform)
-        except ValueError as e:
-            raise UserError(f"--shape {args.shape:g}: {e}") from None
-        extra = {"kernel": model.kernel, "shape": args.shape, "transform": model.transform, "eps": model.eps,
-                 "cond": model.cond}
-    mre, left_out = model.grid_mre(ref, grid)
+    options = {} if args.method == "barycentric" else {"kernel": args.kernel, "shape": args.shape,
+                                                       "transform": args.transform}
+    try:
+        model = build_method(args.method, src.brdf, sc.n, scheme=k, **options)
+    except ValueError as e:
+        raise UserError(f"--shape {args.shape:g}: {e}") from None
+    extra = {} if args.method == "barycentric" else {
+        "kernel": model.kernel, "shape": args.shape, "transform": model.transform, "eps": model.eps,
+        "cond": model.cond}
+    score = model.score(ref, grid, mre_only=True)
+    mre, left_out = score.mre, score.left_out
     t2 = time.perf_counter()
     out = {"method": args.method, "material": src.name, "scheme": k, "H": sc.H, "n": sc.n,
            **({"n_requested": args.n} if args.n is not None else {}), **extra,

@@ -46,7 +46,7 @@ scheme) of MRE / best MRE of any candidate (the paper's Eq. 3 normalisation):
 Below shape 0.3 the score is flat (1.056-1.091) but cond(A) grows like shape^-3 and the
 float32 evaluation of K C K^T loses the MRE (purple satin, scheme 14: 2.21 % in float64,
 173 % in float32 at shape 0.1); 0.3 is the smallest shape whose float32 and float64 MREs
-agree to 1e-3 relative at schemes 14 and 30. ``RBF.grid`` switches to float64 by itself
+agree to 1e-3 relative at schemes 14 and 30. ``RBF.on_grid`` switches to float64 by itself
 when cond(A) > FLOAT32_MAX_COND.
 
 Solve: because a scheme samples *every* pair of its H directions, the N x N interpolation
@@ -69,8 +69,7 @@ Angles in degrees; values in 1/sr.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
+import equinox as eqx
 import numpy as np
 import scipy.linalg as sla
 
@@ -85,6 +84,8 @@ from slicejax.baselines import (
 from slicejax.baselines.barycentric import unit_vectors
 from slicejax.baselines.schemes import Scheme, sample_matrix
 from slicejax.grid import Grid
+from slicejax.methods import Reconstruction
+from slicejax.metrics import Score, grid_score
 
 __all__ = ["KERNELS", "DEFAULT_KERNEL", "DEFAULT_SHAPE", "TRANSFORMS", "DEFAULT_TRANSFORM", "LOG_DELTA",
            "FLOAT32_MAX_COND", "kernel_matrix", "spacing", "RBF", "fit"]
@@ -127,8 +128,7 @@ def spacing(X: np.ndarray) -> float:
     return float(np.sqrt(r2.min(axis=1)).mean())
 
 
-@dataclass(frozen=True, eq=False)
-class RBF:
+class RBF(Reconstruction):
     """An RBF interpolant of one scheme's samples.
 
     Attributes:
@@ -143,12 +143,12 @@ class RBF:
     """
 
     centres: np.ndarray
-    kernel: str
+    kernel: str = eqx.field(static=True)
     eps: float
     C: np.ndarray
     beta: np.ndarray
     cond: float
-    transform: str = "none"
+    transform: str = eqx.field(static=True, default="none")
     delta: np.ndarray | None = None
 
     def _post(self):
@@ -178,7 +178,7 @@ class RBF:
             return dtype
         return np.float32 if self.cond <= FLOAT32_MAX_COND else np.float64
 
-    def grid(self, grid: Grid, dtype=None, out: np.ndarray | None = None) -> np.ndarray:
+    def on_grid(self, grid: Grid, dtype=None, out: np.ndarray | None = None) -> np.ndarray:
         """The interpolant on the whole grid, (G, G, N, N, C) [theta_i, theta_v, phi_i, phi_v, c].
 
         Args:
@@ -190,10 +190,14 @@ class RBF:
         return _separable.evaluate_grid(K, self.C, grid, self.beta, dtype=self._dtype(dtype), out=out,
                                         post=self._post())
 
-    def grid_mre(self, ref: np.ndarray, grid: Grid, dtype=None) -> tuple[float, int]:
-        """(MRE in percent, points left out) against ``ref`` on ``grid``, slab by slab."""
-        K = self._map(_separable.grid_directions(grid))
-        return _separable.grid_mre(K, self.C, ref, grid, self.beta, dtype=self._dtype(dtype), post=self._post())
+    def score(self, reference: np.ndarray, grid: Grid, *, mre_only: bool = False, dtype=None) -> Score:
+        """MRE and log-RMSE against ``reference`` on ``grid``; with ``mre_only`` slab by
+        slab, the grid never held whole."""
+        if mre_only:
+            K = self._map(_separable.grid_directions(grid))
+            return _separable.grid_mre(K, self.C, reference, grid, self.beta, dtype=self._dtype(dtype),
+                                       post=self._post())
+        return grid_score(reference, self.on_grid(grid, dtype), grid.theta)
 
 
 def fit(scheme: Scheme, values: np.ndarray, kernel: str = DEFAULT_KERNEL, shape: float = DEFAULT_SHAPE,

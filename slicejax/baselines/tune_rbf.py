@@ -28,6 +28,7 @@ from slicejax.grid import Grid
 from slicejax.io.materials import library
 from slicejax.io.reference import reference_grid
 from slicejax.io.sources import resolve
+from slicejax.metrics import mre_terms_np
 
 SHAPES = (0.1, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0)  # the rbf.py table includes 0.1 and 0.3 (the default)
 
@@ -41,7 +42,7 @@ def _mres(model, refs: np.ndarray, grid: Grid) -> np.ndarray:
     for gv, s in _separable.slabs(K, model.C, grid, model.beta, np.float64, model._post()):
         s = s.reshape(s.shape[:3] + (M, 3))
         for m in range(M):
-            a, b, _ = _separable.mre_slab_terms(refs[m][:, gv], s[..., m, :])
+            a, b, _ = mre_terms_np(refs[m][:, gv], s[..., m, :])
             tot[m] += a
             cnt[m] += b
     return 100.0 * tot / np.maximum(cnt, 1)

@@ -73,6 +73,7 @@ from jaxtyping import Array, Float
 
 from slicejax.brdf import BRDF
 from slicejax.defaults import FIT_MODELS  # JAX-free: the CLI parser reads it
+from slicejax.metrics import mre_percent_np
 from slicejax.models import Kurt, Ward, make_model, param_bounds
 
 __all__ = [
@@ -734,9 +735,7 @@ def fit_prepared(layout: Layout, data: FitData, *, starts: int = 8, seed: int = 
     xj = jnp.asarray(x, data.values.dtype)
     r = np.asarray(residuals_physical(layout, xj, data), np.float64)
     f = np.asarray(jax.vmap(model_from_physical(layout, xj))(data.dirs), np.float64)
-    ref = np.asarray(data.values, np.float64)
-    pos = ref > 0
-    mre = 100.0 * float(np.mean(np.abs(f[pos] - ref[pos]) / ref[pos])) if pos.any() else float("nan")
+    mre = mre_percent_np(np.asarray(data.values, np.float64), f)
     with np.errstate(invalid="ignore"):
         stderr = np.sqrt(np.diag(cov))
     return FitResult(

@@ -175,19 +175,15 @@ def _checked(path, idx, v):
 
 
 def _holdout_mre(brdf, hold) -> dict:
-    """MRE on held-out points with its standard error (design.md decision 5), percent."""
+    """MRE on held-out points with its standard error over direction pairs (their three
+    channels are correlated), percent (:func:`slicejax.metrics.point_mre_np`)."""
     from slicejax.brdf import evaluate
+    from slicejax.metrics import point_mre_np
 
     d, ref = hold
-    rec = evaluate(brdf, d).astype(np.float64)
-    pos = ref > 0
-    rel = np.abs(rec[pos] - ref[pos]) / ref[pos]
-    # per direction pair, the three channels are correlated: the standard error is over pairs
-    per_pair = np.where(pos, np.abs(rec - ref) / np.where(pos, ref, 1.0), 0.0).sum(1) / np.maximum(pos.sum(1), 1)
-    per_pair = per_pair[pos.any(1)]
-    se = 100.0 * per_pair.std(ddof=1) / np.sqrt(len(per_pair)) if len(per_pair) > 1 else float("nan")
-    return {"mre_holdout_percent": 100.0 * float(rel.mean()), "mre_holdout_stderr": float(se),
-            "holdout_points": int(len(d)), "holdout_left_out": int((~pos).sum())}
+    score = point_mre_np(ref, evaluate(brdf, d).astype(np.float64))
+    return {"mre_holdout_percent": score.mre, "mre_holdout_stderr": score.se,
+            "holdout_points": int(len(d)), "holdout_left_out": score.left_out}
 
 
 def cmd_fit(args) -> int:

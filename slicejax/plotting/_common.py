@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
+from slicejax.metrics import mre_percent_np as mre_percent  # noqa: F401  (the figures' MRE)
+
 # colours of the slice types, as in the paper's figures
 SLICE_COLOURS = {"axial": "tab:red", "diagonal": "tab:blue", "horizontal": "tab:green",
                  "vertical": "tab:cyan"}
@@ -58,17 +60,6 @@ def relative_error(ref: np.ndarray, rec: np.ndarray) -> np.ndarray:
     rec = np.asarray(rec, np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(ref > 0, 100.0 * (rec - ref) / ref, np.nan)
-
-
-def mre_percent(ref: np.ndarray, rec: np.ndarray) -> float:
-    """Mean relative error in percent over all channels of the points with ref > 0
-    (design decision 5)."""
-    ref = np.asarray(ref, np.float64)
-    rec = np.asarray(rec, np.float64)
-    ok = ref > 0
-    if not ok.any():
-        return float("nan")
-    return float(100.0 * np.mean(np.abs(rec[ok] - ref[ok]) / ref[ok]))
 
 
 def symmetric_limit(x: np.ndarray, pct: float = 99.0) -> float:

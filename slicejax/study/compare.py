@@ -332,49 +332,16 @@ def _sources(cfg: CompareConfig):
         yield "measured", resolve(bsdf=f)
 
 
-def _slices_state(cfg, src, n, hv, transform: str, rel):
-    """(placement, final sampler state, value transform) of an adaptive acquisition of n
-    samples on the study's placement table, or None when n < n0."""
-    from slicejax import pipeline
-    from slicejax.io.tables import placement_for
-    from slicejax.slices import Placement
-    from slicejax.transform import TransformSpec
-
-    e_s, a_s, _ = placement_for(n, cfg.placement_table)
-    pl = Placement(e_s=e_s, a_s=a_s, theta_max=80.0, min_step=0.5, hv=hv)
-    if n < pipeline.structure_for(pl).n0:
-        return None
-    spec = TransformSpec(transform, rel if rel is not None else DEFAULT_TRANSFORM_REL)
-    state = pipeline.simulate(src.brdf, n, pl, pipeline.AlgorithmParams(**cfg.algorithm), spec)
-    return pl, state, pipeline.value_transform(spec, state)
-
-
-def _slices_cell(cfg, src, n, hv, ref, grid, setting: dict):
-    """(MRE, log-RMSE, left out, placement dict) of adaptive slices, or None when n < n0."""
-    from slicejax import pipeline
-    from slicejax.metrics import log_rmse
-
-    r = _slices_state(cfg, src, n, hv, setting["transform"], setting["rel"])
-    if r is None:
-        return None
-    pl, state, tf = r
-    mre, left = pipeline.grid_mre(pl, state.measured, state.values, ref, grid, setting["interp"], tf)
-    dense = pipeline.reconstruct_grid(pl, state.measured, state.values, grid, setting["interp"], tf)
-    lr = log_rmse(ref, dense, grid.theta)
-    n0 = pipeline.structure_for(pl).n0
-    return mre, lr, left, {"e_s": pl.e_s, "a_s": pl.a_s, "n0": n0, "exhausted": bool(state.exhausted)}
-
-
-def _baseline_model(cfg, method, src, k, setting: dict):
-    from slicejax.baselines import barycentric, rbf
+def build(cfg: CompareConfig, method: str, src, k: int, setting: dict):
+    """The method (:mod:`slicejax.methods`) built from a simulated acquisition of scheme k's
+    budget on ``src``: slices on the study's placement table and Algorithm 1 parameters,
+    the baselines on scheme k itself. Raises BudgetError when n < n0 of the placement."""
     from slicejax.baselines.schemes import scheme
-    from slicejax.brdf import evaluate
+    from slicejax.methods import SLICE_METHODS, build_method
 
-    sc = scheme(k)
-    vals = evaluate(src.brdf, sc.pairs()).astype(np.float64)
-    if method == "barycentric":
-        return barycentric.fit(sc, vals)
-    return rbf.fit(sc, vals, **setting)
+    study = ({"placement_table": cfg.placement_table, "algorithm": cfg.algorithm} if method in SLICE_METHODS
+             else {"scheme": k})
+    return build_method(method, src.brdf, scheme(k).n, **study, **setting)
 
 
 def _journal(path: Path, keep) -> list[dict]:
@@ -416,22 +383,22 @@ def material_settings(cfg: CompareConfig, choice: dict | None, kinds: dict[str, 
 def _cell(cfg: CompareConfig, src, kind: str, method: str, k: int, setting: dict, ref, grid) -> dict:
     """One (material, method, scheme) cell: MRE and log-RMSE on the grid."""
     from slicejax.baselines.schemes import scheme
-    from slicejax.metrics import log_rmse
+    from slicejax.methods import Slices
+    from slicejax.sampling import BudgetError
 
     n = scheme(k).n
     t0 = time.perf_counter()
     extra = {}
-    if method in ("slices", "ref2"):
-        r = _slices_cell(cfg, src, n, method == "slices", ref, grid, setting)
-        if r is None:
-            mre, lr, left = math.nan, math.nan, 0
-            extra = {"note": "n < n0 of the placement"}
-        else:
-            mre, lr, left, extra = r
+    try:
+        rec = build(cfg, method, src, k, setting)
+    except BudgetError:
+        mre, lr, left = math.nan, math.nan, 0
+        extra = {"note": "n < n0 of the placement"}
     else:
-        model = _baseline_model(cfg, method, src, k, setting)
-        mre, left = model.grid_mre(ref, grid)
-        lr = log_rmse(ref, model.grid(grid), grid.theta)
+        score = rec.score(ref, grid)
+        mre, lr, left = score.mre, score.log_rmse, score.left_out
+        if isinstance(rec, Slices):
+            extra = {"e_s": rec.placement.e_s, "a_s": rec.placement.a_s, "n0": rec.n0, "exhausted": rec.exhausted}
     return {"material": src.name, "kind": kind, "method": method, "scheme": k, "n": n, "mre_percent": float(mre),
             "log_rmse": float(lr), "left_out": int(left), "seconds": time.perf_counter() - t0, "setting": setting,
             **extra}
@@ -539,12 +506,11 @@ def render_only(cfg: CompareConfig, out: Path) -> None:
 def _render(cfg: CompareConfig, src, settings: dict):
     """Fig. 10 for one material: sphere renderings of the reference and each reconstruction
     at the render budget, 10x difference images, Delta E 2000 / PSNR."""
-    from slicejax import pipeline
     from slicejax.baselines.schemes import scheme
     from slicejax.brdf import evaluate
     from slicejax.plotting import render_figure
-    from slicejax.pointwise import point_geometry, reconstruct_at
     from slicejax.render import compare, render_batch
+    from slicejax.sampling import BudgetError
 
     n = scheme(cfg.render_scheme).n
 
@@ -564,18 +530,10 @@ def _render(cfg: CompareConfig, src, settings: dict):
     for method in ("barycentric", "rbf", "slices"):
         if method not in cfg.methods:
             continue
-        if method == "slices":
-            st_ = settings["slices"]
-            r = _slices_state(cfg, src, n, True, st_["transform"], st_["rel"])
-            if r is None:
-                continue
-            pl, state, tf = r
-            st = pipeline.structure_for(pl)
-
-            def fn(d, st=st, state=state, tf=tf):
-                return reconstruct_at(point_geometry(st, d), state.measured, state.values, st_["interp"], tf)
-        else:
-            fn = _baseline_model(cfg, method, src, cfg.render_scheme, settings[method])
+        try:
+            fn = build(cfg, method, src, cfg.render_scheme, settings[method])
+        except BudgetError:
+            continue
         img = render_batch(clipped(fn), "sphere", size)
         c = compare(ref, img, scale=10.0)
         refcmp = c

@@ -509,22 +509,11 @@ def _simulate_lazy(geom, dirs_rad, targets, n, brdf, chunk: int):
 
 
 def _subset_terms(ref, rec):
-    """(MRE %, its standard error %) over the subset points: a ratio estimator
-    sum(s_p) / sum(c_p) of per-point sums s_p of relative errors over the c_p channels with
-    ref > 0; the standard error clusters the channels of a point (they are correlated) and
-    linearises the ratio."""
-    import jax.numpy as jnp
+    """(MRE %, its standard error %) over the subset points: the clustered ratio estimator
+    :func:`slicejax.metrics.subset_mre`."""
+    from slicejax.metrics import subset_mre
 
-    ok = ref > 0
-    rel = jnp.where(ok, jnp.abs(ref - rec) / jnp.where(ok, ref, 1.0), 0.0)
-    s = rel.sum(-1)
-    c = ok.sum(-1).astype(rel.dtype)
-    P = s.shape[0]
-    R = s.sum() / jnp.maximum(c.sum(), 1.0)
-    cbar = jnp.maximum(c.mean(), 1e-30)
-    d = (s - R * c) / cbar
-    se = jnp.sqrt(jnp.sum(d * d) / (P * (P - 1.0)))
-    return 100.0 * R, 100.0 * se
+    return subset_mre(ref, rec)
 
 
 def _cells(geom, dirs_rad, pg, ref, brdfs, targets, n, *, chunk, interp, batching):

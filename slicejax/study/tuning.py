@@ -17,6 +17,7 @@ only what is missing.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -106,13 +107,12 @@ def journaled_cells(cfg, out: Path) -> list[dict]:
 
 def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
     """Every (material, method, candidate, tuning scheme) cell not yet in ``out/tuning.jsonl``."""
-    from slicejax import pipeline
-    from slicejax.baselines import rbf
     from slicejax.baselines.schemes import scheme
-    from slicejax.brdf import evaluate
     from slicejax.grid import Grid
     from slicejax.io.reference import reference_grid
-    from slicejax.study.compare import _slices_state
+    from slicejax.methods import SLICE_METHODS
+    from slicejax.sampling import BudgetError
+    from slicejax.study.compare import build
     from slicejax.study.placement import git_commit
 
     tu = cfg.tuning
@@ -144,16 +144,11 @@ def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
                     mine = [s for (m, s, kk) in todo if m == method and kk == k]
                     if not mine:
                         continue
-                    if method == "rbf":
-                        sc = scheme(k)
-                        vals = evaluate(src.brdf, sc.pairs()).astype(np.float64)
+                    if method not in SLICE_METHODS:
                         for key in mine:
-                            s = json.loads(key)
                             try:
-                                model = rbf.fit(sc, vals, s["kernel"], s["shape"], transform=s["transform"],
-                                                log_delta=s.get("log_delta", rbf.LOG_DELTA))
-                                mre, _ = model.grid_mre(ref, grid)
-                            except ValueError:  # a shape too small to factor: no candidate
+                                mre = build(cfg, method, src, k, json.loads(key)).score(ref, grid, mre_only=True).mre
+                            except ValueError:  # an RBF shape too small to factor: no candidate
                                 mre = math.nan
                             put({**base, "config": fp[method], "method": method, "setting": key,
                                  "mre_percent": float(mre)})
@@ -164,14 +159,15 @@ def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
                         s = json.loads(key)
                         by_tf.setdefault((s["transform"], s["rel"]), []).append((key, s))
                     for (tk, rel), group in by_tf.items():
-                        r = _slices_state(cfg, src, n, method == "slices", tk, rel)
+                        try:
+                            acq = build(cfg, method, src, k, {"transform": tk, "rel": rel})
+                        except BudgetError:
+                            acq = None
                         for key, s in group:
-                            if r is None:
+                            if acq is None:
                                 mre = math.nan
                             else:
-                                pl, state, tf = r
-                                mre, _ = pipeline.grid_mre(pl, state.measured, state.values, ref, grid,
-                                                           s["interp"], tf)
+                                mre = dataclasses.replace(acq, interp=s["interp"]).score(ref, grid, mre_only=True).mre
                             put({**base, "config": fp[method], "method": method, "setting": key,
                                  "mre_percent": float(mre)})
             if progress:
