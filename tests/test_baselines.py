@@ -28,7 +28,7 @@ from slicejax.baselines.schemes import (
 )
 from slicejax.cli import main
 from slicejax.grid import FULL_GRID, Grid
-from slicejax.metrics import mre_terms
+from slicejax.metrics import mre_terms, mre_terms_np
 
 SMALL = Grid(10.0, 30.0)  # 9 x 9 x 12 x 12 pairs: fast, still has theta = 0 and theta = 80
 
@@ -182,7 +182,7 @@ def test_barycentric_agrees_with_scipy_delaunay():
     t_ref = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    out = barycentric.Barycentric(tri, F).grid(grid, dtype=np.float64)
+    out = barycentric.Barycentric(tri, F).on_grid(grid, dtype=np.float64)
     t_ours = time.perf_counter() - t0
     G, N = len(grid.theta), len(grid.phi)
     flat = out.transpose(0, 2, 1, 3, 4).reshape(G * N, G * N, 3)[np.ix_(keep, keep)]
@@ -196,7 +196,7 @@ def test_barycentric_grid_matches_pointwise():
     s = scheme(4)
     vals = np.random.default_rng(3).random((s.n, 3))
     m = barycentric.fit(s, vals)
-    out = m.grid(SMALL, dtype=np.float64)
+    out = m.on_grid(SMALL, dtype=np.float64)
     q, pairs = _grid_pairs(SMALL, np.random.default_rng(4), 500)
     np.testing.assert_allclose(out[q[:, 0], q[:, 1], q[:, 2], q[:, 3]], m(pairs), atol=1e-13)
 
@@ -267,8 +267,8 @@ def test_rbf_grid_matches_pointwise_in_float32_and_float64():
     s = scheme(8)
     vals = _smooth_values(s.pairs())
     m = rbf.fit(s, vals)
-    out64 = m.grid(SMALL, dtype=np.float64)
-    out32 = m.grid(SMALL)
+    out64 = m.on_grid(SMALL, dtype=np.float64)
+    out32 = m.on_grid(SMALL)
     q, pairs = _grid_pairs(SMALL, np.random.default_rng(10), 500)
     np.testing.assert_allclose(out64[q[:, 0], q[:, 1], q[:, 2], q[:, 3]], m(pairs), rtol=1e-10)
     # float32 products with cond(A) ~ 1e3 cancellation: 1e-4 relative (measured ~1e-5).
@@ -286,20 +286,21 @@ def test_constant_material_is_exact(method):
         m = barycentric.fit(s, vals)
     else:
         m = rbf.fit(s, vals, transform=method.split("-")[1])
-    out = m.grid(SMALL, dtype=np.float64)
+    out = m.on_grid(SMALL, dtype=np.float64)
     np.testing.assert_allclose(out, np.broadcast_to([0.3, 0.05, 1.7], out.shape), rtol=1e-12)
     ref = np.broadcast_to(np.array([0.3, 0.05, 1.7], np.float32), SMALL.shape)
-    mre, left = m.grid_mre(np.ascontiguousarray(ref), SMALL)
-    assert mre < 1e-4 and left == 0  # float32 rounding of the products only
+    for mre_only in (True, False):
+        score = m.score(np.ascontiguousarray(ref), SMALL, mre_only=mre_only)
+        assert score.mre < 1e-4 and score.left_out == 0  # float32 rounding of the products only
 
 
-def test_mre_slab_terms_matches_metrics():
+def test_mre_terms_np_matches_mre_terms():
     rng = np.random.default_rng(11)
     ref = rng.random((5, 6, 7, 3)).astype(np.float32)
     ref[ref < 0.1] = 0.0
     ref[0, 0, 0] = -1.0
     rec = rng.random(ref.shape).astype(np.float32)
-    a, b, c = _separable.mre_slab_terms(ref, rec)
+    a, b, c = mre_terms_np(ref, rec)
     ea, eb, ec = (float(x) for x in mre_terms(ref, rec))
     assert b == eb and c == ec
     assert a == pytest.approx(ea, rel=1e-6)  # float32 sums in a different order
@@ -366,7 +367,7 @@ def test_full_grid_timings_scheme_14():
     for name, fit in (("barycentric", barycentric.fit), ("rbf", rbf.fit)):
         t0 = time.perf_counter()
         m = fit(s, vals)
-        m.grid(FULL_GRID, out=out)
+        m.on_grid(FULL_GRID, out=out)
         times[name] = time.perf_counter() - t0
     print(f"\nfull grid, scheme 14: barycentric {times['barycentric']:.2f} s, rbf {times['rbf']:.2f} s")
     assert times["barycentric"] <= 2.0 * 2  # 2 s target; x2 slack for a shared 2-core machine
