@@ -1,6 +1,7 @@
 """Error metrics: the paper's mean relative error and a robust companion (pure JAX, with
 NumPy twins for the host-side baselines; the tests check they agree). Every MRE in slicejax
-is computed here (the reconstruction kernel fuses :func:`mre_terms` into its slab loop).
+is computed here, except the reconstruction kernel's fused one (``slicejax.reconstruct``),
+which scores the same definition without storing the reconstruction.
 
 * MRE (paper Sec. 6.3): mean over grid values with ref > 0 of |rec - ref| / ref, channels
   separately. It is the headline, comparable with the paper, but it explodes where the

@@ -1,10 +1,12 @@
-"""Uniform-sampling baselines (paper Sec. 7.1; design.md decision 6).
+"""Uniform-sampling baselines (paper Sec. 7.1).
 
 - ``schemes``: the 30 uniform schemes of H hemisphere directions and their H (H + 1) / 2
   reciprocal pairs.
 - ``barycentric``: spherical triangulation, barycentric weights, sum_ab w_a w_b F[a, b].
 - ``rbf``: a reciprocal RBF interpolant over direction pairs, solved through its Kronecker
   structure.
+- Both interpolants are :class:`slicejax.methods.Reconstruction` s (``interp(dirs)``,
+  ``on_grid``, ``score``), built by name through :func:`slicejax.methods.build_method`.
 - ``cli``: the ``slicejax baseline`` command (an edge module: it reads materials and the
   reference cache); the other modules are pure array code.
 

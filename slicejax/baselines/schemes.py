@@ -1,12 +1,12 @@
-"""The 30 uniform sampling schemes of the baselines (paper Sec. 7.1; design.md decision 6).
+"""The 30 uniform sampling schemes of the baselines (paper Sec. 7.1).
 
 A scheme is a set of H near-uniform hemisphere directions over theta <= theta_max = 80 deg;
 its samples are all H (H + 1) / 2 unordered pairs of them, self-pairs included (one
-measurement serves (a, b) and (b, a) by Helmholtz reciprocity, design.md decision 1).
+measurement serves (a, b) and (b, a) by Helmholtz reciprocity).
 
 How the schemes are chosen (the paper's ESM table of angular steps is not available):
 
-* **Sizes.** Four sizes are fixed by the paper's sample counts (models.md): scheme 1 has
+* **Sizes.** Four sizes are fixed by the paper's sample counts: scheme 1 has
   H = 29 (435 samples), 14 has H = 133 (8911), 19 has H = 193 (18,721) and 30 has H = 841
   (354,061). Between two anchors (k0, H0) and (k1, H1), H is interpolated geometrically,
   ``H_k = round(H0 * (H1 / H0) ** ((k - k0) / (k1 - k0)))``, so the sample counts grow by a
@@ -23,7 +23,7 @@ How the schemes are chosen (the paper's ESM table of angular steps is not availa
   instead of forming aligned meridians.
 
 For H = 193 this gives rings every 10 deg with 6, 13, 18, 24, 28, 32, 35, 36 azimuths: the
-same spacing as the ring rule quoted in models.md (ceil(36 sin theta) per ring), with one
+same spacing as the ring rule of ceil(36 sin theta) directions per ring, with one
 direction moved between rings by the apportionment.
 
 Angles are in degrees throughout.
