@@ -6,8 +6,8 @@ import math
 
 import pytest
 
+from slicejax.cli.study import main
 from slicejax.study import compare
-from slicejax.study.cli import main
 
 
 def _write(tmp_path, text, name="c.toml"):

@@ -5,7 +5,7 @@
 - ``barycentric``: spherical triangulation, barycentric weights, sum_ab w_a w_b F[a, b].
 - ``rbf``: a reciprocal RBF interpolant over direction pairs, solved through its Kronecker
   structure.
-- Both interpolants are :class:`slicejax.methods.Reconstruction` s (``interp(dirs)``,
+- Both interpolants are :class:`slicejax.method.Reconstruction` s (``interp(dirs)``,
   ``on_grid``, ``score``), built by name through :func:`slicejax.methods.build_method`.
 - ``cli``: the ``slicejax baseline`` command (an edge module: it reads materials and the
   reference cache); the other modules are pure array code.

@@ -35,7 +35,7 @@ from scipy.spatial import ConvexHull
 from slicejax.baselines import _separable
 from slicejax.baselines.schemes import Scheme, sample_matrix
 from slicejax.grid import Grid
-from slicejax.methods import Reconstruction
+from slicejax.method import Reconstruction
 from slicejax.metrics import Score, grid_score
 
 __all__ = ["Triangulation", "triangulate", "unit_vectors", "weights", "weight_matrix",

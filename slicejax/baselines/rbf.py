@@ -84,7 +84,7 @@ from slicejax.baselines import (
 from slicejax.baselines.barycentric import unit_vectors
 from slicejax.baselines.schemes import Scheme, sample_matrix
 from slicejax.grid import Grid
-from slicejax.methods import Reconstruction
+from slicejax.method import Reconstruction
 from slicejax.metrics import Score, grid_score
 
 __all__ = ["KERNELS", "DEFAULT_KERNEL", "DEFAULT_SHAPE", "TRANSFORMS", "DEFAULT_TRANSFORM", "LOG_DELTA",

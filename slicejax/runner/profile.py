@@ -1,6 +1,6 @@
 """Device profiles: the mechanics of a gonioreflectometer that travel and time are
-estimated from (``configs/devices/*.toml``; the shipped ``generic-4axis.toml`` states its
-assumptions).
+estimated from (``slicejax/data/devices/*.toml``, linked from ``configs/devices``; the shipped
+``generic-4axis.toml`` states its assumptions).
 
 A profile has one axis per angle of a direction pair (theta_i, phi_i, theta_v, phi_v, all
 degrees), each with a top speed (degrees/s), an acceleration (degrees/s^2) and whether it
@@ -21,7 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-import slicejax
+from slicejax import data
+from slicejax.errors import ConfigError
+from slicejax.io import schema
 
 __all__ = [
     "AXES",
@@ -38,8 +40,7 @@ __all__ = [
 ]
 
 AXES = ("theta_i", "phi_i", "theta_v", "phi_v")
-ROOT = Path(slicejax.__file__).resolve().parents[1]
-DEFAULT_PROFILE = ROOT / "configs" / "devices" / "generic-4axis.toml"
+DEFAULT_PROFILE = data.path("devices", "generic-4axis.toml")
 
 _TOP_KEYS = {
     "name": "a non-empty string",
@@ -56,7 +57,7 @@ _AXIS_KEYS = {
 }
 
 
-class ProfileError(ValueError):
+class ProfileError(ConfigError):
     """A device profile is unreadable or invalid; the message is one line."""
 
 
@@ -130,17 +131,11 @@ def default_profile_path() -> Path:
 
 
 def _number(where: str, key: str, v, lo: float, strict: bool) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ProfileError(f"{where}: {key} = {v!r} is not a finite number")
-    if (v <= lo) if strict else (v < lo):
-        raise ProfileError(f"{where}: {key} = {v!r} must be {'>' if strict else '>='} {lo:g}")
-    return float(v)
+    return schema.number(where, key, v, lo=lo, lo_open=strict, error=ProfileError)
 
 
 def _unknown(where: str, got, allowed: dict) -> None:
-    bad = sorted(set(got) - set(allowed))
-    if bad:
-        raise ProfileError(f"{where}: unknown key {bad[0]!r}; allowed: {', '.join(allowed)}")
+    schema.unknown_keys(where, got, allowed, error=ProfileError)
 
 
 def profile_from_dict(d, where: str = "device profile") -> DeviceProfile:
@@ -199,7 +194,7 @@ def load_profile(path=None) -> DeviceProfile:
     """Read a device profile TOML (default: the shipped generic 4-axis profile)."""
     p = Path(path) if path else DEFAULT_PROFILE
     if not p.is_file():
-        raise ProfileError(f"--device-profile {p}: no such file")
+        raise ProfileError(f"{p}: no such file")
     try:
         d = tomllib.loads(p.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:

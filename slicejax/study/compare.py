@@ -40,8 +40,8 @@ from pathlib import Path
 import numpy as np
 
 import slicejax
-from slicejax.cli import UserError
 from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL
+from slicejax.errors import ConfigError
 
 __all__ = ["CompareConfig", "CompareConfigError", "load_config", "run_compare", "summarize", "cmd_compare",
            "DEFAULT_CONFIG", "DEFAULT_OUT", "METHODS"]
@@ -55,7 +55,7 @@ METRICS = ["mre_percent", "log_rmse"]  # what every cell holds (part of its fing
 PAPER = {"mean_mre_ratio": {"barycentric/slices": 7.5, "rbf/slices": 3.9}, "fewer_samples": "2-5x"}
 
 
-class CompareConfigError(UserError):
+class CompareConfigError(ConfigError):
     """The configuration is invalid; the message is one line naming the key (a user error:
     the study CLI prints it and exits 2)."""
 
@@ -332,33 +332,6 @@ def _sources(cfg: CompareConfig):
         yield "measured", resolve(bsdf=f)
 
 
-def build(cfg: CompareConfig, method: str, src, k: int, setting: dict):
-    """The method (:mod:`slicejax.methods`) built from a simulated acquisition of scheme k's
-    budget on ``src``: slices on the study's placement table and Algorithm 1 parameters,
-    the baselines on scheme k itself. Raises BudgetError when n < n0 of the placement."""
-    from slicejax.baselines.schemes import scheme
-    from slicejax.methods import SLICE_METHODS, build_method
-
-    study = ({"placement_table": cfg.placement_table, "algorithm": cfg.algorithm} if method in SLICE_METHODS
-             else {"scheme": k})
-    return build_method(method, src.brdf, scheme(k).n, **study, **setting)
-
-
-def _journal(path: Path, keep) -> list[dict]:
-    """The cells of a JSONL journal that ``keep`` accepts (a line cut by a kill is dropped:
-    that cell is recomputed)."""
-    cells = []
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                c = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if keep(c):
-                cells.append(c)
-    return cells
-
-
 def material_settings(cfg: CompareConfig, choice: dict | None, kinds: dict[str, str]) -> dict:
     """{material: {method: setting}}: the fixed settings, or with [tuning] those chosen on
     the other fold of the material's kind."""
@@ -383,8 +356,9 @@ def material_settings(cfg: CompareConfig, choice: dict | None, kinds: dict[str, 
 def _cell(cfg: CompareConfig, src, kind: str, method: str, k: int, setting: dict, ref, grid) -> dict:
     """One (material, method, scheme) cell: MRE and log-RMSE on the grid."""
     from slicejax.baselines.schemes import scheme
-    from slicejax.methods import Slices
+    from slicejax.method import Slices
     from slicejax.sampling import BudgetError
+    from slicejax.study.tuning import build
 
     n = scheme(k).n
     t0 = time.perf_counter()
@@ -421,10 +395,12 @@ def journaled(cfg: CompareConfig, out: Path) -> tuple[list[dict], dict | None]:
 def _journaled_cells(cfg: CompareConfig, out: Path, choice, kinds):
     """(settings per material, their fingerprints, the cells of ``out/cells.jsonl`` computed
     with them)."""
+    from slicejax.study.tuning import read_journal
+
     settings = material_settings(cfg, choice, kinds)
     fps = {m: {meth: cfg.fingerprint(meth, st) for meth, st in row.items()} for m, row in settings.items()}
-    cells = _journal(out / "cells.jsonl",
-                     lambda c: c.get("config") == fps.get(c.get("material"), {}).get(c.get("method")))
+    cells = read_journal(out / "cells.jsonl",
+                         lambda c: c.get("config") == fps.get(c.get("material"), {}).get(c.get("method")))
     return settings, fps, cells
 
 
@@ -511,6 +487,7 @@ def _render(cfg: CompareConfig, src, settings: dict):
     from slicejax.plotting import render_figure
     from slicejax.render import compare, render_batch
     from slicejax.sampling import BudgetError
+    from slicejax.study.tuning import build
 
     n = scheme(cfg.render_scheme).n
 

@@ -47,8 +47,8 @@ import numpy as np
 
 import slicejax
 from slicejax.defaults import DEFAULT_TRANSFORM_REL
-from slicejax.errors import OneLineError
-from slicejax.io.files import temp_beside
+from slicejax.errors import ConfigError, OneLineError
+from slicejax.io.files import atomic_path
 
 __all__ = [
     "StudyConfigError",
@@ -66,6 +66,7 @@ __all__ = [
     "DEFAULT_CONFIG",
     "QUICK_CONFIG",
     "DEFAULT_OUT",
+    "QUICK_OUT",
     "git_commit",
 ]
 
@@ -73,10 +74,14 @@ ROOT = Path(slicejax.__file__).resolve().parents[1]
 DEFAULT_CONFIG = ROOT / "configs" / "placement.toml"
 QUICK_CONFIG = ROOT / "configs" / "placement-quick.toml"
 DEFAULT_OUT = ROOT / "studies" / "placement"
+QUICK_OUT = ROOT / "studies" / "placement-quick"
 RESULTS = "results.h5"
+# dense references kept in memory in full mode (0.65 GB each on the paper's grid): the
+# ten materials of the protocol, so budget-major order never reloads one
+MAX_FULL_REFERENCES = 10
 
 
-class StudyConfigError(OneLineError):
+class StudyConfigError(ConfigError, OneLineError):
     """A study configuration or results file is invalid; the message is one line."""
 
 
@@ -749,7 +754,7 @@ def _compiled(name: str, args, static: dict):
     exe = _executables.get(key)
     if exe is not None:
         return exe, 0.0
-    if len(_executables) > 16:  # placements come one after another: old ones are done
+    if len(_executables) > 64:  # more than a study's placements: they recur in full mode
         _executables.clear()
     t = time.process_time()
     fn = _cells if name == "cells" else _simulate_only
@@ -758,7 +763,7 @@ def _compiled(name: str, args, static: dict):
     return exe, time.process_time() - t
 
 
-@lru_cache(maxsize=1)
+@lru_cache(maxsize=MAX_FULL_REFERENCES)
 def _full_reference_cached(name: str, fingerprint: str, grid_key: tuple):
     from slicejax.grid import Grid
     from slicejax.io.reference import reference_grid
@@ -875,30 +880,27 @@ def write_results(path: Path, res: Results) -> None:
     import h5py
 
     cfg = res.config
-    path, tmp = temp_beside(path)
-    with h5py.File(tmp, "w") as f:
-        for name in ("err", "se", "n_used", "exhausted", "done"):
-            f.create_dataset(name, data=getattr(res, name))
-        f.create_dataset("skipped", data=res.skipped)
-        f.create_dataset("n0", data=res.n0)
-        f.create_dataset("capacity", data=res.capacity)
-        f.create_dataset("a_s", data=np.asarray(cfg.a_s))
-        f.create_dataset("e_s", data=np.asarray(cfg.e_s))
-        f.create_dataset("budgets", data=np.asarray(cfg.budgets, np.int64))
-        f.create_dataset("materials", data=np.asarray(cfg.materials, dtype=object),
-                         dtype=h5py.string_dtype())
-        g = f.create_group("timing")
-        g.create_dataset("seconds", data=res.task_seconds)
-        g.create_dataset("cpu_seconds", data=res.task_cpu)
-        g.create_dataset("compile_seconds", data=res.task_compile)
-        f.attrs["config"] = cfg.to_json()
-        f.attrs["axes"] = "err[material, a_s, e_s, budget]: MRE in percent; se: standard error"
-        f.attrs["evaluation_mode"] = cfg.evaluation.mode
-        for k, v in res.attrs.items():
-            f.attrs[k] = v
-        f.flush()
-        os.fsync(f.id.get_vfd_handle())
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            for name in ("err", "se", "n_used", "exhausted", "done"):
+                f.create_dataset(name, data=getattr(res, name))
+            f.create_dataset("skipped", data=res.skipped)
+            f.create_dataset("n0", data=res.n0)
+            f.create_dataset("capacity", data=res.capacity)
+            f.create_dataset("a_s", data=np.asarray(cfg.a_s))
+            f.create_dataset("e_s", data=np.asarray(cfg.e_s))
+            f.create_dataset("budgets", data=np.asarray(cfg.budgets, np.int64))
+            f.create_dataset("materials", data=np.asarray(cfg.materials, dtype=object),
+                             dtype=h5py.string_dtype())
+            g = f.create_group("timing")
+            g.create_dataset("seconds", data=res.task_seconds)
+            g.create_dataset("cpu_seconds", data=res.task_cpu)
+            g.create_dataset("compile_seconds", data=res.task_compile)
+            f.attrs["config"] = cfg.to_json()
+            f.attrs["axes"] = "err[material, a_s, e_s, budget]: MRE in percent; se: standard error"
+            f.attrs["evaluation_mode"] = cfg.evaluation.mode
+            for k, v in res.attrs.items():
+                f.attrs[k] = v
 
 
 def read_results(path) -> Results:
@@ -974,8 +976,10 @@ def plan_tasks(cfg: StudyConfig, n0: np.ndarray) -> list[Task]:
                 for t in range(0, M, cfg.material_batch):
                     tasks.append(Task(ia, ie, ib, tuple(range(t, min(t + cfg.material_batch, M)))))
     if cfg.evaluation.mode == "full":
-        # full mode holds one material's dense reference at a time: material-major order
-        tasks.sort(key=lambda t: (t.im, t.ia, t.ie, t.ib))
+        # budget-major, materials innermost: an interrupted run leaves whole budgets (every
+        # placement and material: Table 1 rows) done, cheapest first, and each placement is
+        # built once per budget; the dense references stay in memory (_full_reference_cached)
+        tasks.sort(key=lambda t: (t.ib, t.ia, t.ie, t.im))
     return tasks
 
 

@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TUNED", "settings", "setting_key", "folds_of", "run_tuning", "choose", "parse_transform"]
+__all__ = ["TUNED", "settings", "setting_key", "folds_of", "run_tuning", "choose", "parse_transform", "build",
+           "read_journal"]
 
 TUNED = ("slices", "ref2", "rbf")
 
@@ -80,6 +81,34 @@ def folds_of(names, n_folds: int = 2) -> dict[str, int]:
     return {n: fb[_base(n)] for n in names}
 
 
+def build(cfg, method: str, src, k: int, setting: dict):
+    """The method (:mod:`slicejax.methods`) of a comparison cell (``cfg``: a CompareConfig)
+    built from a simulated acquisition of scheme k's budget on ``src``: slices on the study's
+    placement table and Algorithm 1 parameters, the baselines on scheme k itself. Raises
+    BudgetError when n < n0 of the placement."""
+    from slicejax.baselines.schemes import scheme
+    from slicejax.methods import SLICE_METHODS, build_method
+
+    study = ({"placement_table": cfg.placement_table, "algorithm": cfg.algorithm} if method in SLICE_METHODS
+             else {"scheme": k})
+    return build_method(method, src.brdf, scheme(k).n, **study, **setting)
+
+
+def read_journal(path: Path, keep) -> list[dict]:
+    """The cells of a JSONL journal that ``keep`` accepts (a line cut by a kill is dropped:
+    that cell is recomputed)."""
+    cells = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                c = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if keep(c):
+                cells.append(c)
+    return cells
+
+
 def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -98,11 +127,9 @@ def _fingerprint(cfg, method: str, grid) -> str:
 def journaled_cells(cfg, out: Path) -> list[dict]:
     """The tuning cells ``out/tuning.jsonl`` holds for this configuration."""
     from slicejax.grid import Grid
-    from slicejax.study.compare import _journal
-
     grid = Grid(cfg.tuning["theta_step"], cfg.tuning["phi_step"], 80.0)
     fp = {m: _fingerprint(cfg, m, grid) for m in cfg.methods if m in TUNED}
-    return _journal(out / "tuning.jsonl", lambda c: c.get("config") == fp.get(c.get("method")))
+    return read_journal(out / "tuning.jsonl", lambda c: c.get("config") == fp.get(c.get("method")))
 
 
 def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
@@ -112,7 +139,6 @@ def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
     from slicejax.io.reference import reference_grid
     from slicejax.methods import SLICE_METHODS
     from slicejax.sampling import BudgetError
-    from slicejax.study.compare import build
     from slicejax.study.placement import git_commit
 
     tu = cfg.tuning

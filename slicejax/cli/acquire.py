@@ -1,6 +1,6 @@
 """Commands of the runner: ``slicejax plan``, ``slicejax acquire``, ``slicejax device-emulator``.
 
-Registered into the main parser by :func:`register` (``slicejax.cli._COMMAND_MODULES``).
+Registered into the main parser by :func:`register` (``slicejax.cli.main._COMMAND_MODULES``).
 Errors of the input (files, URIs, options) are re-raised as ``slicejax.cli.UserError`` so
 the CLI prints one line and exits 2. ``acquire`` exits 0 when the run is complete, 1 when
 it stopped on a device failure or too many invalid readings (journal intact, ``--resume``
@@ -38,6 +38,18 @@ def _runner_errors() -> tuple[type[BaseException], ...]:
     return (AcquireError, DeviceURIError, JournalError, PlanError, ProfileError)
 
 
+def _load_profile(option: str, path):
+    """A device profile; a missing file is named with the option that gave it."""
+    from pathlib import Path
+
+    from slicejax.cli import UserError
+    from slicejax.runner.profile import load_profile
+
+    if path and not Path(path).is_file():
+        raise UserError(f"{option} {Path(path)}: no such file")
+    return load_profile(path)
+
+
 def _emit(args, obj: dict, text: str) -> None:
     if getattr(args, "json", False):
         print(json.dumps(obj))
@@ -52,7 +64,6 @@ def cmd_plan(args) -> int:
     from slicejax.cli import UserError
     from slicejax.pipeline import structure_for
     from slicejax.runner import plan as planmod
-    from slicejax.runner.profile import load_profile
     from slicejax.slices import Placement
 
     try:
@@ -92,12 +103,12 @@ def cmd_plan(args) -> int:
             raise UserError(f"--n {args.n} is smaller than n0 = {st.n0} (the slice intersections of "
                             f"e_s={e_s:g}, a_s={a_s:g})")
         planmod.check_budget(args.n, placement)
-        profile = load_profile(args.device_profile)
+        profile = _load_profile("--device-profile", args.device_profile)
         material = None if args.no_estimate else args.estimate_material
         if material:
-            from slicejax.io.sources import resolve
+            from slicejax.cli.main import source
 
-            resolve(material=material)  # fail early, one line, on an unknown name
+            source(material=material, option="--estimate-material")  # fail early, on an unknown name
         _log(f"plan: n={args.n}, e_s={e_s:g}, a_s={a_s:g}, n0={st.n0}"
              + (f" (placement from {table})" if table else "")
              + (f"; estimating on {material} with {profile.name}" if material else ""))
@@ -201,9 +212,7 @@ def cmd_emulator(args) -> int:
     try:
         profile = None
         if args.profile:
-            from slicejax.runner.profile import load_profile
-
-            profile = load_profile(args.profile)
+            profile = _load_profile("--profile", args.profile)
         faults = devices.parse_faults(args.faults or "")
         dev = devices.SimulatedDevice(args.material, noise=args.noise, seed=args.seed, latency=args.latency,
                                       faults=faults, fault_seed=args.fault_seed, dead_after=args.dead_after,
@@ -238,7 +247,7 @@ def register(sub) -> None:
     p = sub.add_parser("plan", help="acquisition plan: placement, parameters, initial directions "
                        "in measurement order, time estimate on a device profile")
     p.add_argument("--n", type=int, help="sample budget")
-    p.add_argument("--table", help="placement table (CSV or TOML); default studies/placement/table1.csv, "
+    p.add_argument("--table", help="placement table (CSV or TOML); default studies/placement-quick/table1.csv, "
                    "else the paper's Table 1")
     p.add_argument("--e-s", type=float, dest="e_s", help="elevation step, degrees (instead of the table)")
     p.add_argument("--a-s", type=float, dest="a_s", help="azimuthal step, degrees (instead of the table)")

@@ -20,12 +20,13 @@ import numpy as np
 
 import slicejax
 from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL, INTERPOLATIONS, TRANSFORMS
+from slicejax.errors import InputError, UsageError
 
 __all__ = ["main"]
 
 
-class UserError(Exception):
-    """Bad input: reported as one line, exit status 2."""
+# bad input to a command: reported as one line, exit status 2
+UserError = UsageError
 
 
 def error_line(prog: str, e) -> str:
@@ -45,16 +46,21 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from slicejax.errors import OneLineError  # MaterialError, StudyConfigError, ...
-    from slicejax.io.bsdf import BSDFFormatError
-    from slicejax.io.runs import RunFormatError
-    from slicejax.io.sources import SourceError
-    from slicejax.io.tables import TableError
-    from slicejax.sampling import BudgetError
-    from slicejax.slices import PlacementError
+    """What a command reports as one line with exit status 2: every error of the input."""
+    return (InputError,)
 
-    return (UserError, OneLineError, BSDFFormatError, RunFormatError, SourceError, TableError,
-            BudgetError, PlacementError)
+
+def source(material: str | None = None, bsdf: str | None = None, option: str | None = None):
+    """The BRDF source a command names with --material NAME or --bsdf FILE (exactly one); a
+    value it cannot use is reported with ``option`` (default: the one of the two given)."""
+    from slicejax.io.sources import SourceError, resolve
+
+    if (material is None) == (bsdf is None):
+        raise UserError("give exactly one of --material NAME or --bsdf FILE")
+    try:
+        return resolve(material, bsdf)
+    except SourceError as e:
+        raise UserError(f"{option or ('--material' if bsdf is None else '--bsdf')} {e}") from None
 
 
 def _log(msg: str) -> None:
@@ -73,17 +79,9 @@ def _emit(args, obj: dict, text: str | None = None) -> None:
 
 def _setup_jax() -> None:
     """Persistent compilation cache so a second process recompiles nothing."""
-    import jax
+    from slicejax.io.compiled import setup_jax
 
-    from slicejax.io.reference import cache_dir
-
-    d = os.environ.get("SLICEJAX_JAX_CACHE", str(cache_dir() / "jax"))
-    try:
-        jax.config.update("jax_compilation_cache_dir", d)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    except (AttributeError, ValueError):  # older jax without these options
-        pass
+    setup_jax()
 
 
 # --------------------------------------------------------------------------- commands
@@ -222,8 +220,6 @@ def _brdf_lookup(path: str, dirs: np.ndarray) -> np.ndarray:
 
 def cmd_eval(args) -> int:
     from slicejax.brdf import evaluate
-    from slicejax.io.sources import resolve
-
     dirs = _read_dirs_csv(args.dirs)
     given = [x is not None for x in (args.material, args.bsdf, args.brdf)]
     if sum(given) != 1:
@@ -231,7 +227,7 @@ def cmd_eval(args) -> int:
     if args.brdf:
         vals = _brdf_lookup(args.brdf, dirs)
     else:
-        vals = evaluate(resolve(args.material, args.bsdf).brdf, dirs).astype(np.float64)
+        vals = evaluate(source(args.material, args.bsdf).brdf, dirs).astype(np.float64)
     if args.json:
         print(json.dumps({"values": vals.tolist()}))
     else:
@@ -289,12 +285,11 @@ def cmd_simulate(args) -> int:
     from slicejax.io.files import check_output
     from slicejax.io.reference import prepared_reference
     from slicejax.io.runs import write_run
-    from slicejax.io.sources import resolve
 
     t0 = time.perf_counter()
     n = _check_n(args.n)
     _check_algorithm(args)
-    src = resolve(args.material, args.bsdf)
+    src = source(args.material, args.bsdf)
     if args.out is not None:
         check_output(args.out, (src.path, args.table), "--out")
     grid = None if args.no_mre else _grid(args, args.theta_max)  # bad input fails first
@@ -450,7 +445,7 @@ def _add_placement(p, table: bool) -> None:
                    help="intervals shorter than this are not split (degrees, default 0.5)")
     if table:
         p.add_argument("--table", help="placement table (CSV or TOML) used when --e-s/--a-s are "
-                       "not given; default studies/placement/table1.csv, else the paper's Table 1")
+                       "not given; default studies/placement-quick/table1.csv, else the paper's Table 1")
 
 
 def _add_grid(p) -> None:
@@ -537,10 +532,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # Edge packages that add commands: each module defines ``register(subparsers)`` adding its
-# parsers with ``set_defaults(func=...)``; a func returns the exit status and raises one of
-# the user-error classes (or ``slicejax.cli.UserError``) for bad input.
-_COMMAND_MODULES: list[str] = ["slicejax.runner.cli", "slicejax.baselines.cli", "slicejax.render.cli",
-                              "slicejax.fit.cli"]
+# parsers with ``set_defaults(func=...)``; a func returns the exit status and raises a
+# ``slicejax.errors.InputError`` (``slicejax.cli.UserError`` for its options) for bad input.
+_COMMAND_MODULES: list[str] = ["slicejax.cli.acquire", "slicejax.cli.baseline", "slicejax.cli.render",
+                              "slicejax.cli.fit"]
 
 
 def main(argv: list[str] | None = None) -> int:
