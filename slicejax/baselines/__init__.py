@@ -1,4 +1,4 @@
-"""Uniform-sampling baselines (paper Sec. 7.1).
+"""Uniform-sampling baselines (paper Sec. 7.1; docs/decisions.md decision 6).
 
 - ``schemes``: the 30 uniform schemes of H hemisphere directions and their H (H + 1) / 2
   reciprocal pairs.
@@ -7,8 +7,8 @@
   structure.
 - Both interpolants are :class:`slicejax.method.Reconstruction` s (``interp(dirs)``,
   ``on_grid``, ``score``), built by name through :func:`slicejax.methods.build_method`.
-- ``cli``: the ``slicejax baseline`` command (an edge module: it reads materials and the
-  reference cache); the other modules are pure array code.
+- The ``slicejax baseline`` command lives in ``slicejax.cli.baseline`` (an edge module: it
+  reads materials and the reference cache); the modules here are pure array code.
 
 This package's ``__init__`` imports nothing heavy, so that building the ``slicejax`` parser
 stays cheap; import the submodules you need.
