@@ -131,3 +131,11 @@ def test_subset_and_point_mre_agree_on_the_estimate():
     assert p.mre == pytest.approx(metrics.mre_percent_np(ref, rec), rel=1e-12)
     assert p.n + p.left_out == ref.size and p.left_out == int((ref <= 0).sum())
     assert se > 0 and p.se > 0
+
+
+@pytest.mark.parametrize("name", ["barycentric", "rbf"])
+def test_baseline_streamed_mre_is_the_dense_one_with_left_out_values(built, ref, name):
+    dark = ref.copy()
+    dark[:, :, 0] = 0.0  # phi_i = 0: left out
+    a, b = built[name].score(dark, GRID, mre_only=True), built[name].score(dark, GRID)
+    assert a.left_out == dark[:, :, 0].size and (a.mre, a.n, a.left_out) == (b.mre, b.n, b.left_out)
