@@ -77,7 +77,7 @@ class Slices(Reconstruction):
 
     def __call__(self, dirs) -> np.ndarray:
         from slicejax import pipeline
-        from slicejax.pointwise import point_geometry, reconstruct_at
+        from slicejax.reconstruct.pointwise import point_geometry, reconstruct_at
 
         pg = point_geometry(pipeline.structure_for(self.placement), dirs)
         return np.asarray(reconstruct_at(pg, self.measured, self.values, self.interp, self.transform))

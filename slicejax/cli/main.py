@@ -229,12 +229,12 @@ def cmd_eval(args) -> int:
     else:
         vals = evaluate(source(args.material, args.bsdf).brdf, dirs).astype(np.float64)
     if args.json:
-        print(json.dumps({"values": vals.tolist()}))
-    else:
+        print(json.dumps({"directions": dirs.tolist(), "values": vals.tolist()}))
+    else:  # each row echoes its direction pair, so the output stands on its own
         buf = io.StringIO()
         w = csv.writer(buf)
-        w.writerow(["r", "g", "b"])
-        w.writerows([[f"{x:.9g}" for x in row] for row in vals])
+        w.writerow(["theta_i", "phi_i", "theta_v", "phi_v", "r", "g", "b"])
+        w.writerows([[f"{x:.9g}" for x in d] + [f"{x:.9g}" for x in row] for d, row in zip(dirs, vals)])
         sys.stdout.write(buf.getvalue())
     return 0
 
@@ -470,6 +470,14 @@ def _add_source(p) -> None:
     g.add_argument("--bsdf", help="measured RGL .bsdf file")
 
 
+def _tabulate(args) -> int:
+    from slicejax.io.files import check_output
+    from slicejax.mitsuba import tabulate_cmd
+
+    check_output(args.out, [args.src], "--out")
+    return tabulate_cmd(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = OneLineParser(
         prog="slicejax",
@@ -526,6 +534,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reconstruct)
 
+    p = sub.add_parser("tabulate", help="a source tabulated on a grid as a dense BRDF.h5 "
+                       "(for renderers: the Mitsuba 3 plugin, docs/mitsuba.md)")
+    p.add_argument("src", metavar="SRC", help="library material name or .toml, measured RGL .bsdf, "
+                   "FIT.h5 or BRDF.h5")
+    p.add_argument("--out", required=True, metavar="BRDF.h5")
+    p.add_argument("--theta-step", type=float, default=2.0, help="grid step in theta, degrees (default 2)")
+    p.add_argument("--phi-step", type=float, default=2.0, help="grid step in phi, degrees (default 2)")
+    p.add_argument("--theta-max", type=float, default=80.0,
+                   help="last tabulated elevation, degrees (default 80; the lookup clamps beyond it)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_tabulate)
+
     for mod in _COMMAND_MODULES:
         importlib.import_module(mod).register(sub)
     return ap
@@ -535,7 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
 # parsers with ``set_defaults(func=...)``; a func returns the exit status and raises a
 # ``slicejax.errors.InputError`` (``slicejax.cli.UserError`` for its options) for bad input.
 _COMMAND_MODULES: list[str] = ["slicejax.cli.acquire", "slicejax.cli.baseline", "slicejax.cli.render",
-                              "slicejax.cli.fit"]
+                              "slicejax.cli.fit", "slicejax.cli.files"]
 
 
 def main(argv: list[str] | None = None) -> int:

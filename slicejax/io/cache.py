@@ -1,6 +1,6 @@
 """slicejax's on-disk caches, all behind one object: :class:`Cache`.
 
-Location: ``$SLICEJAX_CACHE`` (default ``~/.cache/slicejax``). Every entry is a file named
+Location: ``$SLICEJAX_CACHE`` (default ``$XDG_CACHE_HOME/slicejax``, else ``~/.cache/slicejax``). Every entry is a file named
 by a namespace (its folder) and a key (a tuple of parts joined by ``-``, plus an
 extension); the cache composes the name, so a reader and a writer cannot disagree on it.
 Namespaces in use:
@@ -33,8 +33,13 @@ _FOLDERS = {"capacity": ""}
 
 
 def cache_dir() -> Path:
-    """The cache's root: ``$SLICEJAX_CACHE`` or ``~/.cache/slicejax``."""
-    return Path(os.environ.get("SLICEJAX_CACHE", Path.home() / ".cache" / "slicejax"))
+    """The cache's root: ``$SLICEJAX_CACHE``, else ``$XDG_CACHE_HOME/slicejax``, else
+    ``~/.cache/slicejax`` (the XDG base-directory rule, three lines that need no dependency)."""
+    if os.environ.get("SLICEJAX_CACHE"):
+        return Path(os.environ["SLICEJAX_CACHE"])
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".cache"
+    return base / "slicejax"
 
 
 def cache() -> Cache:
@@ -95,11 +100,8 @@ class Cache:
         file under ``root`` is in the namespace of its top folder, or ``capacity`` at the top."""
         top = next(k for k, v in _FOLDERS.items() if v == "")  # the namespace of top-level files
         out = []
-        if namespace is not None:
-            base = self.folder(namespace)
-            files = base.glob("*") if base == self.root else base.rglob("*")
-        else:
-            files = self.root.rglob("*")
+        base = self.root if namespace is None else self.folder(namespace)
+        files = _walk(base, recursive=namespace is None or base != self.root)
         for p in sorted(files):
             if p.name.startswith(".") or not p.is_file():
                 continue
@@ -117,3 +119,14 @@ class Cache:
     def size(self, namespace: str | None = None) -> int:
         """Bytes held, by one namespace or by all."""
         return sum(e.size for e in self.list(namespace))
+
+
+def _walk(base: Path, recursive: bool) -> list[Path]:
+    """Files under ``base``; folders another process removes meanwhile are skipped (os.walk
+    ignores them, where Path.rglob raises)."""
+    out = []
+    for folder, dirs, names in os.walk(base):
+        out += [Path(folder) / n for n in names]
+        if not recursive:
+            break
+    return out
