@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-from slicejax.runner.devices import DeviceDisconnected, DeviceProtocolError, DeviceURIError
+from slicejax.runner.device_types import DeviceDisconnected, DeviceProtocolError, DeviceURIError
 from slicejax.runner.drivers.base import InstrumentDriver
 from slicejax.runner.drivers.transport import FakeTransport
 
