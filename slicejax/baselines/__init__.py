@@ -5,8 +5,10 @@
 - ``barycentric``: spherical triangulation, barycentric weights, sum_ab w_a w_b F[a, b].
 - ``rbf``: a reciprocal RBF interpolant over direction pairs, solved through its Kronecker
   structure.
-- ``cli``: the ``slicejax baseline`` command (an edge module: it reads materials and the
-  reference cache); the other modules are pure array code.
+- Both interpolants are :class:`slicejax.method.Reconstruction` s (``interp(dirs)``,
+  ``on_grid``, ``score``), built by name through :func:`slicejax.methods.build_method`.
+- The ``slicejax baseline`` command lives in ``slicejax.cli.baseline`` (an edge module: it
+  reads materials and the reference cache); the modules here are pure array code.
 
 This package's ``__init__`` imports nothing heavy, so that building the ``slicejax`` parser
 stays cheap; import the submodules you need.

@@ -17,6 +17,7 @@ only what is missing.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -26,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TUNED", "settings", "setting_key", "folds_of", "run_tuning", "choose", "parse_transform"]
+__all__ = ["TUNED", "settings", "setting_key", "folds_of", "run_tuning", "choose", "parse_transform", "build",
+           "read_journal"]
 
 TUNED = ("slices", "ref2", "rbf")
 
@@ -79,6 +81,34 @@ def folds_of(names, n_folds: int = 2) -> dict[str, int]:
     return {n: fb[_base(n)] for n in names}
 
 
+def build(cfg, method: str, src, k: int, setting: dict):
+    """The method (:mod:`slicejax.methods`) of a comparison cell (``cfg``: a CompareConfig)
+    built from a simulated acquisition of scheme k's budget on ``src``: slices on the study's
+    placement table and Algorithm 1 parameters, the baselines on scheme k itself. Raises
+    BudgetError when n < n0 of the placement."""
+    from slicejax.baselines.schemes import scheme
+    from slicejax.methods import SLICE_METHODS, build_method
+
+    study = ({"placement_table": cfg.placement_table, "algorithm": cfg.algorithm} if method in SLICE_METHODS
+             else {"scheme": k})
+    return build_method(method, src.brdf, scheme(k).n, **study, **setting)
+
+
+def read_journal(path: Path, keep) -> list[dict]:
+    """The cells of a JSONL journal that ``keep`` accepts (a line cut by a kill is dropped:
+    that cell is recomputed)."""
+    cells = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                c = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if keep(c):
+                cells.append(c)
+    return cells
+
+
 def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -97,22 +127,18 @@ def _fingerprint(cfg, method: str, grid) -> str:
 def journaled_cells(cfg, out: Path) -> list[dict]:
     """The tuning cells ``out/tuning.jsonl`` holds for this configuration."""
     from slicejax.grid import Grid
-    from slicejax.study.compare import _journal
-
     grid = Grid(cfg.tuning["theta_step"], cfg.tuning["phi_step"], 80.0)
     fp = {m: _fingerprint(cfg, m, grid) for m in cfg.methods if m in TUNED}
-    return _journal(out / "tuning.jsonl", lambda c: c.get("config") == fp.get(c.get("method")))
+    return read_journal(out / "tuning.jsonl", lambda c: c.get("config") == fp.get(c.get("method")))
 
 
 def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
     """Every (material, method, candidate, tuning scheme) cell not yet in ``out/tuning.jsonl``."""
-    from slicejax import pipeline
-    from slicejax.baselines import rbf
     from slicejax.baselines.schemes import scheme
-    from slicejax.brdf import evaluate
     from slicejax.grid import Grid
     from slicejax.io.reference import reference_grid
-    from slicejax.study.compare import _slices_state
+    from slicejax.methods import SLICE_METHODS
+    from slicejax.sampling import BudgetError
     from slicejax.study.placement import git_commit
 
     tu = cfg.tuning
@@ -144,16 +170,11 @@ def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
                     mine = [s for (m, s, kk) in todo if m == method and kk == k]
                     if not mine:
                         continue
-                    if method == "rbf":
-                        sc = scheme(k)
-                        vals = evaluate(src.brdf, sc.pairs()).astype(np.float64)
+                    if method not in SLICE_METHODS:
                         for key in mine:
-                            s = json.loads(key)
                             try:
-                                model = rbf.fit(sc, vals, s["kernel"], s["shape"], transform=s["transform"],
-                                                log_delta=s.get("log_delta", rbf.LOG_DELTA))
-                                mre, _ = model.grid_mre(ref, grid)
-                            except ValueError:  # a shape too small to factor: no candidate
+                                mre = build(cfg, method, src, k, json.loads(key)).score(ref, grid, mre_only=True).mre
+                            except ValueError:  # an RBF shape too small to factor: no candidate
                                 mre = math.nan
                             put({**base, "config": fp[method], "method": method, "setting": key,
                                  "mre_percent": float(mre)})
@@ -164,14 +185,15 @@ def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
                         s = json.loads(key)
                         by_tf.setdefault((s["transform"], s["rel"]), []).append((key, s))
                     for (tk, rel), group in by_tf.items():
-                        r = _slices_state(cfg, src, n, method == "slices", tk, rel)
+                        try:
+                            acq = build(cfg, method, src, k, {"transform": tk, "rel": rel})
+                        except BudgetError:
+                            acq = None
                         for key, s in group:
-                            if r is None:
+                            if acq is None:
                                 mre = math.nan
                             else:
-                                pl, state, tf = r
-                                mre, _ = pipeline.grid_mre(pl, state.measured, state.values, ref, grid,
-                                                           s["interp"], tf)
+                                mre = dataclasses.replace(acq, interp=s["interp"]).score(ref, grid, mre_only=True).mre
                             put({**base, "config": fp[method], "method": method, "setting": key,
                                  "mre_percent": float(mre)})
             if progress:
