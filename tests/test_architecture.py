@@ -28,6 +28,7 @@ CORE = (
     "slicejax.grid",
     "slicejax.interp1d",
     "slicejax.measured",
+    "slicejax.method",
     "slicejax.metrics",
     "slicejax.models",
     "slicejax.pipeline",

@@ -10,8 +10,6 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
-from slicejax.metrics import mre_percent_np as mre_percent  # noqa: F401  (the figures' MRE)
-
 # colours of the slice types, as in the paper's figures
 SLICE_COLOURS = {"axial": "tab:red", "diagonal": "tab:blue", "horizontal": "tab:green",
                  "vertical": "tab:cyan"}

@@ -8,12 +8,12 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
+from slicejax.metrics import mre_percent_np as mre_percent
 from slicejax.plotting._common import (
     SLICE_COLOURS,
     channel_name,
     log10_safe,
     log_limits,
-    mre_percent,
     new_figure,
     relative_error,
     scalar,

@@ -15,6 +15,7 @@ from jax import lax
 from jaxtyping import Array, Float, Int
 
 from slicejax._jit import device_array
+from slicejax.metrics import mre_terms
 from slicejax.reconstruct.tables import PhiPlane, SliceGeometry, SliceTables
 from slicejax.transform import ValueTransform
 
@@ -154,7 +155,6 @@ def relative_errors(sg: SliceGeometry, gg: GatherGeometry, tabs: SliceTables, re
     def slab(gi):
         r = ref.ref[gi]  # (G, P, 3)
         rec = tf.inverse(reconstruct_slab(sg, gg, tabs, gi)).astype(r.dtype)
-        ok = r > 0
-        return jnp.where(ok, jnp.abs(r - rec) / jnp.where(ok, r, 1.0), 0.0).sum(axis=(1, 2))
+        return mre_terms(r, rec, axis=(1, 2))[0]
 
     return lax.map(slab, jnp.arange(G))

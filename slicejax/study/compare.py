@@ -481,12 +481,12 @@ def render_only(cfg: CompareConfig, out: Path) -> None:
 
 def _render(cfg: CompareConfig, src, settings: dict):
     """Fig. 10 for one material: sphere renderings of the reference and each reconstruction
-    at the render budget, 10x difference images, Delta E 2000 / PSNR."""
+    at the render budget, per-pixel Delta E 2000 maps on one scale per row, mean Delta E / PSNR."""
     from slicejax.baselines.schemes import scheme
     from slicejax.brdf import evaluate
-    from slicejax.plotting import render_figure
     from slicejax.render import compare, render_batch
     from slicejax.sampling import BudgetError
+    from slicejax.study import figures
     from slicejax.study.tuning import build
 
     n = scheme(cfg.render_scheme).n
@@ -502,8 +502,7 @@ def _render(cfg: CompareConfig, src, settings: dict):
 
     size = cfg.render_size
     ref = render_batch(clipped(lambda d: evaluate(src.brdf, d)), "sphere", size)
-    cols, scores = [], {"material": src.name, "n": n, "scheme": cfg.render_scheme}
-    refcmp = None
+    comps, scores = {}, {"material": src.name, "n": n, "scheme": cfg.render_scheme}
     for method in ("barycentric", "rbf", "slices"):
         if method not in cfg.methods:
             continue
@@ -513,15 +512,9 @@ def _render(cfg: CompareConfig, src, settings: dict):
             continue
         img = render_batch(clipped(fn), "sphere", size)
         c = compare(ref, img, scale=10.0)
-        refcmp = c
-        cols.append((LABELS[method], [np.asarray(c.test), np.asarray(c.difference)]))
+        comps[method] = c
         scores[method] = {"delta_e_mean": float(c.delta_e_mean), "psnr_db": float(c.psnr_db)}
-    cols.insert(0, ("Reference", [np.asarray(refcmp.reference), np.zeros_like(np.asarray(refcmp.reference))]))
-    cap = "   ".join(f"{LABELS[m]}: dE {v['delta_e_mean']:.2f} / {v['psnr_db']:.1f} dB"
-                     for m, v in scores.items() if isinstance(v, dict))
-    fig = render_figure(cols, caption=cap, row_labels=["sphere", "|diff| x10"],
-                        title=f"{src.name}: {n} samples (point lights)")
-    return fig, scores
+    return figures.fig10(src.name, n, comps, LABELS), scores
 
 
 # --------------------------------------------------------------------------- summary
