@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM_REL
+from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL
 from slicejax.method import BRDFReconstruction, Reconstruction, Slices
 
 __all__ = ["Reconstruction", "Slices", "BRDFReconstruction", "METHODS", "register_method", "build_method",
@@ -48,10 +48,10 @@ def build_method(name: str, brdf, n: int | None = None, **options) -> Reconstruc
 
 def _slices_builder(hv: bool) -> Builder:
     def build(brdf, n, *, placement=None, placement_table=None, algorithm=None, interp: str = DEFAULT_INTERP,
-              transform: str = "none", rel: float | None = None) -> Slices:
+              transform: str = DEFAULT_TRANSFORM, rel: float | None = None) -> Slices:
         """Adaptive acquisition (Algorithm 1) on ``placement``, by default the study table's
         for n (:func:`slicejax.io.tables.placement_for`), decisions in the value domain of
-        ``transform`` with offset ``rel``."""
+        ``transform`` with offset ``rel`` (defaults: the method `slicejax simulate` runs)."""
         from slicejax import pipeline
         from slicejax.sampling import BudgetError
         from slicejax.slices import Placement

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["PLUGIN", "register", "load_table", "sampling_tables", "resolve_any", "tabulate_source", "tabulate_cmd"]
+__all__ = ["PLUGIN", "register", "load_table", "sampling_tables", "tabulate_source", "tabulate_cmd"]
 
 PLUGIN = "slicejax"
 _RAD2DEG = 180.0 / math.pi
@@ -279,44 +279,16 @@ def register(name: str = PLUGIN):
 # -- tabulation ---------------------------------------------------------------------------
 
 
-def resolve_any(spec: str):
-    """A :class:`slicejax.io.sources.Source` from what a user names: a library material or
-    material .toml, a measured RGL .bsdf, a FIT.h5 or a BRDF.h5 (by its format
-    attribute)."""
-    from slicejax.io.sources import Source, SourceError, _sha256, resolve
-
-    p = Path(spec)
-    if p.suffix.lower() == ".bsdf":
-        return resolve(bsdf=spec)
-    if p.suffix.lower() in (".h5", ".hdf5") and p.is_file():
-        from slicejax.fit.io import FitFormatError, input_kind
-
-        try:
-            kind = input_kind(p)
-        except FitFormatError:
-            kind = None
-        if kind == "brdf":
-            from slicejax.io.runs import RunFormatError
-            from slicejax.render.lookup import grid_brdf
-
-            try:
-                table, grid = load_table(p)
-            except (RunFormatError, ValueError) as e:
-                raise SourceError(str(e)) from None
-            return Source(p.stem, "brdf", grid_brdf(table, grid), _sha256(p), str(p))
-    return resolve(material=spec)
-
-
 def tabulate_source(spec, out, grid=None, progress: bool = False) -> Path:
-    """Tabulate a source (:func:`resolve_any`, or a Source) on ``grid`` (default the full
-    evaluation grid) and write it as a BRDF.h5 at ``out``. Returns the path written."""
+    """Tabulate a source (:func:`slicejax.io.sources.load_source`, or a Source) on ``grid``
+    (default the full evaluation grid) and write it as a BRDF.h5 at ``out``. Returns the path written."""
     from slicejax.grid import FULL_GRID
     from slicejax.io.reference import tabulate
     from slicejax.io.runs import file_ref, write_brdf
-    from slicejax.io.sources import Source
+    from slicejax.io.sources import Source, load_source
 
     grid = FULL_GRID if grid is None else grid
-    src = spec if isinstance(spec, Source) else resolve_any(str(spec))
+    src = spec if isinstance(spec, Source) else load_source(str(spec))
     table = tabulate(src.brdf, grid, progress=progress)
     attrs = {"source": src.name, "source_kind": src.kind,
              "source_fingerprint": src.fingerprint, "tabulated": True}
@@ -343,7 +315,9 @@ def tabulate_cmd(args) -> int:
     except ValueError as e:
         raise UsageError(f"evaluation grid: {e}") from None
     check_output(args.out, (args.src,), "--out")
-    src = resolve_any(args.src)
+    from slicejax.io.sources import load_source
+
+    src = load_source(args.src)
     print(f"tabulate {src.name} ({src.kind}): {grid.size:,} values", file=sys.stderr, flush=True)
     path = tabulate_source(src, args.out, grid, progress=True)
     out = {"path": str(path), "shape": list(grid.shape), "source": src.name, "kind": src.kind,

@@ -20,21 +20,15 @@ MAX_SPP = 4096
 
 
 def load_brdf(spec: str, option: str = "--material"):
-    """A BRDF from a command-line name (given with ``option``): a dense BRDF.h5, a measured
-    .bsdf file or a library material name (or material .toml). Returns (name, brdf)."""
-    from slicejax.cli.main import source
+    """A BRDF from a command-line name (given with ``option``): a dense BRDF.h5, a FIT.h5, a
+    measured .bsdf file or a library material name (or material .toml). Returns (name, brdf)."""
+    from slicejax.cli.main import UserError
+    from slicejax.io.sources import SourceError, load_source
 
-    p = Path(spec)
-    if p.suffix.lower() in (".h5", ".hdf5") and _h5_kind(p) == "brdf":
-        from slicejax.io.runs import read_brdf
-        from slicejax.render.lookup import grid_brdf
-
-        table, grid, _ = read_brdf(p)
-        return p.stem, grid_brdf(table, grid)
-    if p.suffix.lower() == ".bsdf":
-        src = source(bsdf=spec, option=option)
-    else:
-        src = source(material=spec, option=option)
+    try:
+        src = load_source(spec)
+    except SourceError as e:
+        raise UserError(f"{option} {e}") from None
     return src.name, src.brdf
 
 
@@ -55,16 +49,6 @@ def _views(args, spec: str, brdf, bar=None):
 
 def _view_count(args) -> int:
     return 1 if args.engine == "mitsuba" else 2
-
-
-def _h5_kind(p: Path) -> str | None:
-    """"brdf" for a dense BRDF.h5, else None (a FIT.h5 is a material): by the format attribute."""
-    from slicejax.fit.io import FitFormatError, input_kind
-
-    try:
-        return input_kind(p)
-    except FitFormatError:
-        return None
 
 
 def _log(msg: str) -> None:

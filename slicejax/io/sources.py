@@ -10,7 +10,7 @@ from pathlib import Path
 from slicejax.brdf import BRDF
 from slicejax.errors import InputError
 
-__all__ = ["Source", "SourceError", "resolve"]
+__all__ = ["Source", "SourceError", "resolve", "load_source"]
 
 
 class SourceError(InputError):
@@ -23,7 +23,8 @@ class Source:
 
     Attributes:
         name: what to call it in reports.
-        kind: "material" (library), "bsdf" (measured RGL file), "fit" (FIT.h5).
+        kind: "material" (library), "bsdf" (measured RGL file), "fit" (FIT.h5), "brdf"
+            (a dense BRDF.h5, looked up by multilinear interpolation on its grid).
         brdf: the JAX module.
         fingerprint: sha256 of the defining file's bytes (cache key).
         path: the defining file.
@@ -80,3 +81,28 @@ def resolve(material: str | None = None, bsdf: str | None = None) -> Source:
         )
     spec = lib[material]
     return Source(spec.name, "material", spec.build(), _sha256(Path(spec.path)), str(spec.path))
+
+
+def load_source(spec) -> Source:
+    """The Source of anything a user names, told apart by suffix and format attribute: a
+    library material or material .toml, a measured RGL .bsdf, a FIT.h5 or a dense BRDF.h5."""
+    p = Path(spec)
+    if p.suffix.lower() == ".bsdf":
+        return resolve(bsdf=str(spec))
+    if p.suffix.lower() in (".h5", ".hdf5") and p.is_file():
+        from slicejax.fit.io import FitFormatError, input_kind
+
+        try:
+            kind = input_kind(p)
+        except FitFormatError:
+            kind = None
+        if kind == "brdf":
+            from slicejax.io.runs import RunFormatError, read_brdf
+            from slicejax.render.lookup import grid_brdf
+
+            try:
+                table, grid, _ = read_brdf(p)
+            except (RunFormatError, ValueError) as e:
+                raise SourceError(str(e)) from None
+            return Source(p.stem, "brdf", grid_brdf(table, grid), _sha256(p), str(p))
+    return resolve(material=str(spec))

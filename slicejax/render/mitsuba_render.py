@@ -102,7 +102,7 @@ def render_sphere(bsdf: dict, size: int = 64, spp: int = 4, seed: int = 0, light
 def bsdf_dict(spec: str, grid=None, workdir=None, swap: bool = True) -> dict:
     """The Mitsuba BSDF dict for a command-line source: a BRDF.h5 through the slicejax
     plugin, a measured RGL .bsdf through Mitsuba's ``measured`` plugin, anything else
-    (:func:`slicejax.mitsuba.resolve_any`) tabulated on ``grid`` (default the full grid)
+    (:func:`slicejax.io.sources.load_source`) tabulated on ``grid`` (default the full grid)
     into ``workdir`` (default a temporary folder) and then through the plugin. ``swap``
     (the plugin's property; default True) puts the light at (theta_i, phi_i) as
     slicejax's own renderer does; the ``measured`` plugin keeps Mitsuba's roles."""
