@@ -15,7 +15,7 @@ import numpy as np
 
 from slicejax.errors import check_memory
 
-__all__ = ["Grid", "FULL_GRID"]
+__all__ = ["Grid", "FULL_GRID", "subset_points"]
 
 
 @dataclass(frozen=True)
@@ -77,3 +77,14 @@ class Grid:
 
 
 FULL_GRID = Grid()
+
+
+def subset_points(grid, n_points: int, seed: int) -> np.ndarray:
+    """A seeded random subset of ``n_points`` distinct grid points, (Q, 4) degrees
+    (theta_i, phi_i, theta_v, phi_v), in grid order [theta_i, theta_v, phi_i, phi_v]."""
+    th, ph = grid.theta, grid.phi
+    shape = (len(th), len(th), len(ph), len(ph))
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(int(np.prod(shape)), size=n_points, replace=False))
+    ti, tv, pi, pv = np.unravel_index(idx, shape)
+    return np.stack([th[ti], ph[pi], th[tv], ph[pv]], axis=1)

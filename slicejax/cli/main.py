@@ -355,7 +355,6 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_reconstruct(args) -> int:
-    from slicejax import pipeline
     from slicejax.io.files import check_output
     from slicejax.io.runs import command_line, file_ref, read_run, write_brdf
 
@@ -364,22 +363,13 @@ def cmd_reconstruct(args) -> int:
     run = read_run(args.run)
     placement = run.placement
     grid = _grid(args, placement.theta_max)
-    if args.interp is None and run.attrs.get("interp", DEFAULT_INTERP) not in INTERPOLATIONS:
-        raise UserError(f"{args.run}: interp attribute {run.attrs['interp']!r} is not one of "
-                        f"{', '.join(INTERPOLATIONS)} (or give --interp)")
-    st = pipeline.structure_for(placement)
-    try:
-        measured, values = pipeline.state_from_samples(st, run.directions, run.values)
-    except ValueError as e:
-        raise UserError(f"{args.run}: {e}") from None
-    interp = args.interp or run.attrs.get("interp", DEFAULT_INTERP)
-    spec = _run_transform(args, run)
-    tf = _run_value_transform(spec, run, st, values)
+    rec, spec = run_slices(args, run)
+    interp, tf = rec.interp, rec.transform
     _log(f"reconstruct {args.run}: {len(run.directions)} samples, interp {interp}, transform {spec.kind}")
     from slicejax.io.progress import step as timed
 
     with timed("  reconstructing on the grid"):
-        brdf = pipeline.reconstruct_grid(placement, measured, values, grid, interp, tf)
+        brdf = rec.on_grid(grid)
     record = _transform_record(spec, tf)
     ref = file_ref(args.run, args.out)
     write_brdf(args.out, brdf, grid, {"run": ref["path"], "run_sha256": ref["sha256"], "interp": interp,
@@ -389,6 +379,27 @@ def cmd_reconstruct(args) -> int:
            "seconds": time.perf_counter() - t0}
     _emit(args, out, f"wrote {args.out} {brdf.shape} ({out['seconds']:.1f} s)")
     return 0
+
+
+def run_slices(args, run):
+    """The slices reconstruction of a measurement table (RUN.h5 or journal) and its transform
+    spec: the run's interpolation and value transform unless ``args`` overrides them
+    (``--interp``, ``--transform``, ``--transform-rel``)."""
+    from slicejax import pipeline
+    from slicejax.method import Slices
+
+    if getattr(args, "interp", None) is None and run.attrs.get("interp", DEFAULT_INTERP) not in INTERPOLATIONS:
+        raise UserError(f"{args.run}: interp attribute {run.attrs['interp']!r} is not one of "
+                        f"{', '.join(INTERPOLATIONS)} (or give --interp)")
+    st = pipeline.structure_for(run.placement)
+    try:
+        measured, values = pipeline.state_from_samples(st, run.directions, run.values)
+    except ValueError as e:
+        raise UserError(f"{args.run}: {e}") from None
+    interp = getattr(args, "interp", None) or run.attrs.get("interp", DEFAULT_INTERP)
+    spec = _run_transform(args, run)
+    tf = _run_value_transform(spec, run, st, values)
+    return Slices(run.placement, measured, values, tf, interp), spec
 
 
 def _transform_spec(kind: str, rel: float):
@@ -406,8 +417,9 @@ def _run_transform(args, run):
     rec = run.attrs.get("transform") or {}
     if not isinstance(rec, dict):
         raise UserError(f"{args.run}: transform attribute {rec!r} is not an object")
-    kind = args.transform or rec.get("kind", "none")
-    rel = args.transform_rel if args.transform_rel is not None else rec.get("rel", DEFAULT_TRANSFORM_REL)
+    kind = getattr(args, "transform", None) or rec.get("kind", "none")
+    rel = getattr(args, "transform_rel", None)
+    rel = rel if rel is not None else rec.get("rel", DEFAULT_TRANSFORM_REL)
     try:
         rel = float(rel)
     except (TypeError, ValueError):
@@ -572,7 +584,7 @@ def build_parser() -> argparse.ArgumentParser:
 # parsers with ``set_defaults(func=...)``; a func returns the exit status and raises a
 # ``slicejax.errors.InputError`` (``slicejax.cli.UserError`` for its options) for bad input.
 _COMMAND_MODULES: list[str] = ["slicejax.cli.acquire", "slicejax.cli.baseline", "slicejax.cli.render",
-                              "slicejax.cli.fit", "slicejax.cli.files"]
+                              "slicejax.cli.fit", "slicejax.cli.files", "slicejax.cli.score"]
 
 
 def main(argv: list[str] | None = None) -> int:

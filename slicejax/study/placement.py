@@ -49,6 +49,7 @@ import numpy as np
 import slicejax
 from slicejax.defaults import DEFAULT_TRANSFORM_REL
 from slicejax.errors import ConfigError, OneLineError
+from slicejax.grid import subset_points
 from slicejax.io.files import atomic_path
 
 __all__ = [
@@ -617,17 +618,6 @@ class _StudyContext:
             self._placement = _Placed(st, geom, dirs, pg, min(EVAL_CHUNK, cap))
             self._placement_key = (ia, ie)
         return self._placement
-
-
-def subset_points(grid, n_points: int, seed: int) -> np.ndarray:
-    """A seeded random subset of ``n_points`` distinct grid points, (Q, 4) degrees
-    (theta_i, phi_i, theta_v, phi_v), in grid order [theta_i, theta_v, phi_i, phi_v]."""
-    th, ph = grid.theta, grid.phi
-    shape = (len(th), len(th), len(ph), len(ph))
-    rng = np.random.default_rng(seed)
-    idx = np.sort(rng.choice(int(np.prod(shape)), size=n_points, replace=False))
-    ti, tv, pi, pv = np.unravel_index(idx, shape)
-    return np.stack([th[ti], ph[pi], th[tv], ph[pv]], axis=1)
 
 
 _contexts: dict[str, _StudyContext] = {}
