@@ -64,3 +64,17 @@ def test_bad_input_is_one_line(run_h5, capsys, argv, needle):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err
+
+
+def test_baseline_writes_its_reconstruction_and_score_agrees(tmp_path, capsys):
+    out = tmp_path / "bary.h5"
+    assert main(["baseline", "--method", "barycentric", "--scheme", "3", "--material", "kurt-red-velvet",
+                 *COARSE, "--out", str(out), "--json"]) == 0
+    b = json.loads(capsys.readouterr().out)
+    assert b["out"] == str(out) and out.is_file()
+    assert main(["score", str(out), "--reference", "kurt-red-velvet", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["kind"] == "brdf" and s["mre_percent"] == pytest.approx(b["mre_percent"], rel=1e-6)
+    assert main(["baseline", "--method", "barycentric", "--scheme", "3", "--material", "kurt-red-velvet",
+                 *COARSE, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["mre_percent"] == pytest.approx(b["mre_percent"], rel=1e-9)

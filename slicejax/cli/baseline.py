@@ -51,6 +51,7 @@ def register(subparsers) -> None:
                    help="evaluation grid step in theta, degrees (default 2: the paper's grid)")
     p.add_argument("--phi-step", type=float, default=2.0,
                    help="evaluation grid step in phi, degrees (default 2)")
+    p.add_argument("--out", metavar="BRDF.h5", help="also write the dense reconstruction (BRDF.h5)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_baseline)
 
@@ -98,6 +99,10 @@ def cmd_baseline(args) -> int:
     except ValueError as e:
         raise UserError(str(e)) from None
     src = source(args.material, args.bsdf)
+    if args.out is not None:
+        from slicejax.io.files import check_output
+
+        check_output(args.out, [p for p in (args.material, args.bsdf) if p], "--out")
     sc = scheme(k)
     _log(f"baseline {args.method} {src.name}: scheme {k} (H={sc.H}, n={sc.n})"
          + (f" for --n {args.n}" if args.n is not None else ""))
@@ -112,13 +117,27 @@ def cmd_baseline(args) -> int:
     extra = {} if args.method == "barycentric" else {
         "kernel": model.kernel, "shape": args.shape, "transform": model.transform, "eps": model.eps,
         "cond": model.cond}
-    score = model.score(ref, grid, mre_only=True)
+    if args.out is None:
+        score = model.score(ref, grid, mre_only=True)  # streamed: never holds the dense grid
+    else:
+        from slicejax.io.runs import command_line, file_ref, write_brdf
+        from slicejax.metrics import grid_score
+
+        dense = model.on_grid(grid)
+        score = grid_score(ref, dense, grid.theta, mre_only=True)
+        attrs = {"method": args.method, "scheme": k, "n": sc.n, "source": src.name, "command": command_line(),
+                 **options}
+        if src.path:
+            r = file_ref(src.path, args.out, src.fingerprint)
+            attrs.update(source_path=r["path"], source_sha256=r["sha256"])
+        write_brdf(args.out, dense, grid, attrs)
+        _log(f"  wrote {args.out}")
     mre, left_out = score.mre, score.left_out
     t2 = time.perf_counter()
     out = {"method": args.method, "material": src.name, "scheme": k, "H": sc.H, "n": sc.n,
            **({"n_requested": args.n} if args.n is not None else {}), **extra,
            "grid": grid.to_dict(), "mre_percent": mre, "left_out": left_out,
-           "interp_seconds": t2 - t1, "seconds": t2 - t0}
+           "interp_seconds": t2 - t1, "seconds": t2 - t0, **({"out": str(args.out)} if args.out else {})}
     if args.json:
         print(json.dumps(out))
     else:
