@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
 
 from slicejax.plotting.style import MIN_FONT_PT
 
@@ -30,43 +29,22 @@ def corner_figure(samples: np.ndarray, names, truths=None, max_params: int | Non
     Returns:
         A `matplotlib.figure.Figure`; save it with `fig.savefig(path, dpi=fig.dpi)`.
     """
+    import corner
+
     samples = np.asarray(samples, np.float64)
     d = samples.shape[1] if max_params is None else min(samples.shape[1], int(max_params))
-    names = list(names)[:d]
+    samples, names = samples[:, :d], list(names)[:d]
     panel = min(1.9, 13.4 / max(d, 1))
     fig = Figure(figsize=(panel * d + 0.8, panel * d + 0.8), dpi=dpi)
-    axes = fig.subplots(d, d, squeeze=False)
+    fig.subplots(d, d, squeeze=False)
     ranges = [np.percentile(samples[:, j], [0.5, 99.5]) for j in range(d)]
     ranges = [(a, b) if b > a else (a - 1e-12, b + 1e-12) for a, b in ranges]
-    for i in range(d):
-        for j in range(d):
-            ax = axes[i, j]
-            if j > i:
-                ax.set_axis_off()
-                continue
-            if i == j:
-                ax.hist(samples[:, j], bins=bins, range=ranges[j], histtype="step", color="k")
-                q = np.percentile(samples[:, j], [16, 50, 84])
-                for v, ls in zip(q, (":", "-", ":")):
-                    ax.axvline(v, color="tab:blue", ls=ls, lw=0.8)
-                ax.set_yticks([])
-            else:
-                ax.hist2d(samples[:, j], samples[:, i], bins=bins, range=[ranges[j], ranges[i]], cmap="Greys")
-                if truths is not None:
-                    ax.axhline(truths[i], color="tab:red", lw=0.6)
-                ax.yaxis.set_major_locator(MaxNLocator(3))
-            if truths is not None:
-                ax.axvline(truths[j], color="tab:red", lw=0.6)
-            ax.xaxis.set_major_locator(MaxNLocator(3))
-            if i == d - 1:
-                ax.set_xlabel(names[j], fontsize=MIN_FONT_PT + 1)
-                ax.tick_params(axis="x", labelrotation=45)
-            else:
-                ax.set_xticklabels([])
-            if j == 0 and i > 0:
-                ax.set_ylabel(names[i], fontsize=MIN_FONT_PT + 1)
-            elif j > 0:
-                ax.set_yticklabels([])
-            ax.tick_params(labelsize=MIN_FONT_PT)
+    corner.corner(samples, fig=fig, labels=names, truths=None if truths is None else list(truths)[:d],
+                  truth_color="tab:red", bins=bins, range=ranges, quantiles=[0.16, 0.5, 0.84],
+                  max_n_ticks=3, label_kwargs={"fontsize": MIN_FONT_PT + 1}, plot_datapoints=False)
+    for k, ax in enumerate(fig.axes):
+        if k % d > k // d:  # corner leaves the upper triangle's panels blank: take them out
+            ax.set_axis_off()
+        ax.tick_params(labelsize=MIN_FONT_PT)
     fig.subplots_adjust(wspace=0.05, hspace=0.05, left=0.09, bottom=0.09, right=0.99, top=0.99)
     return fig
