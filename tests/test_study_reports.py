@@ -7,26 +7,11 @@ import hashlib
 import subprocess
 
 import pytest
+from test_study_placement import TINY  # the same tiny study: its compiled programs are shared
 
 from slicejax.cli.study import main
 from slicejax.study import placement as pl
 from slicejax.study import report
-
-TINY = """
-name = "tiny"
-description = "test study"
-[placement]
-a_s = [60, 180]
-e_s = [20, 28]
-[budgets]
-values = [60, 150, 300]
-[materials]
-names = ["kurt-purple-satin", "kurt-red-velvet"]
-[evaluation]
-mode = "subset"
-n_points = 500
-seed = 3
-"""
 
 
 @pytest.fixture(scope="module")

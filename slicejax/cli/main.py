@@ -14,7 +14,6 @@ import json
 import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -141,23 +140,14 @@ def _number(x: str) -> float | None:
 
 
 def _read_dirs_csv(path: str) -> np.ndarray:
-    p = Path(path)
-    if p.is_dir():
-        raise UserError(f"{path}: is a directory, expected a CSV file of direction pairs")
-    if not p.is_file():
-        raise UserError(f"{path}: no such file")
+    from slicejax.io.files import read_input_text
+
+    text = read_input_text(path, "a CSV file of direction pairs", error=UserError)
     rows = []
     try:
-        with open(p, newline="", encoding="utf-8") as f:
-            lines = list(csv.reader(f))
-    except UnicodeDecodeError as e:
-        from slicejax.io.files import not_utf8
-
-        raise UserError(not_utf8(path, e)) from None
+        lines = list(csv.reader(io.StringIO(text, newline="")))
     except csv.Error as e:
         raise UserError(f"{path}: not a CSV file ({e})") from None
-    except OSError as e:
-        raise UserError(f"{path}: cannot read ({e.strerror or e})") from None
     first = True
     for i, row in enumerate(lines):
         if not row or row[0].strip().startswith("#"):

@@ -113,21 +113,13 @@ class _ArgError(UsageError):
 def _check_toml(path, name: str) -> None:
     """A configuration file that exists, is UTF-8 and parses as TOML (the study's own loader
     then checks its keys); one line naming the file otherwise."""
-    p = Path(path)
-    if p.is_dir():
-        raise _ArgError(f"{name} {path}: is a directory, expected a TOML file")
-    if not p.is_file():
-        raise _ArgError(f"{name} {path}: no such file")
-    try:
-        tomllib.loads(p.read_bytes().decode("utf-8"))
-    except UnicodeDecodeError as e:
-        from slicejax.io.files import not_utf8
+    from slicejax.io.files import read_input_text
 
-        raise _ArgError(not_utf8(path, e)) from None
+    text = read_input_text(path, "a TOML file", name, error=_ArgError)
+    try:
+        tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise _ArgError(f"{path}: invalid TOML: {e}") from None
-    except OSError as e:
-        raise _ArgError(f"{name} {path}: cannot read ({e.strerror or e})") from None
 
 
 def _check_args(args) -> None:

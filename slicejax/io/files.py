@@ -114,3 +114,21 @@ def check_output(path, inputs=(), name: str = "output", folder: bool = False) ->
 def not_utf8(path, e: UnicodeDecodeError) -> str:
     """The one-line message for a text file with a byte that is not UTF-8."""
     return f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r})"
+
+
+def read_input_text(path, expected: str, label: str = "", error: type[Exception] = OneLineError) -> str:
+    """The UTF-8 text of an input file, or ``error`` with one line naming it (prefixed by
+    ``label``, e.g. the option that named it): a folder, a missing file, bytes that are not
+    UTF-8, an unreadable file. ``expected`` says what the file should be ("a TOML file")."""
+    p = Path(path)
+    where = f"{label} {path}" if label else str(path)
+    if p.is_dir():
+        raise error(f"{where}: is a directory, expected {expected}")
+    if not p.is_file():
+        raise error(f"{where}: no such file")
+    try:
+        return p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise error(not_utf8(path, e)) from None
+    except OSError as e:
+        raise error(f"{where}: cannot read ({e.strerror or e})") from None
