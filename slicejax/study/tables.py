@@ -139,7 +139,9 @@ def _header(title: str, command: str, commit: str, cfg) -> list[str]:
         f"Study `{cfg.name}`: {len(cfg.materials)} materials, a_s ∈ {{{', '.join(f'{a:g}' for a in cfg.a_s)}}}°, "
         f"e_s ∈ {{{', '.join(f'{e:g}' for e in cfg.e_s)}}}°, θmax = {cfg.theta_max:g}°, "
         f"{len(cfg.budgets)} budgets from {cfg.budgets[0]:,} to {cfg.budgets[-1]:,}; "
-        f"MRE on the {mode}, {ev.interp} interpolation along slices.",
+        f"MRE on the {mode}, {ev.interp} interpolation along slices"
+        + (f", decisions and reconstruction on {ev.transform}(f + d), d = {ev.transform_rel:g} x the "
+           "channel's largest intersection value." if getattr(ev, "transform", "none") != "none" else "."),
         "",
     ]
 
