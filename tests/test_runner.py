@@ -423,6 +423,10 @@ def test_acquire_completes_and_reconstructs(capsys, tmp_path, plan):
     # an existing journal is not overwritten; --resume of a complete one measures nothing
     rc, _, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}", "--journal", run)
     assert rc == 2 and "exists; pass --resume" in err
+    assert f"--journal {run}: exists" in err  # the CLI names its option; the library only the file
+    with pytest.raises(J.JournalError, match="exists") as e:
+        acquire(plan, D.SimulatedDevice(MATERIAL), run, uri=f"sim:{MATERIAL}")
+    assert not str(e.value).startswith("--journal")
     rc, out, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}?noise=0.01&seed=2",
                            "--journal", run, "--resume", "--json", "--no-fsync")
     d = json.loads(out)

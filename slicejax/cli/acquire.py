@@ -158,6 +158,10 @@ def cmd_acquire(args) -> int:
         if header:  # a run that had nothing to say (a complete journal resumed)
             _log(header.pop())
     except _runner_errors() as e:
+        from slicejax.runner.journal import JournalError
+
+        if isinstance(e, JournalError) and str(e).startswith(str(args.journal)):
+            e = JournalError(f"--journal {e}")  # the library names the file, the CLI its option
         raise _user_error(e) from None
     d = res.to_dict()
     text = (f"{args.journal}: {res.n}/{res.budget} samples, "

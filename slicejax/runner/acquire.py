@@ -367,12 +367,12 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
             jp = jattrs.get("plan")
             fp = jp.get("fingerprint") if isinstance(jp, dict) else None
             if fp != plan.fingerprint():
-                raise JournalError(f"--journal {journal_path} was written for another plan "
+                raise JournalError(f"{journal_path} was written for another plan "
                                    f"(fingerprint {str(fp)[:12]}, this plan {plan.fingerprint()[:12]})")
             old_uri, _ = _current_identity(jattrs)
             uri_changed = isinstance(old_uri, str) and device_key(old_uri) != device_key(uri)
             if uri_changed and not options.allow_device_change:
-                raise JournalError(f"--journal {journal_path} was measured with --device {old_uri[:60]}, "
+                raise JournalError(f"{journal_path} was measured with --device {old_uri[:60]}, "
                                    f"not {uri[:60]}; --allow-device-change continues it, recording the change")
 
         journal = Journal.resume(journal_path, fsync=options.fsync, lock=lock, check=check)
@@ -409,7 +409,7 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
         if not options.allow_device_change:
             msg = f"the device describes itself otherwise than the journal's ({_diff(old_info, info)})"
             if first:
-                raise JournalError(f"--journal {journal_path}: {msg}; --allow-device-change continues "
+                raise JournalError(f"{journal_path}: {msg}; --allow-device-change continues "
                                    f"on it, recording the change")
             raise _Stop(f"the device changed during the run: {msg}")
         changes = list(journal.attrs.get("device_changes") or [])
@@ -476,7 +476,7 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
                 k += 1
             done_ids = row_ids[cursor:cursor + k]
             if np.any(done_ids < 0) or len(np.unique(done_ids)) != k or not np.all(np.isin(done_ids, ids)):
-                raise JournalError(f"--journal {journal_path}: rows {cursor}..{cursor + k - 1} are not samples "
+                raise JournalError(f"{journal_path}: rows {cursor}..{cursor + k - 1} are not samples "
                                    f"of batch {b} of this plan (another slicejax version or JAX precision?)")
             values = np.zeros((len(ids), 3))
             where = {int(u): i for i, u in enumerate(ids)}
@@ -484,7 +484,7 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
                 values[where[int(done_ids[j])]] = rows.values[cursor + j]
             todo = ~np.isin(order_ids, done_ids)
             if todo.any() and cursor + k < len(rows):
-                raise JournalError(f"--journal {journal_path}: batch {b} is incomplete but later rows follow "
+                raise JournalError(f"{journal_path}: batch {b} is incomplete but later rows follow "
                                    f"(row {cursor + k})")
             cursor += k
             res.replayed += k
@@ -520,7 +520,7 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
                 pos = axis_positions(pos, order_dirs)[-1]
             res.batches = sampler.batch
         if cursor != len(rows):
-            raise JournalError(f"--journal {journal_path}: {len(rows) - cursor} rows beyond the end of the plan")
+            raise JournalError(f"{journal_path}: {len(rows) - cursor} rows beyond the end of the plan")
         if sampler.done:
             check_invalid(final=True)
             state = "complete"

@@ -146,15 +146,15 @@ def check_journal_path(path) -> Path:
     folder that does not exist or cannot be written (checked before any device I/O)."""
     p = Path(path)
     if p.is_dir():
-        raise JournalError(f"--journal {p}: is a folder; give the path of a RUN.h5 file")
+        raise JournalError(f"{p}: is a folder; give the path of a RUN.h5 file")
     parent = p.parent
     if not parent.is_dir():
-        raise JournalError(f"--journal {p}: folder {parent} does not exist; create it first")
+        raise JournalError(f"{p}: folder {parent} does not exist; create it first")
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise JournalError(f"--journal {p}: folder {parent} is not writable")
+        raise JournalError(f"{p}: folder {parent} is not writable")
     for side in (wal_path(p), lock_path(p)):
         if side.is_dir():
-            raise JournalError(f"--journal {p}: {side.name} beside it is a folder")
+            raise JournalError(f"{p}: {side.name} beside it is a folder")
     return p
 
 
@@ -172,7 +172,7 @@ class JournalLock:
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
             except OSError as e:
-                raise JournalError(f"--journal {self.journal}: cannot create the lock file "
+                raise JournalError(f"{self.journal}: cannot create the lock file "
                                    f"{self.path.name} ({e.strerror or e})") from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -180,9 +180,9 @@ class JournalLock:
                 holder = _holder(fd)
                 os.close(fd)
                 if e.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                    raise JournalError(f"--journal {self.journal}: cannot lock {self.path.name} "
+                    raise JournalError(f"{self.journal}: cannot lock {self.path.name} "
                                        f"({e.strerror or e})") from None
-                raise JournalError(f"--journal {self.journal}: in use by another acquisition ({holder}); "
+                raise JournalError(f"{self.journal}: in use by another acquisition ({holder}); "
                                    f"wait for it to end or stop it first") from None
             try:
                 same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
@@ -193,7 +193,7 @@ class JournalLock:
                 break
             os.close(fd)
         else:
-            raise JournalError(f"--journal {self.journal}: could not lock {self.path.name}")
+            raise JournalError(f"{self.journal}: could not lock {self.path.name}")
         me = {"pid": os.getpid(), "host": socket.gethostname(),
               "started": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}
         os.ftruncate(self._fd, 0)
@@ -291,7 +291,7 @@ def _read_h5(path: Path) -> tuple[dict, JournalRows] | None:
         # HDF5's own corruption errors carry no errno; a lock conflict or a refused open
         # does (BlockingIOError, PermissionError, ...)
         if e.errno is not None or "unable to lock" in str(e).lower():
-            raise JournalError(f"--journal {path}: cannot open it ({' '.join(str(e).split())[:120]}); "
+            raise JournalError(f"{path}: cannot open it ({' '.join(str(e).split())[:120]}); "
                                f"is another program using it?") from None
         return None
     try:
@@ -315,10 +315,10 @@ def _read_h5(path: Path) -> tuple[dict, JournalRows] | None:
 def _journal_kind(path: Path, attrs: dict) -> None:
     """Refuse an HDF5 file that is not an acquisition journal (one line)."""
     if attrs.get("format") != RUN_FORMAT:
-        raise JournalError(f"--journal {path}: not a slicejax run file")
+        raise JournalError(f"{path}: not a slicejax run file")
     if "journal_state" not in attrs:
         # slicejax writes run files without a journal state only from `slicejax simulate`
-        raise JournalError(f"--journal {path}: {path.name} is a simulate result, not an acquisition "
+        raise JournalError(f"{path}: {path.name} is a simulate result, not an acquisition "
                            f"journal; give acquire a new --journal path")
 
 
@@ -389,7 +389,7 @@ def check_rows(path, attrs: dict, rows: JournalRows) -> None:
     not finite. Read-only: called before anything is written."""
     state = attrs.get("journal_state")
     if state not in _STATES:
-        raise JournalError(f"--journal {path}: journal_state {str(state)[:40]!r} is not running, stopped "
+        raise JournalError(f"{path}: journal_state {str(state)[:40]!r} is not running, stopped "
                            f"or complete; refused, the file is unchanged")
     with np.errstate(invalid="ignore"):
         bad = {"value": ~np.all(np.isfinite(rows.values) & (rows.values >= 0) & (rows.values <= _F32_MAX), axis=1),
@@ -403,7 +403,7 @@ def check_rows(path, attrs: dict, rows: JournalRows) -> None:
     i = first[what]
     val = {"value": rows.values, "flag": rows.flag, "step": rows.step, "direction": rows.directions}[what][i]
     shown = json.dumps(np.asarray(val).tolist())[:80]
-    raise JournalError(f"--journal {path}: row {i} has {what} {shown}, which acquire never journals "
+    raise JournalError(f"{path}: row {i} has {what} {shown}, which acquire never journals "
                        f"(edited or damaged?); refused, the file is unchanged")
 
 
@@ -455,7 +455,7 @@ class Journal:
         if self._h5 is not None:
             return
         if self._closed:
-            raise JournalError(f"--journal {self.path}: the journal is closed")
+            raise JournalError(f"{self.path}: the journal is closed")
         if self._wal_missing:
             _create_wal(self.wal, _wal_attrs(self.attrs), self.rows(), self.fsync)
             self._wal_missing = False
@@ -464,7 +464,7 @@ class Journal:
             h5 = h5py.File(self.path, "a")
         except OSError as e:
             os.close(fd)
-            raise JournalError(f"--journal {self.path}: cannot open it for writing "
+            raise JournalError(f"{self.path}: cannot open it for writing "
                                f"({' '.join(str(e).split())[:120]})") from None
         self._fd, self._h5 = fd, h5
         _upgrade(h5, self.attrs)
@@ -488,7 +488,7 @@ class Journal:
         lock = lock or JournalLock(path)
         try:
             if path.exists() or wal_path(path).exists():
-                raise JournalError(f"--journal {path}: exists; pass --resume to continue it, or choose a new name")
+                raise JournalError(f"{path}: exists; pass --resume to continue it, or choose a new name")
             attrs = {**attrs, "journal_state": "running"}
             rows = JournalRows.empty()
             _create_wal(wal_path(path), attrs, rows, fsync)
@@ -545,8 +545,8 @@ class Journal:
             return _Look(h5[0], wrows if len(wrows) > len(hrows) else hrows, h5, (wattrs, wrows, good_end))
         if h5 is None:
             if path.exists():
-                raise JournalError(f"--journal {path}: not a readable journal and no {wal.name} to rebuild it from")
-            raise JournalError(f"--journal {path}: no such journal")
+                raise JournalError(f"{path}: not a readable journal and no {wal.name} to rebuild it from")
+            raise JournalError(f"{path}: no such journal")
         return _Look(h5[0], h5[1], h5, None)
 
     @staticmethod
