@@ -2,12 +2,17 @@
 
 A placement (e_s, a_s, theta_max) fixes:
 
-* elevations ``E = {k e_s : k = 0..e_n-2} U {theta_max}``, ``e_n = ceil(theta_max/e_s) + 1``;
+* elevations ``E = {k e_s : k = 0..e_n-2} U {theta_max}``, ``e_n = ceil(theta_max/e_s) + 1``,
+  or an explicit strictly increasing list from 0 to theta_max (non-uniform placements);
 * in each subspace (theta_i, theta_v) in E x E, axial slices ``phi_i = phi_v - alpha`` and
   diagonal slices ``phi_i = beta - phi_v``, alpha, beta in {k a_s}, each periodic in phi_v;
 * their intersections, ``2 a_n^2`` points (phi_i, phi_v) per subspace, ``a_n = 360/a_s``;
 * horizontal slices through every intersection at every elevation theta_i, running over
-  theta_v in [0, theta_max]; vertical slices are their reciprocal images.
+  theta_v in [0, theta_max]; vertical slices are their reciprocal images;
+* optionally a rotation ``phi_0`` of the whole azimuthal lattice (the specimen turned by
+  phi_0): every physical azimuth is a lattice azimuth plus phi_0. The structure's phi arrays
+  (``az_t``, ``points``) are in lattice coordinates; only ``dirs`` and ``sample_ids`` are
+  physical.
 
 Every slice is represented by a fixed *dyadic grid* of candidate positions: the adaptive
 sampler only ever bisects intervals between neighbouring samples, starting from the
@@ -30,41 +35,70 @@ import numpy as np
 
 from slicejax.errors import InputError, check_memory
 
-__all__ = ["Placement", "SliceStructure", "PlacementError", "elevations", "build_structure"]
+__all__ = ["Placement", "SliceStructure", "PlacementError", "elevations", "placement_elevations",
+           "pair_directions", "build_structure"]
 
 
 class PlacementError(InputError):
     """An invalid placement (steps or theta_max)."""
 
 
-@dataclass(frozen=True)
+_FIELDS = ("e_s", "a_s", "theta_max", "min_step", "hv", "elevations", "phi_0")
+
+
+@dataclass(frozen=True, repr=False)
 class Placement:
     """Slice placement. All angles in degrees.
 
     Args:
-        e_s: elevation step (> 0).
+        e_s: elevation step (> 0); with ``elevations``, None or their largest interval.
         a_s: azimuthal step; 360 / a_s must be an integer.
         theta_max: maximal elevation, in (0, 90).
         min_step: intervals shorter than this are never split (gonio precision).
         hv: whether horizontal/vertical slices are part of the structure (False gives the
             earlier method of the paper's Ref. [2]: axial and diagonal slices only).
+        elevations: explicit measured elevations (non-uniform placement): strictly
+            increasing, first 0, last theta_max. None: the uniform ``k e_s``.
+        phi_0: rotation of the azimuthal lattice, in [0, a_s / 2) (a rotation by a_s / 2
+            maps the lattice onto itself).
     """
 
-    e_s: float
+    e_s: float | None
     a_s: float
     theta_max: float = 80.0
     min_step: float = 0.5
     hv: bool = True
+    elevations: tuple | None = None
+    phi_0: float = 0.0
+
+    @classmethod
+    def from_elevations(cls, elevations, a_s: float, phi_0: float = 0.0, theta_max: float | None = None,
+                        min_step: float = 0.5, hv: bool = True) -> "Placement":
+        """A non-uniform placement; theta_max defaults to the last elevation."""
+        elevations = _as_elevations(elevations)
+        if theta_max is None:
+            theta_max = elevations[-1] if elevations else 80.0
+        return cls(None, a_s, theta_max, min_step, hv, elevations, phi_0)
 
     def __post_init__(self):
-        for name in ("e_s", "a_s", "theta_max", "min_step"):
+        if self.elevations is not None:
+            object.__setattr__(self, "elevations", _as_elevations(self.elevations))
+        for name in ("a_s", "theta_max", "min_step", "phi_0") + (("e_s",) if self.elevations is None else ()):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise PlacementError(f"{name} = {v!r} is not a finite number")
-        if self.e_s <= 0:
-            raise PlacementError(f"e_s = {self.e_s:g} must be > 0 degrees")
         if not 0 < self.theta_max < 90:
             raise PlacementError(f"theta_max = {self.theta_max:g} must be in (0, 90) degrees")
+        if self.elevations is not None:
+            gap = _check_elevations(self.elevations, self.theta_max)
+            if self.e_s is None:
+                object.__setattr__(self, "e_s", gap)
+            elif isinstance(self.e_s, bool) or not isinstance(self.e_s, (int, float)) or \
+                    abs(self.e_s - gap) > 1e-9:
+                raise PlacementError(f"e_s = {self.e_s!r} must be None or the largest elevation interval "
+                                     f"{gap:g} when elevations are given")
+        if self.e_s <= 0:
+            raise PlacementError(f"e_s = {self.e_s:g} must be > 0 degrees")
         if self.e_s > self.theta_max:
             raise PlacementError(f"e_s = {self.e_s:g} must be at most theta_max = {self.theta_max:g} degrees")
         if self.a_s <= 0 or self.a_s > 360:
@@ -74,16 +108,95 @@ class Placement:
             raise PlacementError(f"a_s = {self.a_s:g} must divide 360 degrees")
         if self.min_step <= 0:
             raise PlacementError(f"min_step = {self.min_step:g} must be > 0 degrees")
+        if not 0 <= self.phi_0 < self.a_s / 2:
+            raise PlacementError(f"phi_0 = {self.phi_0:g} must be in [0, a_s/2) = [0, {self.a_s / 2:g}) degrees "
+                                 f"(a rotation by a_s/2 maps the lattice onto itself)")
 
     @property
     def a_n(self) -> int:
         return int(round(360.0 / self.a_s))
+
+    @property
+    def uniform(self) -> bool:
+        """Whether the elevations are the uniform ``k e_s`` (no explicit list)."""
+        return self.elevations is None
+
+    def to_dict(self) -> dict:
+        """The placement as plain JSON: ``e_s, a_s, theta_max, min_step, hv``, plus
+        ``elevations`` where explicit and ``phi_0`` where not 0 (so a uniform placement is
+        recorded as before)."""
+        d = {k: getattr(self, k) for k in _FIELDS[:5]}
+        if self.elevations is not None:
+            d["elevations"] = list(self.elevations)
+        if self.phi_0 != 0:
+            d["phi_0"] = self.phi_0
+        return d
+
+    def __repr__(self) -> str:
+        # the fields of to_dict only: a uniform placement keeps its repr (a cache key)
+        items = [(k, v) for k, v in self.to_dict().items()]
+        items = [(k, tuple(v) if k == "elevations" else v) for k, v in items]
+        return "Placement(" + ", ".join(f"{k}={v!r}" for k, v in items) + ")"
+
+
+def _as_elevations(elevations) -> tuple:
+    try:
+        vals = tuple(elevations)
+    except TypeError:
+        raise PlacementError(f"elevations = {elevations!r:.60} must be a list of degrees") from None
+    out = []
+    for v in vals:
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or \
+                not math.isfinite(float(v)):
+            raise PlacementError(f"elevation {v!r:.30} is not a finite number of degrees")
+        out.append(float(v))
+    return tuple(out)
+
+
+def _check_elevations(elev: tuple, theta_max: float) -> float:
+    """Refuse an explicit elevation list (one line); its largest interval."""
+    shown = " ".join(f"{e:g}" for e in elev)
+    if len(elev) < 2:
+        raise PlacementError(f"elevations [{shown}] must hold at least 0 and theta_max")
+    if elev[0] != 0:
+        raise PlacementError(f"elevations [{shown}] must start at 0, not {elev[0]:g}")
+    if abs(elev[-1] - theta_max) > 1e-9:
+        raise PlacementError(f"elevations [{shown}] must end at theta_max = {theta_max:g}, not {elev[-1]:g}")
+    d = np.diff(elev)
+    if np.any(d <= 0):
+        i = int(np.flatnonzero(d <= 0)[0])
+        raise PlacementError(f"elevations [{shown}] must be strictly increasing "
+                             f"({elev[i]:g} then {elev[i + 1]:g})")
+    if any(e < 0 or e > theta_max for e in elev):
+        raise PlacementError(f"elevations [{shown}] must lie in [0, theta_max = {theta_max:g}]")
+    return float(d.max())
 
 
 def elevations(e_s: float, theta_max: float) -> np.ndarray:
     """Measured elevations in degrees: ``{k e_s, k = 0..e_n-2} U {theta_max}``."""
     e_n = math.ceil(theta_max / e_s - 1e-12) + 1
     return np.array([k * e_s for k in range(e_n - 1)] + [theta_max], dtype=np.float64)
+
+
+def placement_elevations(placement: Placement) -> np.ndarray:
+    """The measured elevations of a placement, degrees: the explicit list or the uniform ones."""
+    if placement.elevations is not None:
+        return np.array(placement.elevations, dtype=np.float64)
+    return elevations(placement.e_s, placement.theta_max)
+
+
+def pair_directions(h_t, q_phi: float, phi_0: float, ti, pi, tv, pv) -> np.ndarray:
+    """Direction pairs (..., 4) in degrees from theta indices into ``h_t`` and phi quanta of
+    ``q_phi`` degrees of the lattice rotated by ``phi_0``; phi = 0 where theta = 0 (decision 1).
+    Every canonical direction is computed here so that equal samples give bit-equal angles."""
+    ti, pi, tv, pv = np.broadcast_arrays(*(np.asarray(x, np.int64) for x in (ti, pi, tv, pv)))
+    pi = np.where(ti == 0, 0, pi)
+    pv = np.where(tv == 0, 0, pv)
+    phi_i, phi_v = pi * q_phi, pv * q_phi
+    if phi_0:
+        phi_i = np.where(ti == 0, 0.0, np.mod(phi_i + phi_0, 360.0))
+        phi_v = np.where(tv == 0, 0.0, np.mod(phi_v + phi_0, 360.0))
+    return np.stack([h_t[ti], phi_i, h_t[tv], phi_v], axis=-1)
 
 
 def _levels(length: float, min_step: float) -> int:
@@ -159,8 +272,10 @@ class SliceStructure:
             i = np.clip(np.searchsorted(self.h_t, t - atol), 0, M_h - 1)
             return np.where(np.abs(self.h_t[i] - t) <= atol, i, -1)
 
+        phi_0 = self.placement.phi_0
+
         def phi_index(ph):
-            x = np.mod(ph, 360.0) / q_phi
+            x = np.mod(ph - phi_0, 360.0) / q_phi if phi_0 else np.mod(ph, 360.0) / q_phi
             i = np.round(x)
             return np.where(np.abs(x - i) * q_phi <= atol, np.mod(i, n_phi), -1).astype(np.int64)
 
@@ -174,8 +289,14 @@ class SliceStructure:
         found = ok & (self.keys[pos] == k)
         return np.where(found, pos, -1)
 
+    @property
+    def phi_0(self) -> float:
+        """Rotation of the azimuthal lattice: physical phi = lattice phi + phi_0."""
+        return self.placement.phi_0
+
     def summary(self) -> dict:
         p = self.placement
+        extra = {"phi_0": p.phi_0} if p.phi_0 else {}
         return {
             "e_s": p.e_s,
             "a_s": p.a_s,
@@ -187,6 +308,7 @@ class SliceStructure:
             "capacity": self.n_samples,
             "min_step": p.min_step,
             "hv": p.hv,
+            **extra,
         }
 
 
@@ -212,7 +334,10 @@ def structure_nbytes(placement: Placement) -> float:
     position, their sort and inverse), from the placement alone; inf past ``_MAX_LEVELS``."""
     p = placement
     a_n = 360.0 / p.a_s
-    e_n = math.ceil(p.theta_max / p.e_s - 1e-12) + 1.0
+    if p.elevations is None:
+        e_n = math.ceil(p.theta_max / p.e_s - 1e-12) + 1.0
+    else:
+        e_n = float(len(p.elevations))
 
     def levels(length: float) -> float:
         lev = 0
@@ -239,7 +364,7 @@ def build_structure(placement: Placement) -> SliceStructure:
     check_memory(structure_nbytes(p), f"placement e_s={p.e_s:g}, a_s={p.a_s:g}, "
                  f"min_step={p.min_step:g}", "choose larger steps (e_s, a_s) or a larger min_step")
     a_n = p.a_n
-    elev = elevations(p.e_s, p.theta_max)
+    elev = placement_elevations(p)
     e_n = len(elev)
 
     # --- azimuthal grid: phi_v positions j * q, q = (a_s/2) / 2**L -------------------
@@ -322,7 +447,7 @@ def build_structure(placement: Placement) -> SliceStructure:
     r = r // M_h
     pi = r % n_phi
     ti = r // n_phi
-    dirs = np.stack([h_t[ti], pi * q_phi, h_t[tv], pv * q_phi], axis=1)
+    dirs = pair_directions(h_t, q_phi, p.phi_0, ti, pi, tv, pv)
 
     initial = np.zeros(len(uniq), dtype=bool)
     initial[corner_u.ravel()] = True

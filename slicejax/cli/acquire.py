@@ -88,16 +88,25 @@ def cmd_plan(args) -> int:
         except ValueError as e:
             raise UserError(str(e)) from None
         table = ""
-        if args.e_s is None and args.a_s is None:
-            from slicejax.io.tables import placement_for
+        placement = None
+        if args.placement is not None:
+            given = [o for o, k in (("--e-s", "e_s"), ("--a-s", "a_s"), ("--table", "table"))
+                     if getattr(args, k) is not None]
+            if given:
+                raise UserError(f"give --placement FILE or {'/'.join(given)}, not both")
+            from slicejax.io.placement_file import load_placement
 
-            e_s, a_s, table = placement_for(args.n, args.table)
+            placement = load_placement(args.placement)
+        elif args.e_s is None and args.a_s is None:
+            from slicejax.io.tables import table_placement
+
+            placement, table = table_placement(args.n, args.table, args.theta_max, args.min_step)
         elif args.e_s is None or args.a_s is None:
             raise UserError("give both --e-s and --a-s, or neither (then the placement table decides)")
-        else:
-            e_s, a_s = args.e_s, args.a_s
         algo = planmod.check_algorithm(args.k, args.p1, args.p2)
-        placement = Placement(e_s=e_s, a_s=a_s, theta_max=args.theta_max, min_step=args.min_step)
+        if placement is None:
+            placement = Placement(e_s=args.e_s, a_s=args.a_s, theta_max=args.theta_max, min_step=args.min_step)
+        e_s, a_s = placement.e_s, placement.a_s
         st = structure_for(placement)
         if args.n < st.n0:
             raise UserError(f"--n {args.n} is smaller than n0 = {st.n0} (the slice intersections of "
@@ -253,6 +262,8 @@ def register(sub) -> None:
     p.add_argument("--a-s", type=float, dest="a_s", help="azimuthal step, degrees (instead of the table)")
     p.add_argument("--theta-max", type=float, default=80.0, help="maximal elevation, degrees (default 80)")
     p.add_argument("--min-step", type=float, default=0.5, help="shortest interval split, degrees (default 0.5)")
+    p.add_argument("--placement", metavar="FILE", help="placement file (TOML or JSON: elevations = "
+                   "[0, ..., theta_max] or e_s, a_s, phi_0, theta_max, min_step) instead of --e-s/--a-s/--table")
     p.add_argument("--k", type=float, default=0.9, help="Algorithm 1's k (default 0.9)")
     p.add_argument("--p1", type=int, default=5, help="Algorithm 1's p1 (default 5)")
     p.add_argument("--p2", type=int, default=5, help="Algorithm 1's p2 (default 5)")

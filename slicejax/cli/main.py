@@ -97,21 +97,54 @@ def cmd_materials(args) -> int:
     return 0
 
 
+def _placement_file(args):
+    """The placement of ``--placement FILE`` (None without it), refused with --e-s/--a-s/--table."""
+    path = getattr(args, "placement", None)
+    if path is None:
+        return None
+    given = [o for o, k in (("--e-s", "e_s"), ("--a-s", "a_s"), ("--table", "table")) if getattr(args, k, None) is not None]
+    if given:
+        raise UserError(f"give --placement FILE or {'/'.join(given)}, not both")
+    from slicejax.io.placement_file import load_placement
+
+    return load_placement(path)
+
+
 def _placement(args, n: int | None = None):
-    from slicejax.io.tables import placement_for
+    from slicejax.io.tables import table_placement
     from slicejax.slices import Placement
 
     table = None
+    hv = not getattr(args, "ref2", False)
+    from_file = _placement_file(args)
+    if from_file is not None:
+        if not hv and from_file.hv:
+            import dataclasses
+
+            from_file = dataclasses.replace(from_file, hv=False)
+        return from_file, table
     if args.e_s is None and args.a_s is None:
         if n is None:
-            raise UserError("give --e-s and --a-s")
-        e_s, a_s, table = placement_for(n, getattr(args, "table", None))
+            raise UserError("give --e-s and --a-s (or --placement FILE)")
+        placement, table = table_placement(n, getattr(args, "table", None), args.theta_max, args.min_step, hv)
+        return placement, table
     elif args.e_s is None or args.a_s is None:
         raise UserError("give both --e-s and --a-s, or neither (then the placement table decides)")
     else:
         e_s, a_s = args.e_s, args.a_s
-    hv = not getattr(args, "ref2", False)
     return Placement(e_s=e_s, a_s=a_s, theta_max=args.theta_max, min_step=args.min_step, hv=hv), table
+
+
+def _theta_max(args) -> float:
+    """The placement's theta_max: the file's with --placement, else --theta-max."""
+    pl = _placement_file(args)
+    return args.theta_max if pl is None else pl.theta_max
+
+
+def _placement_record(placement) -> dict:
+    """What the CLI's JSON output adds for a non-uniform placement (nothing for a uniform one)."""
+    d = placement.to_dict()
+    return {k: d[k] for k in ("elevations", "phi_0") if k in d}
 
 
 def cmd_slices(args) -> int:
@@ -290,7 +323,7 @@ def cmd_simulate(args) -> int:
     src = source(args.material, args.bsdf)
     if args.out is not None:
         check_output(args.out, (src.path, args.table), "--out")
-    grid = None if args.no_mre else _grid(args, args.theta_max)  # bad input fails first
+    grid = None if args.no_mre else _grid(args, _theta_max(args))  # bad input fails first
     placement, table = _placement(args, n)
     algo = pipeline.AlgorithmParams(args.k, args.p1, args.p2)
     spec = _transform_spec(args.transform, args.transform_rel)
@@ -312,12 +345,12 @@ def cmd_simulate(args) -> int:
         "material": src.name, "n": int(len(dirs)), "n0": st.n0, "e_s": placement.e_s,
         "a_s": placement.a_s, "theta_max": placement.theta_max, "interp": args.interp,
         "method": "ref2" if args.ref2 else "slices", "exhausted": bool(state.exhausted),
-        "transform": _transform_record(spec, tf),
+        "transform": _transform_record(spec, tf), **_placement_record(placement),
     }
     if bool(state.exhausted):
         _log(f"  note: {_exhausted_note(n, len(dirs), st, state, algo)}")
     if args.out:
-        attrs = {"placement": placement.__dict__, "algorithm": {"n": n, **algo.to_dict()},
+        attrs = {"placement": placement.to_dict(), "algorithm": {"n": n, **algo.to_dict()},
                  "source": src.name, "interp": args.interp, "transform": out["transform"],
                  "command": command_line()}
         if src.path:
@@ -363,7 +396,7 @@ def cmd_reconstruct(args) -> int:
     record = _transform_record(spec, tf)
     ref = file_ref(args.run, args.out)
     write_brdf(args.out, brdf, grid, {"run": ref["path"], "run_sha256": ref["sha256"], "interp": interp,
-                                      "transform": record, "placement": placement.__dict__,
+                                      "transform": record, "placement": placement.to_dict(),
                                       "source": run.attrs.get("source", ""), "command": command_line()})
     out = {"path": str(args.out), "shape": list(brdf.shape), "interp": interp, "transform": record,
            "seconds": time.perf_counter() - t0}
@@ -465,6 +498,9 @@ def _add_placement(p, table: bool) -> None:
     if table:
         p.add_argument("--table", help="placement table (CSV or TOML) used when --e-s/--a-s are "
                        "not given; default studies/placement-quick/table1.csv, else the paper's Table 1")
+    p.add_argument("--placement", metavar="FILE", help="placement file (TOML or JSON: elevations = "
+                   "[0, ..., theta_max] or e_s, a_s, phi_0, theta_max, min_step) instead of "
+                   "--e-s/--a-s" + ("/--table" if table else ""))
 
 
 def _add_grid(p) -> None:

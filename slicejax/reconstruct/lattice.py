@@ -23,8 +23,9 @@ def brackets(theta: np.ndarray, elev: np.ndarray):
     return a.astype(np.int32), z
 
 
-def lattice_cells(phi_i, phi_v, a_s: float, lut: np.ndarray):
-    """Cell of the slice lattice of each (phi_i, phi_v) (degrees, any shape).
+def lattice_cells(phi_i, phi_v, a_s: float, lut: np.ndarray, phi_0: float = 0.0):
+    """Cell of the slice lattice of each (phi_i, phi_v) (degrees, any shape; the lattice
+    rotated by ``phi_0``: targets t0, t1, s0, s1 are in lattice coordinates, phi - phi_0).
 
     Returns the axial slice numbers (k0, k1) and target phi_v on them (t0, t1), the
     diagonal ones (m0, m1, s0, s1), the weights y (between axial) and x (between diagonal)
@@ -32,8 +33,11 @@ def lattice_cells(phi_i, phi_v, a_s: float, lut: np.ndarray):
     :func:`point_lut`).
     """
     a_n = int(round(360.0 / a_s))
-    phi_i = np.mod(np.asarray(phi_i, np.float64), 360.0)
-    phi_v = np.mod(np.asarray(phi_v, np.float64), 360.0)
+    phi_i, phi_v = np.asarray(phi_i, np.float64), np.asarray(phi_v, np.float64)
+    if phi_0:
+        phi_i, phi_v = phi_i - phi_0, phi_v - phi_0
+    phi_i = np.mod(phi_i, 360.0)
+    phi_v = np.mod(phi_v, 360.0)
     u = phi_v - phi_i  # constant along an axial slice (alpha = u)
     w = phi_i + phi_v  # constant along a diagonal slice (beta = w)
     iu = np.floor(u / a_s + 1e-9)

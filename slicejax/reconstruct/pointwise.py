@@ -63,7 +63,7 @@ def point_geometry(structure: SliceStructure, dirs_deg) -> PointGeometry:
     a, z = brackets(d[:, 0], elev)
     b, w = brackets(d[:, 2], elev)
     phi_i, phi_v = collapse(d[:, 0], d[:, 1], d[:, 2], d[:, 3])
-    k, t_ax, m, t_dg, y, x, corners = lattice_cells(phi_i, phi_v, p.a_s, point_lut(structure))
+    k, t_ax, m, t_dg, y, x, corners = lattice_cells(phi_i, phi_v, p.a_s, point_lut(structure), p.phi_0)
     subs = [(da, db) for da in (0, 1) for db in (0, 1)]
     w_sub = np.stack([(z if da else 1 - z) * (w if db else 1 - w) for da, db in subs])
     rows_ax = np.stack([[((a + da) * E + b + db) * 2 * a_n + k[j] for j in (0, 1)] for da, db in subs])

@@ -4,7 +4,10 @@ once at the positions the evaluation grid needs (:func:`slice_tables`, from the
 plane reads those tables (:func:`phi_plane`, host arrays).
 
 Along an axial/diagonal row the table holds the values at phi_v = alpha / 2 + i * phi_step / 2
-(mod 360), i < T: every grid point's projection onto a slice of its cell falls on one.
+(mod 360), i < T: every grid point's projection onto a slice of its cell falls on one. In a
+lattice rotated by phi_0 (lattice coordinates phi - phi_0) a grid point's projection onto an
+axial slice moves by -phi_0 (its ``w = phi_i + phi_v`` by -2 phi_0) and onto a diagonal slice
+not at all (``u = phi_v - phi_i`` is unchanged): axial rows start at alpha / 2 - phi_0.
 """
 
 from __future__ import annotations
@@ -62,6 +65,8 @@ def slice_geometry(structure: SliceStructure, grid: Grid) -> SliceGeometry:
     dt, T = _table_step(grid)
     rows = np.arange(e_n * e_n * 2 * a_n)
     offset = (rows % a_n) * p.a_s / 2.0
+    if p.phi_0:
+        offset = offset - np.where((rows // a_n) % 2 == 0, p.phi_0, 0.0)
     targets = np.mod(offset[:, None] + np.arange(T)[None, :] * dt, 360.0)
     th_a, th_z = brackets(grid.theta, structure.elev)
     M_h = structure.h_u.shape[-1]
@@ -114,8 +119,8 @@ def phi_plane(structure: SliceStructure, grid: Grid) -> PhiPlane:
     var = [collapse(one * ti, pi.ravel(), one * tv, pv.ravel()) for tv in (1, 0) for ti in (1, 0)]
     pi = np.stack([v[0] for v in var])
     pv = np.stack([v[1] for v in var])
-    k, t_ax, m, t_dg, y, x, corners = lattice_cells(pi, pv, p.a_s, lut)
-    off_k = k * p.a_s / 2.0
+    k, t_ax, m, t_dg, y, x, corners = lattice_cells(pi, pv, p.a_s, lut, p.phi_0)
+    off_k = k * p.a_s / 2.0 - p.phi_0 if p.phi_0 else k * p.a_s / 2.0
     off_m = m * p.a_s / 2.0
     i_ax = np.round(np.mod(t_ax - off_k, 360.0) / dt).astype(np.int64) % T
     i_dg = np.round(np.mod(t_dg - off_m, 360.0) / dt).astype(np.int64) % T

@@ -299,7 +299,7 @@ def _diff(old, new) -> str:
 
 def _journal_attrs(plan: Plan, plan_path: str, uri: str, sampler: HostSampler) -> dict:
     return {
-        "placement": dict(plan.placement.__dict__),
+        "placement": plan.placement.to_dict(),
         "algorithm": {"n": plan.n, **plan.algorithm.to_dict()},
         "transform": plan.transform.to_dict(),
         "plan": {"path": str(plan_path), "fingerprint": plan.fingerprint(), "ordering": plan.ordering,

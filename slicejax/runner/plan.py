@@ -61,7 +61,7 @@ from slicejax.runner.profile import (
     profile_from_dict,
     travel,
 )
-from slicejax.slices import Placement, PlacementError, SliceStructure
+from slicejax.slices import Placement, PlacementError, SliceStructure, pair_directions
 from slicejax.transform import TransformSpec
 
 __all__ = [
@@ -143,6 +143,7 @@ class _SliceIndex:
     q_phi: float
     dirs: np.ndarray = field(repr=False)
     U: int = 0
+    phi_0: float = 0.0  # rotation of the azimuthal lattice (placement.phi_0)
 
 
 @lru_cache(maxsize=4)
@@ -169,7 +170,7 @@ def _slice_index(placement: Placement) -> _SliceIndex:
         az_ti=a * st.h_level, az_tv=b * st.h_level, az_pi=np.mod(pi, n_phi),
         h_ids=st.h_u.reshape(-1, M_h)[fh] if M_h and len(fh) else np.zeros((0, max(M_h, 1)), np.int32),
         h_ti=ah * st.h_level, h_pi=pts_q[c, 0], h_pv=pts_q[c, 1],
-        h_t=st.h_t, q_phi=360.0 / n_phi, dirs=st.dirs, U=st.n_samples,
+        h_t=st.h_t, q_phi=360.0 / n_phi, dirs=st.dirs, U=st.n_samples, phi_0=placement.phi_0,
     )
 
 
@@ -177,10 +178,7 @@ def _pairs(ix: _SliceIndex, ti, pi, tv, pv) -> np.ndarray:
     """Direction pairs (N, 4) in degrees from grid indices, computed with the same
     arithmetic as the structure's canonical directions (index * quantum) so that equal
     samples give bit-equal angles; phi = 0 where theta = 0 (docs/decisions.md decision 1)."""
-    ti, pi, tv, pv = np.broadcast_arrays(*(np.asarray(x, np.int64) for x in (ti, pi, tv, pv)))
-    pi = np.where(ti == 0, 0, pi)
-    pv = np.where(tv == 0, 0, pv)
-    return np.stack([ix.h_t[ti], pi * ix.q_phi, ix.h_t[tv], pv * ix.q_phi], axis=-1)
+    return pair_directions(ix.h_t, ix.q_phi, ix.phi_0, ti, pi, tv, pv)
 
 
 @dataclass(frozen=True)
@@ -441,7 +439,8 @@ class Plan:
         a journal written for one plan is only resumed with a plan of equal fingerprint."""
         prof = {k: v for k, v in self.profile.to_dict().items() if k != "path"}
         # numbers normalised so that a hand-edited 28 and a written 28.0 are the same plan
-        pl = {k: (v if isinstance(v, bool) else float(v)) for k, v in self.placement.__dict__.items()}
+        pl = {k: (v if isinstance(v, bool) else [float(e) for e in v] if isinstance(v, list) else float(v))
+              for k, v in self.placement.to_dict().items()}
         al = {"k": float(self.algorithm.k), "p1": int(self.algorithm.p1), "p2": int(self.algorithm.p2)}
         core = {"n": int(self.n), "placement": pl, "algorithm": al, "ordering": self.ordering,
                 "profile": prof, "initial": np.asarray(self.initial_directions).tolist()}
@@ -454,7 +453,7 @@ class Plan:
         return {
             "format": PLAN_FORMAT, "format_version": PLAN_VERSION,
             "slicejax_version": self.slicejax_version, "created": self.created,
-            "n": self.n, "n0": self.n0, "placement": dict(self.placement.__dict__),
+            "n": self.n, "n0": self.n0, "placement": self.placement.to_dict(),
             "table": self.table, "algorithm": self.algorithm.to_dict(),
             "ordering": self.ordering, "profile": self.profile.to_dict(),
             "transform": self.transform.to_dict(), "estimate": self.estimate,
