@@ -83,13 +83,16 @@ class Placement:
     def __post_init__(self):
         if self.elevations is not None:
             object.__setattr__(self, "elevations", _as_elevations(self.elevations))
-        for name in ("a_s", "theta_max", "min_step", "phi_0") + (("e_s",) if self.elevations is None else ()):
+        uniform = self.elevations is None
+        for name in (("e_s",) if uniform else ()) + ("a_s", "theta_max", "min_step", "phi_0"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise PlacementError(f"{name} = {v!r} is not a finite number")
+        if uniform and self.e_s <= 0:
+            raise PlacementError(f"e_s = {self.e_s:g} must be > 0 degrees")
         if not 0 < self.theta_max < 90:
             raise PlacementError(f"theta_max = {self.theta_max:g} must be in (0, 90) degrees")
-        if self.elevations is not None:
+        if not uniform:
             gap = _check_elevations(self.elevations, self.theta_max)
             if self.e_s is None:
                 object.__setattr__(self, "e_s", gap)
@@ -97,8 +100,6 @@ class Placement:
                     abs(self.e_s - gap) > 1e-9:
                 raise PlacementError(f"e_s = {self.e_s!r} must be None or the largest elevation interval "
                                      f"{gap:g} when elevations are given")
-        if self.e_s <= 0:
-            raise PlacementError(f"e_s = {self.e_s:g} must be > 0 degrees")
         if self.e_s > self.theta_max:
             raise PlacementError(f"e_s = {self.e_s:g} must be at most theta_max = {self.theta_max:g} degrees")
         if self.a_s <= 0 or self.a_s > 360:

@@ -4,6 +4,7 @@ placement files and placement tables naming them; uniform placements unchanged b
 import dataclasses
 import json
 
+import equinox as eqx
 import h5py
 import jax.numpy as jnp
 import numpy as np
@@ -315,3 +316,47 @@ def test_plan_and_acquire_follow_a_non_uniform_placement(capsys, tmp_path):
     got = st.sample_ids(d)
     assert len(d) == 120 and np.all(got >= 0) and len(np.unique(got)) == 120
     assert _bit_equal_pairs(d, st.dirs[got])
+
+
+# --------------------------------------------------------------------------- the objective
+
+
+class _Lobe(eqx.Module):
+    """highlight() as a JAX model (radians), so values at moved positions are differentiable."""
+
+    def __call__(self, d):
+        ti, pi, tv, pv = d[0], d[1], d[2], d[3]
+        wi = jnp.stack([jnp.sin(ti) * jnp.cos(pi), jnp.sin(ti) * jnp.sin(pi), jnp.cos(ti)])
+        wv = jnp.stack([jnp.sin(tv) * jnp.cos(pv), jnp.sin(tv) * jnp.sin(pv), jnp.cos(tv)])
+        c = jnp.sum(wi * jnp.array([-1.0, -1.0, 1.0]) * wv)
+        lobe = 3.0 * jnp.exp(-(1.0 - c) * 20.0 * (1.0 + 0.5 * jnp.cos(2.0 * pi)))
+        return (0.1 + lobe) * jnp.array([1.0, 0.6, 0.3])
+
+
+def test_elevation_objective_gradient_matches_finite_differences():
+    """At the placement's own elevations the objective is the pointwise MRE; its gradient in
+    the interior elevations equals central differences (random query points: no selection
+    changes within +-eps)."""
+    import jax
+
+    from slicejax.optimise import elevation_objective, subset_mre
+
+    brdf = _Lobe()
+    st = build_structure(Placement.from_elevations([0, 14, 36, 60, 80], 180))
+    s = simulated(st, 400)
+    rng = np.random.default_rng(0)
+    q = np.stack([rng.uniform(0, 80, 200), rng.uniform(0, 360, 200), rng.uniform(0, 80, 200),
+                  rng.uniform(0, 360, 200)], 1)
+    f, x0 = elevation_objective(st, s.measured, brdf, q, "linear")
+    assert np.array_equal(np.asarray(x0), [14, 36, 60])
+    fj = jax.jit(f)
+    ref = np.asarray(jax.vmap(brdf)(jnp.deg2rad(jnp.asarray(q))))
+    want = float(subset_mre(ref, R.reconstruct_points(st, s.measured, jax.vmap(brdf)(jnp.deg2rad(st.dirs)), q,
+                                                      "linear")))
+    np.testing.assert_allclose(float(fj(x0)), want, rtol=1e-10)
+    g = np.asarray(jax.jit(jax.grad(f))(x0))
+    eps = 1e-5
+    fd = np.array([(float(fj(x0.at[i].add(eps))) - float(fj(x0.at[i].add(-eps)))) / (2 * eps)
+                   for i in range(len(x0))])
+    assert np.all(np.abs(g) > 1e-3)  # the elevations matter
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-8)

@@ -102,7 +102,8 @@ def _placement_file(args):
     path = getattr(args, "placement", None)
     if path is None:
         return None
-    given = [o for o, k in (("--e-s", "e_s"), ("--a-s", "a_s"), ("--table", "table")) if getattr(args, k, None) is not None]
+    given = [o for o, k in (("--e-s", "e_s"), ("--a-s", "a_s"), ("--table", "table"))
+             if getattr(args, k, None) is not None]
     if given:
         raise UserError(f"give --placement FILE or {'/'.join(given)}, not both")
     from slicejax.io.placement_file import load_placement
@@ -153,7 +154,8 @@ def cmd_slices(args) -> int:
     placement, _ = _placement(args)
     summ = structure_for(placement).summary()
     text = (
-        f"placement e_s={placement.e_s:g} a_s={placement.a_s:g} theta_max={placement.theta_max:g}\n"
+        f"placement e_s={placement.e_s:g} a_s={placement.a_s:g} theta_max={placement.theta_max:g}"
+        + (f" phi_0={placement.phi_0:g}" if placement.phi_0 else "") + "\n"
         f"elevations: {', '.join(f'{e:g}' for e in summ['elevations'])}\n"
         f"subspaces: {summ['subspaces']}\n"
         f"slices: axial {summ['slices']['axial']}, diagonal {summ['slices']['diagonal']}, "
