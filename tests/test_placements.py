@@ -179,6 +179,8 @@ def test_placement_files(tmp_path):
     j = tmp_path / "p.json"
     j.write_text(json.dumps({"e_s": 16, "a_s": 36, "min_step": 1}))
     assert load_placement(j) == Placement(16, 36, min_step=1)
+    t.write_text("e_s = 28\na_s = 180\n")  # the placement --e-s 28 --a-s 180 names, repr (cache key) too
+    assert repr(load_placement(t)) == repr(Placement(28.0, 180.0))
     bad = [
         ("elevations = [0, 30, 20, 80]\na_s = 36", "strictly increasing"),
         ("elevations = [0, 30, 70]\na_s = 36\ntheta_max = 80", "must end at theta_max = 80"),
@@ -201,7 +203,7 @@ def test_placement_files(tmp_path):
         load_placement(tmp_path / "none.toml")
 
 
-def test_tables_name_non_uniform_placements(tmp_path):
+def test_tables_name_non_uniform_placements(capsys, tmp_path):
     c = tmp_path / "t.csv"
     c.write_text("n_max,e_s,a_s,elevations,phi_0\n1000,28,180,,\n5000,,60,0 10 30 50 80,7\ninf,14,36,,\n")
     assert table_placement(500, c)[0] == Placement(28.0, 180.0)
@@ -215,6 +217,13 @@ def test_tables_name_non_uniform_placements(tmp_path):
     t.write_text('rows = [{n_max = 1000, a_s = 60, elevations = [0, 10, 30, 50, 80]},\n'
                  '        {n_max = inf, e_s = 14, a_s = 36}]\n')
     assert table_placement(800, t)[0] == Placement.from_elevations([0, 10, 30, 50, 80], 60)
+    rc, out, err = run_cli(capsys, "plan", "--n", 2000, "--table", c, "--no-estimate", "--out", tmp_path / "p.json",
+                           "--json")
+    assert rc == 0, err
+    assert json.loads(out)["table"] == str(c) and json.loads(out)["a_s"] == 60
+    from slicejax.runner.plan import read_plan
+
+    assert read_plan(tmp_path / "p.json").placement == Placement.from_elevations([0, 10, 30, 50, 80], 60, phi_0=7)
     c.write_text("n_max,e_s,a_s,elevations\ninf,,60,0 30 20 80\n")
     with pytest.raises(TableError, match="strictly increasing"):
         table_placement(10, c)

@@ -50,7 +50,7 @@ def parse_elevations(v, where: str) -> tuple[float, ...]:
 def _number(where: str, key: str, v):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise PlacementFileError(f"{where}: {key} = {v!r:.40} is not a number")
-    return v
+    return float(v)  # as the CLI's options give them: a file and --e-s/--a-s name the same placement
 
 
 def placement_from_dict(d: dict, where: str, hv: bool | None = None) -> Placement:
