@@ -13,8 +13,10 @@ positions, the horizontal slices' knots and the elevation weights ``z = (theta -
 elevations, and its gradient is exact wherever a small move changes no selection (tested
 against central finite differences in tests/test_placements.py).
 
-Pure JAX once built: :func:`elevation_objective` precomputes the fixed part on the host
-and returns ``f(interior) -> MRE %``, to be jitted and differentiated (``jax.grad(f)``).
+Pure JAX once built: :func:`elevation_objective` (the MRE at query points, by the pointwise
+formula: a seeded grid subset as the placement study's subset mode) and :func:`grid_objective`
+(the MRE on a whole grid, by the gather kernel) precompute the fixed part on the host and
+return ``f(interior) -> MRE %``, to be jitted and differentiated (``jax.grad(f)``).
 """
 
 from __future__ import annotations
@@ -26,12 +28,20 @@ import numpy as np
 
 from slicejax.brdf import BRDF
 from slicejax.defaults import DEFAULT_INTERP
+from slicejax.grid import Grid
+from slicejax.metrics import mre_percent
+from slicejax.reconstruct import gather
 from slicejax.reconstruct.lattice import brackets
+from slicejax.reconstruct.ongrid import recon_geometry
 from slicejax.reconstruct.pointwise import _reconstruct_at, point_geometry
+from slicejax.reconstruct.tables import slice_tables
 from slicejax.slices import SliceStructure
 from slicejax.transform import ValueTransform
 
-__all__ = ["elevation_objective", "sample_theta_indices", "theta_positions", "subset_mre"]
+__all__ = ["elevation_objective", "grid_objective", "sample_theta_indices", "theta_positions"]
+
+# the untransformed method: ValueTransform's "none" returns its input as it is
+_IDENTITY = ValueTransform(np.zeros(3, np.float32), "none")
 
 
 def sample_theta_indices(structure: SliceStructure) -> tuple[np.ndarray, np.ndarray]:
@@ -52,11 +62,35 @@ def theta_positions(elev: jnp.ndarray, h_level: int, M_h: int) -> jnp.ndarray:
     return jnp.concatenate([inner, elev[-1:]])
 
 
-def subset_mre(ref, rec):
-    """MRE % over the channels with ref > 0: sum of |ref - rec| / ref over their count."""
-    ok = ref > 0
-    rel = jnp.where(ok, jnp.abs(ref - rec) / jnp.where(ok, ref, 1.0), 0.0)
-    return 100.0 * rel.sum() / jnp.maximum(ok.sum(), 1).astype(rel.dtype)
+class _Moving:
+    """What follows the interior elevations: the elevations themselves, the horizontal grid
+    and the measured samples' positions and model values (host part fixed at build)."""
+
+    def __init__(self, st: SliceStructure, measured, brdf: BRDF):
+        elev0 = np.asarray(st.elev, np.float64)
+        if len(elev0) < 3:
+            raise ValueError("the placement has no interior elevation to move")
+        self.elev0 = elev0
+        ti, tv = sample_theta_indices(st)
+        self.ids = np.flatnonzero(np.asarray(measured))
+        self.phi = st.dirs[self.ids][:, [1, 3]]
+        self.ti, self.tv = ti[self.ids], tv[self.ids]
+        self.M_h, self.h_level, self.U = st.h_t.shape[0], st.h_level, st.n_samples
+        self.brdf = brdf
+
+    def __call__(self, interior):
+        lo, hi = (jnp.asarray(e, interior.dtype) for e in (self.elev0[:1], self.elev0[-1:]))
+        elev = jnp.concatenate([lo, interior, hi])
+        h_t = theta_positions(elev, self.h_level, self.M_h)
+        d = jnp.stack([h_t[self.ti], self.phi[:, 0], h_t[self.tv], self.phi[:, 1]], 1)
+        vals = jax.vmap(self.brdf)(jnp.deg2rad(d))
+        values = jnp.zeros((self.U, 3), vals.dtype).at[self.ids].set(vals)
+        return elev, h_t, values
+
+
+def _weight(theta, elev, a):
+    """The elevation weight of each theta in its held bracket a."""
+    return (theta - elev[a]) / (elev[a + 1] - elev[a])
 
 
 def elevation_objective(structure: SliceStructure, measured, brdf: BRDF, query_dirs,
@@ -79,42 +113,60 @@ def elevation_objective(structure: SliceStructure, measured, brdf: BRDF, query_d
         elevations, where ``f`` equals the pointwise reconstruction's MRE.
     """
     st = structure
-    elev0 = np.asarray(st.elev, np.float64)
-    if len(elev0) < 3:
-        raise ValueError("the placement has no interior elevation to move")
+    mv = _Moving(st, measured, brdf)
     q = np.asarray(query_dirs, np.float64).reshape(-1, 4)
     pg = point_geometry(st, q)
-    a, _ = brackets(q[:, 0], elev0)  # held: the bracket of each query theta
-    b, _ = brackets(q[:, 2], elev0)
-    th_i = np.clip(q[:, 0], elev0[0], elev0[-1])
-    th_v = np.clip(q[:, 2], elev0[0], elev0[-1])
-    ti, tv = sample_theta_indices(st)
-    ids = np.flatnonzero(np.asarray(measured))
-    phi = st.dirs[ids][:, [1, 3]]
-    ti_m, tv_m = ti[ids], tv[ids]
-    M_h, h_level, U = st.h_t.shape[0], st.h_level, st.n_samples
+    a, _ = brackets(q[:, 0], mv.elev0)  # held: the bracket of each query theta
+    b, _ = brackets(q[:, 2], mv.elev0)
+    th_i = np.clip(q[:, 0], mv.elev0[0], mv.elev0[-1])
+    th_v = np.clip(q[:, 2], mv.elev0[0], mv.elev0[-1])
     if ref is None:
         ref = jax.vmap(brdf)(jnp.deg2rad(jnp.asarray(q)))
     ref = jnp.asarray(ref)
     measured = jnp.asarray(measured)
-    lo, hi = elev0[:1], elev0[-1:]
+    tf = transform or _IDENTITY
 
     def f(interior):
-        elev = jnp.concatenate([jnp.asarray(lo, interior.dtype), interior, jnp.asarray(hi, interior.dtype)])
-        h_t = theta_positions(elev, h_level, M_h)
-        d = jnp.stack([h_t[ti_m], phi[:, 0], h_t[tv_m], phi[:, 1]], 1)
-        vals = jax.vmap(brdf)(jnp.deg2rad(d))
-        values = jnp.zeros((U, 3), vals.dtype).at[ids].set(vals)
-        z = (th_i - elev[a]) / (elev[a + 1] - elev[a])
-        w = (th_v - elev[b]) / (elev[b + 1] - elev[b])
+        elev, h_t, values = mv(interior)
+        z, w = _weight(th_i, elev, a), _weight(th_v, elev, b)
         w_sub = jnp.stack([(1 - z) * (1 - w), (1 - z) * w, z * (1 - w), z * w])
         g = eqx.tree_at(lambda p: (p.w_sub, p.w_z, p.w_w), pg, (w_sub, jnp.stack([1 - z, z]), jnp.stack([1 - w, w])))
         if g.hv:
             g = eqx.tree_at(lambda p: p.h_t, g, h_t)
-        if transform is None:
-            rec = _reconstruct_at(g, measured, values, interp)
-        else:
-            rec = transform.inverse(_reconstruct_at(g, measured, transform.forward(values), interp))
-        return subset_mre(ref, rec)
+        rec = tf.inverse(_reconstruct_at(g, measured, tf.forward(values), interp))
+        return mre_percent(ref, rec)
 
-    return f, jnp.asarray(elev0[1:-1])
+    return f, jnp.asarray(mv.elev0[1:-1])
+
+
+def grid_objective(structure: SliceStructure, measured, brdf: BRDF, grid: Grid, ref,
+                   interp: str = DEFAULT_INTERP, transform: ValueTransform | None = None):
+    """The full-grid MRE as a function of the interior elevations, by the gather kernel
+    (its grid intervals along the horizontal slices and the elevation brackets of the grid's
+    thetas held); arguments as :func:`elevation_objective`, ``ref`` the reference on the
+    grid [theta_i, theta_v, phi_i, phi_v, 3]. Returns ``(f, x0)``; at ``x0`` ``f`` is the
+    gather kernel's :func:`~slicejax.reconstruct.grid_mre`."""
+    st = structure
+    mv = _Moving(st, measured, brdf)
+    rg = recon_geometry(st, grid)
+    sg, gg = rg.slices, rg.gather
+    G, N = len(grid.theta), len(grid.phi)
+    ref = jnp.asarray(ref).reshape(G, G, N * N, 3)
+    ok = ref > 0
+    n_ok = ok.sum(axis=(2, 3), dtype=jnp.int32)
+    gref = gather.GatherReference(ref, n_ok, N * N * 3 - n_ok)
+    th_a = np.asarray(sg.th_a)
+    theta = np.clip(grid.theta, mv.elev0[0], mv.elev0[-1])
+    measured = jnp.asarray(measured)
+    tf = transform or _IDENTITY
+
+    def f(interior):
+        elev, h_t, values = mv(interior)
+        g = eqx.tree_at(lambda s: s.th_z, sg, _weight(theta, elev, th_a))
+        if g.hv:
+            g = eqx.tree_at(lambda s: s.h_t, g, h_t)
+        tabs = slice_tables(g, measured, tf.forward(values), interp)
+        s = gather.relative_errors(g, gg, tabs, gref, tf)
+        return 100.0 * s.sum() / jnp.maximum(n_ok.sum(), 1).astype(s.dtype)
+
+    return f, jnp.asarray(mv.elev0[1:-1])

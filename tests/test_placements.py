@@ -348,7 +348,8 @@ def test_elevation_objective_gradient_matches_finite_differences():
     changes within +-eps)."""
     import jax
 
-    from slicejax.optimise import elevation_objective, subset_mre
+    from slicejax.metrics import mre_percent as subset_mre
+    from slicejax.optimise import elevation_objective
 
     brdf = _Lobe()
     st = build_structure(Placement.from_elevations([0, 14, 36, 60, 80], 180))
@@ -368,4 +369,28 @@ def test_elevation_objective_gradient_matches_finite_differences():
     fd = np.array([(float(fj(x0.at[i].add(eps))) - float(fj(x0.at[i].add(-eps)))) / (2 * eps)
                    for i in range(len(x0))])
     assert np.all(np.abs(g) > 1e-3)  # the elevations matter
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-8)
+
+
+def test_grid_objective_gradient_matches_finite_differences():
+    """The same on a whole (reduced) grid by the gather kernel: at the placement's elevations
+    it is the dense reconstruction's MRE."""
+    import jax
+
+    from slicejax.optimise import grid_objective
+
+    brdf = _Lobe()
+    st = build_structure(Placement.from_elevations([0, 14, 36, 63, 80], 180))
+    s = simulated(st, 400)
+    ref = np.asarray(jax.vmap(brdf)(jnp.deg2rad(jnp.asarray(grid_dirs(SMALL))))).reshape(SMALL.shape)
+    f, x0 = grid_objective(st, s.measured, brdf, SMALL, ref, "pchip")
+    fj = jax.jit(f)
+    vals = jax.vmap(brdf)(jnp.deg2rad(st.dirs))
+    rec = np.asarray(R.reconstruct_grid_jit(R.recon_geometry(st, SMALL), s.measured, vals, "pchip"))
+    np.testing.assert_allclose(float(fj(x0)), 100.0 * np.mean(np.abs(rec - ref) / ref), rtol=1e-9)
+    g = np.asarray(jax.jit(jax.grad(f))(x0))
+    eps = 1e-5
+    fd = np.array([(float(fj(x0.at[i].add(eps))) - float(fj(x0.at[i].add(-eps)))) / (2 * eps)
+                   for i in range(len(x0))])
+    assert np.all(np.abs(g) > 1e-3)
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-8)
