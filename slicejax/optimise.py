@@ -103,7 +103,7 @@ def elevation_objective(structure: SliceStructure, measured, brdf: BRDF, query_d
         measured: (U,) the sampler's selection, held fixed.
         brdf: the material (a JAX model: values at moved sample positions are differentiable).
         query_dirs: (Q, 4) direction pairs in degrees where the MRE is taken (e.g. a seeded
-            grid subset, :func:`slicejax.study.placement.subset_points`, or the whole grid).
+            grid subset, :func:`slicejax.grid.subset_points`, or the whole grid).
         interp: "linear" or "pchip".
         transform: interpolate in this value domain (its offset held fixed).
         ref: (Q, 3) reference values (default: the model at the query points).
