@@ -29,6 +29,8 @@ _EXPORTS = {
     "Placement": "slices",
     "build_structure": "slices",
     "placement_for": "io.tables",
+    "table_placement": "io.tables",
+    "load_placement": "io.placement_file",
     "Grid": "grid",
     "FULL_GRID": "grid",
     # the sampler (Algorithms 1 and 2)

@@ -31,6 +31,7 @@ CORE = (
     "slicejax.method",
     "slicejax.metrics",
     "slicejax.models",
+    "slicejax.optimise",
     "slicejax.pipeline",
     "slicejax.reconstruct",
     "slicejax.sampling",
