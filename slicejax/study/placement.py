@@ -31,7 +31,6 @@ placements are far more precise than each cell's standard error suggests.
 from __future__ import annotations
 
 import json
-import math
 import os
 import subprocess
 import sys
@@ -50,6 +49,7 @@ import slicejax
 from slicejax.defaults import DEFAULT_TRANSFORM_REL
 from slicejax.errors import ConfigError, OneLineError
 from slicejax.grid import subset_points
+from slicejax.io import schema
 from slicejax.io.files import atomic_path
 
 __all__ = [
@@ -248,16 +248,8 @@ def _parse(data: dict, where: str) -> StudyConfig:
         return data.get(sect, {}).get(key, default)
 
     def number(sect, key, v, lo=None, hi=None, integer=False, lo_open=False):
-        name = f"{sect}.{key}"
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise fail(f"{name} = {v!r} must be a finite number")
-        if integer and (not float(v).is_integer()):
-            raise fail(f"{name} = {v!r} must be an integer")
-        if lo is not None and (v <= lo if lo_open else v < lo):
-            raise fail(f"{name} = {v!r} must be {'>' if lo_open else '>='} {lo}")
-        if hi is not None and v > hi:
-            raise fail(f"{name} = {v!r} must be <= {hi}")
-        return int(v) if integer else float(v)
+        return schema.number(where, f"{sect}.{key}", v, lo=lo, hi=hi, integer=integer, lo_open=lo_open,
+                             error=StudyConfigError)
 
     def number_list(sect, key, default, **kw):
         v = get(sect, key, default)
