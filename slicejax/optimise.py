@@ -38,7 +38,8 @@ from slicejax.reconstruct.tables import slice_tables
 from slicejax.slices import SliceStructure
 from slicejax.transform import ValueTransform
 
-__all__ = ["elevation_objective", "grid_objective", "sample_theta_indices", "theta_positions"]
+__all__ = ["elevation_objective", "grid_objective", "interior_from_logits", "logits_from_interior",
+           "mean_log_objective", "minimise_elevations", "sample_theta_indices", "theta_positions"]
 
 # the untransformed method: ValueTransform's "none" returns its input as it is
 _IDENTITY = ValueTransform(np.zeros(3, np.float32), "none")
@@ -170,3 +171,62 @@ def grid_objective(structure: SliceStructure, measured, brdf: BRDF, grid: Grid, 
         return 100.0 * s.sum() / jnp.maximum(n_ok.sum(), 1).astype(s.dtype)
 
     return f, jnp.asarray(mv.elev0[1:-1])
+
+
+# --------------------------------------------------------------------------- the optimiser
+
+
+def interior_from_logits(u, theta_max: float, min_gap: float = 0.0):
+    """Increasing interior elevations (len(u) - 1,) from unconstrained logits (one per
+    elevation interval): intervals ``min_gap + (theta_max - n min_gap) softmax(u)``, so every
+    interval is at least ``min_gap`` and they sum to ``theta_max``."""
+    n = u.shape[0]
+    d = min_gap + (theta_max - n * min_gap) * jax.nn.softmax(u)
+    return jnp.cumsum(d)[:-1]
+
+
+def logits_from_interior(interior, theta_max: float, min_gap: float = 0.0):
+    """The inverse of :func:`interior_from_logits` (logits of mean 0); intervals must exceed
+    ``min_gap``."""
+    e = jnp.concatenate([jnp.zeros(1, interior.dtype), interior, jnp.full(1, theta_max, interior.dtype)])
+    d = jnp.diff(e) - min_gap
+    lg = jnp.log(d)
+    return lg - lg.mean()
+
+
+def mean_log_objective(objectives, theta_max: float, min_gap: float = 0.0):
+    """``F(u) = mean_m log f_m(interior(u))`` of objectives ``f_m(interior) -> MRE %`` (one per
+    training material): the log makes each material's relative gain count alike."""
+    def F(u, args=None):
+        x = interior_from_logits(u, theta_max, min_gap)
+        return jnp.mean(jnp.stack([jnp.log(f(x)) for f in objectives]))
+
+    return F
+
+
+def minimise_elevations(objectives, x0, theta_max: float, *, min_gap: float = 0.0,
+                        max_steps: int = 20, rtol: float = 1e-4, atol: float = 1e-6,
+                        solver: str = "bfgs"):
+    """Minimise :func:`mean_log_objective` from interior elevations ``x0`` with an Optimistix
+    minimiser ("bfgs" or "nonlinear-cg"), the objectives' selections held fixed.
+
+    Returns ``(interior, F(start), F(end), steps)``; the end is the solver's last iterate
+    after at most ``max_steps`` steps (not refused when the step cap is reached)."""
+    import optimistix as optx
+
+    F = mean_log_objective(objectives, theta_max, min_gap)
+    u0 = logits_from_interior(jnp.asarray(x0), theta_max, min_gap)
+    if solver == "bfgs":
+        sol = optx.BFGS(rtol=rtol, atol=atol)
+    elif solver == "nonlinear-cg":
+        sol = optx.NonlinearCG(rtol=rtol, atol=atol)
+    else:
+        raise ValueError(f"solver {solver!r}: use 'bfgs' or 'nonlinear-cg'")
+    res = optx.minimise(F, sol, u0, max_steps=max_steps, throw=False)
+    u = res.value
+    f0, f1 = F(u0), F(u)
+    # a step cap or a line search that gave up still leaves a usable iterate; keep the better
+    better = f1 <= f0
+    u = jnp.where(better, u, u0)
+    return (interior_from_logits(u, theta_max, min_gap), float(f0), float(jnp.minimum(f0, f1)),
+            int(res.stats.get("num_steps", max_steps)))

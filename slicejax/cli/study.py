@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     from slicejax.study.acquisition import register as register_acquisition
 
     register_acquisition(sub)
+    from slicejax.study.optimise import register as register_optimise
+
+    register_optimise(sub)
     return ap
 
 
@@ -174,6 +177,10 @@ def _output_folder(args) -> tuple[Path, str]:
         return Path(args.out), "--out"
     if args.command == "stability":
         return Path(args.from_dir), "--from (the default --out)"
+    if args.command == "optimise":
+        from slicejax.study.optimise import output_folder
+
+        return output_folder(args), "the default output folder"
     if args.command == "compare":
         from slicejax.study.compare import DEFAULT_OUT
     else:

@@ -1,0 +1,504 @@
+"""The placement optimiser study (issue 17): ``python -m slicejax.study optimise``.
+
+For each budget and azimuthal step a_s, start from the elevations of the placement table's
+row for that budget (the paper's Table 1 by default) and move the interior elevations to
+minimise the mean over training materials of log MRE on a seeded grid subset
+(:func:`slicejax.optimise.minimise_elevations`, an Optimistix minimiser over logits of the
+elevation intervals, so the elevations stay increasing). The objective holds the sampler's
+selection fixed; every round re-runs the acquisition at the new elevations to refresh it, and
+the round with the best refreshed objective is kept (round 0 is the start, so the result is
+never worse than the start on the training materials).
+
+Leave-one-out: a cell (budget, a_s, left-out material) trains on the other materials and
+scores the left-out one on the evaluation grid (``slicejax.pipeline.grid_mre``), both at the
+start and at the optimised placement; a cell with no left-out material trains on all of them
+and gives the placement of the output table. Cells are appended to ``cells.jsonl`` as they
+finish (resumable); ``table1.csv``, ``results.md`` and the figures are written from them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import sys
+import time
+import tomllib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from slicejax.errors import ConfigError
+
+__all__ = ["OptimiseConfig", "load_config", "run_study", "write_report", "register", "output_folder",
+           "DEFAULT_CONFIG", "QUICK_CONFIG", "DEFAULT_OUT", "QUICK_OUT"]
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_CONFIG = ROOT / "configs" / "optimise.toml"
+QUICK_CONFIG = ROOT / "configs" / "optimise-quick.toml"
+DEFAULT_OUT = "studies/optimise"
+QUICK_OUT = "studies/optimise-quick"
+CELLS = "cells.jsonl"
+RUN = "run.json"
+
+
+class OptimiseConfigError(ConfigError):
+    """A bad optimise-study configuration (one line)."""
+
+
+@dataclass(frozen=True)
+class OptimiseConfig:
+    """One optimiser study.
+
+    budgets: sample budgets; each starts from its placement-table row.
+    a_s: azimuthal steps tried for every budget, besides the table row's own.
+    table: the starting placement table ("" = the default Table 1).
+    materials: library names (leave-one-out over all of them).
+    k, p1, p2: Algorithm 1's parameters.
+    n_points, seed: the objective's grid subset; interp, transform, transform_rel: the method.
+    solver, steps, rounds, rtol, atol: the minimiser, its steps per round and the rounds
+        (acquisitions re-run at the new elevations in between).
+    min_gap: the smallest elevation interval (degrees); resolution: elevations are rounded
+        to it after each round (what the table records reproduces the run).
+    theta_step, phi_step: the grid the left-out material is scored on (2, 2 = full grid).
+    """
+
+    name: str
+    description: str
+    budgets: tuple[int, ...]
+    a_s: tuple[float, ...]
+    theta_max: float = 80.0
+    min_step: float = 0.5
+    table: str = ""
+    materials: tuple[str, ...] = ()
+    k: float = 0.9
+    p1: int = 5
+    p2: int = 5
+    n_points: int = 2000
+    seed: int = 2017
+    interp: str = "pchip"
+    transform: str = "log"
+    transform_rel: float = 1e-4
+    solver: str = "bfgs"
+    steps: int = 10
+    rounds: int = 3
+    rtol: float = 1e-4
+    atol: float = 1e-6
+    min_gap: float = 2.0
+    resolution: float = 0.01
+    theta_step: float = 2.0
+    phi_step: float = 2.0
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        for k in ("budgets", "a_s", "materials"):
+            d[k] = list(d[k])
+        return d
+
+    def fingerprint(self) -> str:
+        """What the cells depend on (name and description excluded)."""
+        d = self.to_dict()
+        del d["name"], d["description"]
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+    def grid(self):
+        from slicejax.grid import Grid
+
+        return Grid(self.theta_step, self.phi_step, self.theta_max)
+
+    def algo(self):
+        from slicejax.pipeline import check_algorithm
+
+        return check_algorithm(self.k, self.p1, self.p2)
+
+    def spec(self):
+        from slicejax.transform import TransformSpec
+
+        return TransformSpec(self.transform, self.transform_rel)
+
+
+_SECTIONS = {
+    "placement": {"a_s": "a_s", "theta_max": "theta_max", "min_step": "min_step", "table": "table"},
+    "budgets": {"n": "budgets"},
+    "materials": {"names": "materials"},
+    "algorithm": {"k": "k", "p1": "p1", "p2": "p2"},
+    "objective": {"n_points": "n_points", "seed": "seed", "interp": "interp", "transform": "transform",
+                  "transform_rel": "transform_rel"},
+    "optimiser": {"solver": "solver", "steps": "steps", "rounds": "rounds", "rtol": "rtol", "atol": "atol",
+                  "min_gap": "min_gap", "resolution": "resolution"},
+    "evaluation": {"theta_step": "theta_step", "phi_step": "phi_step"},
+}
+
+
+def load_config(path) -> OptimiseConfig:
+    """Read and check a study TOML; errors name the file and the key."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise OptimiseConfigError(f"{path}: cannot read the study configuration ({e})") from None
+
+    def fail(msg):
+        raise OptimiseConfigError(f"{path}: {msg}")
+
+    kw: dict = {"name": data.get("name", path.stem), "description": data.get("description", "")}
+    for sect, keys in _SECTIONS.items():
+        got = data.get(sect, {})
+        if not isinstance(got, dict):
+            fail(f"[{sect}] must be a table")
+        for k in got:
+            if k not in keys:
+                fail(f"[{sect}] {k}: unknown key (known: {', '.join(keys)})")
+        for k, field in keys.items():
+            if k in got:
+                kw[field] = got[k]
+    for k in ("budgets", "a_s", "materials"):
+        v = kw.get(k, [])
+        if not isinstance(v, list) or (k != "a_s" and not v):
+            fail(f"{k}: must be a non-empty list")
+        kw[k] = tuple(v)
+    if any(not isinstance(b, int) or b < 1 for b in kw["budgets"]) or list(kw["budgets"]) != sorted(set(kw["budgets"])):
+        fail("[budgets] n: positive integers, increasing")
+    if any(not isinstance(a, (int, float)) or not 0 < a <= 360 or (360 / a) % 1 for a in kw["a_s"]):
+        fail("[placement] a_s: degrees dividing 360")
+    kw["a_s"] = tuple(float(a) for a in kw["a_s"])
+    cfg = OptimiseConfig(**kw)
+    if cfg.interp not in ("linear", "pchip"):
+        fail(f"[objective] interp = {cfg.interp!r}: linear or pchip")
+    if cfg.solver not in ("bfgs", "nonlinear-cg"):
+        fail(f"[optimiser] solver = {cfg.solver!r}: bfgs or nonlinear-cg")
+    if cfg.steps < 1 or cfg.rounds < 0 or cfg.n_points < 1:
+        fail("steps >= 1, rounds >= 0 and n_points >= 1")
+    if not 0 < cfg.resolution <= cfg.min_gap:
+        fail("[optimiser] resolution must be in (0, min_gap]")
+    try:
+        cfg.spec(), cfg.algo(), cfg.grid()
+    except (ValueError, ConfigError) as e:
+        fail(str(e))
+    return cfg
+
+
+# --------------------------------------------------------------------------- cells
+
+
+def _cell_key(budget: int, a_s: float, left_out: str) -> str:
+    return f"{budget}/{a_s:g}/{left_out or '-'}"
+
+
+def _cells(cfg: OptimiseConfig) -> list[tuple[int, float, str]]:
+    """(budget, a_s, left-out material or "") in run order: budget, a_s, then the all-material
+    cell before the left-out ones."""
+    from slicejax.io.tables import table_placement
+
+    out = []
+    for b in cfg.budgets:
+        own = table_placement(b, cfg.table or None, cfg.theta_max, cfg.min_step)[0].a_s
+        for a in sorted({float(own), *cfg.a_s}):
+            out += [(b, a, m) for m in ("", *cfg.materials)]
+    return out
+
+
+class _Context:
+    """Materials, the objective's subset points, and evaluation references (per process)."""
+
+    def __init__(self, cfg: OptimiseConfig):
+        from slicejax.grid import FULL_GRID, subset_points
+
+        self.cfg = cfg
+        self.q = subset_points(FULL_GRID, cfg.n_points, cfg.seed)
+        self._src: dict = {}
+        self._ref: dict = {}
+
+    def brdf(self, name: str):
+        if name not in self._src:
+            from slicejax.io.sources import resolve
+
+            self._src[name] = resolve(material=name)
+        return self._src[name].brdf
+
+    def ref(self, name: str):
+        if name not in self._ref:
+            from slicejax.io.reference import reference_grid
+
+            self.brdf(name)
+            self._ref = {name: reference_grid(self._src[name], self.cfg.grid(), progress=False)}
+        return self._ref[name]
+
+
+def _placement(cfg: OptimiseConfig, elev, a_s: float):
+    from slicejax.slices import Placement
+
+    return Placement.from_elevations([float(e) for e in elev], a_s, theta_max=cfg.theta_max, min_step=cfg.min_step)
+
+
+def _acquire(ctx: _Context, pl, n: int, name: str):
+    from slicejax import pipeline
+
+    s = pipeline.simulate(ctx.brdf(name), n, pl, ctx.cfg.algo(), ctx.cfg.spec())
+    return s, pipeline.value_transform(ctx.cfg.spec(), s)
+
+
+def _objectives(ctx: _Context, pl, n: int, names):
+    """Each training material's objective at a fresh acquisition with placement pl."""
+    from slicejax import pipeline
+    from slicejax.optimise import elevation_objective
+
+    st = pipeline.structure_for(pl)
+    fs = []
+    for name in names:
+        s, tf = _acquire(ctx, pl, n, name)
+        f, x0 = elevation_objective(st, s.measured, ctx.brdf(name), ctx.q, ctx.cfg.interp, tf)
+        fs.append(f)
+    return fs, x0
+
+
+def _score(ctx: _Context, pl, n: int, name: str) -> float:
+    from slicejax import pipeline
+
+    s, tf = _acquire(ctx, pl, n, name)
+    mre, _ = pipeline.grid_mre(pl, s.measured, s.values, ctx.ref(name), ctx.cfg.grid(), ctx.cfg.interp, tf)
+    return float(mre)
+
+
+def run_cell(ctx: _Context, budget: int, a_s: float, left_out: str, note=lambda s: None) -> dict:
+    """Optimise one cell; returns its JSON record."""
+    import jax
+    import jax.numpy as jnp
+
+    from slicejax.errors import BudgetError
+    from slicejax.io.tables import table_placement
+    from slicejax.optimise import minimise_elevations
+    from slicejax.slices import placement_elevations
+
+    cfg = ctx.cfg
+    t0 = time.perf_counter()
+    row, _ = table_placement(budget, cfg.table or None, cfg.theta_max, cfg.min_step)
+    start = [float(e) for e in placement_elevations(row)]
+    rec = {"key": _cell_key(budget, a_s, left_out), "budget": budget, "a_s": a_s, "left_out": left_out,
+           "table_a_s": float(row.a_s), "start_elevations": start}
+    train = [m for m in cfg.materials if m != left_out]
+    elev, rounds, best = np.asarray(start), [], None
+    try:
+        for r in range(cfg.rounds + 1):
+            pl = _placement(cfg, elev, a_s)
+            fs, x0 = _objectives(ctx, pl, budget, train)
+            mres = [float(jax.jit(f)(x0)) for f in fs]
+            F = float(np.mean(np.log(mres)))
+            rounds.append({"elevations": [float(e) for e in elev], "objective": F, "train_mre": mres})
+            note(f"{rec['key']} round {r}: mean log MRE {F:.4f}")
+            if best is None or F < best[0]:
+                best = (F, elev.copy(), mres)
+            if r == cfg.rounds:
+                break
+            x, _, _, _ = minimise_elevations(fs, x0, cfg.theta_max, min_gap=cfg.min_gap, max_steps=cfg.steps,
+                                             rtol=cfg.rtol, atol=cfg.atol, solver=cfg.solver)
+            x = np.round(np.asarray(x, np.float64) / cfg.resolution) * cfg.resolution
+            elev = np.concatenate([[start[0]], x, [start[-1]]])
+            if np.any(np.diff(elev) <= 0) or np.allclose(elev, rounds[-1]["elevations"]):
+                break  # converged at this resolution (or rounding merged two elevations)
+    except BudgetError as e:
+        rec.update(feasible=False, reason=str(e), seconds=time.perf_counter() - t0)
+        return rec
+    rec.update(feasible=True, rounds=rounds, elevations=[float(e) for e in best[1]],
+               train_start=rounds[0]["objective"], train_end=best[0],
+               train_start_mre=rounds[0]["train_mre"], train_end_mre=best[2])
+    if left_out:
+        rec["test_start_mre"] = _score(ctx, _placement(cfg, start, a_s), budget, left_out)
+        rec["test_mre"] = _score(ctx, _placement(cfg, best[1], a_s), budget, left_out)
+    rec["seconds"] = time.perf_counter() - t0
+    del jnp
+    return rec
+
+
+def read_cells(out) -> dict[str, dict]:
+    p = Path(out) / CELLS
+    if not p.is_file():
+        return {}
+    cells = {}
+    for line in p.read_text(encoding="utf-8").splitlines():
+        if line.strip():
+            c = json.loads(line)
+            cells[c["key"]] = c
+    return cells
+
+
+def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = False, argv=None) -> dict:
+    """Run the cells not yet in ``out``/cells.jsonl (a run with another configuration there
+    is refused unless ``restart``), then write the report. Returns {"computed", "cells"}."""
+    from slicejax.io.progress import progress
+    from slicejax.study.placement import git_commit
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    run_file, cells_file = out / RUN, out / CELLS
+    if restart:
+        cells_file.unlink(missing_ok=True)
+    if cells_file.is_file() and run_file.is_file():
+        old = json.loads(run_file.read_text(encoding="utf-8"))
+        if old.get("fingerprint") != cfg.fingerprint():
+            raise OptimiseConfigError(f"{out}: holds cells of another configuration ({old.get('name')}); "
+                                      "pass --restart to discard them, or give another --out")
+    run_file.write_text(json.dumps({"name": cfg.name, "fingerprint": cfg.fingerprint(), "config": cfg.to_dict(),
+                                    "command": ["python", "-m", "slicejax.study", *(argv or [])],
+                                    "commit": git_commit()}, indent=1) + "\n", encoding="utf-8")
+    done = read_cells(out)
+    todo = [c for c in _cells(cfg) if _cell_key(*c) not in done]
+    ctx = _Context(cfg) if todo else None
+    computed = 0
+    with progress(f"optimise {cfg.name}", len(todo), unit="cells", quiet=quiet) as bar:
+        for b, a, m in todo:
+            rec = run_cell(ctx, b, a, m, note=bar.note)
+            with open(cells_file, "a", encoding="utf-8") as f:
+                f.write(json.dumps(rec) + "\n")
+            computed += 1
+            bar.update(1, note=_cell_key(b, a, m))
+    write_report(cfg, out)
+    return {"computed": computed, "cells": len(read_cells(out))}
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _summary(cfg: OptimiseConfig, cells: dict) -> list[dict]:
+    """Per budget: the table's start and the best optimised a_s, LOO means over the left-out
+    materials (None where a cell is missing or infeasible)."""
+    rows = []
+    for b in cfg.budgets:
+        mine = [c for c in cells.values() if c["budget"] == b]
+        if not mine:
+            continue
+        own = mine[0]["table_a_s"]
+        by_a: dict[float, dict] = {}
+        for a in sorted({c["a_s"] for c in mine}):
+            loo = [c for c in mine if c["a_s"] == a and c["left_out"] and c.get("feasible")]
+            allc = [c for c in mine if c["a_s"] == a and not c["left_out"] and c.get("feasible")]
+            full = len(loo) == len(cfg.materials)
+            by_a[a] = {"start": float(np.mean([c["test_start_mre"] for c in loo])) if full else None,
+                       "opt": float(np.mean([c["test_mre"] for c in loo])) if full else None,
+                       "elevations": allc[0]["elevations"] if allc else None}
+        start = by_a.get(own, {}).get("start")
+        cand = [(v["opt"], a) for a, v in by_a.items() if v["opt"] is not None and v["elevations"]]
+        best = min(cand) if cand else None
+        rows.append({"budget": b, "table_a_s": own, "start_elevations": mine[0]["start_elevations"],
+                     "table_mre": start, "by_a_s": by_a,
+                     "opt_a_s": best[1] if best else None, "opt_mre": best[0] if best else None,
+                     "elevations": by_a[best[1]]["elevations"] if best else None})
+    return rows
+
+
+def _fmt(v, spec=".2f") -> str:
+    return "–" if v is None else format(v, spec)
+
+
+def _elev_text(e) -> str:
+    return " ".join(f"{x:g}" for x in e)
+
+
+def write_report(cfg: OptimiseConfig, out) -> list[dict]:
+    """table1.csv, results.md, summary.json and the figures from the cells in ``out``."""
+    out = Path(out)
+    rows = _summary(cfg, read_cells(out))
+    with open(out / "table1.csv", "w", encoding="utf-8", newline="") as f:
+        f.write("n_max,e_s,a_s,elevations\n")
+        for r in rows:
+            if r["elevations"] is not None:
+                f.write(f"{r['budget']},,{r['opt_a_s']:g},{_elev_text(r['elevations'])}\n")
+    grid = "the full grid" if (cfg.theta_step, cfg.phi_step) == (2.0, 2.0) else \
+        f"a {cfg.theta_step:g}° x {cfg.phi_step:g}° grid"
+    lines = [f"# Placement optimiser: {cfg.name}", "", cfg.description, "",
+             f"Leave-one-out over {len(cfg.materials)} materials: each material's MRE on {grid} at the "
+             f"placement optimised on the others (objective: mean log MRE on {cfg.n_points} seeded grid points, "
+             f"{cfg.solver}, {cfg.rounds} rounds x {cfg.steps} steps), against the Table 1 placement it starts "
+             f"from. Method: {cfg.interp}, transform {cfg.transform}.", "",
+             "| n | Table 1 (e_s / a_s) | Table 1 LOO MRE % | optimised a_s | optimised LOO MRE % | gain % | "
+             "optimised elevations (all materials) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        gain = None if r["table_mre"] is None or r["opt_mre"] is None else 100 * (1 - r["opt_mre"] / r["table_mre"])
+        e_s = max(np.diff(r["start_elevations"]))
+        lines.append(f"| {r['budget']} | {e_s:g} / {r['table_a_s']:g} | {_fmt(r['table_mre'])} | "
+                     f"{_fmt(r['opt_a_s'], 'g')} | {_fmt(r['opt_mre'])} | {_fmt(gain, '.1f')} | "
+                     f"{_elev_text(r['elevations']) if r['elevations'] else '–'} |")
+    lines += ["", "Per a_s (LOO mean MRE %, start -> optimised):", ""]
+    for r in rows:
+        parts = [f"a_s {a:g}: {_fmt(v['start'])} -> {_fmt(v['opt'])}" for a, v in r["by_a_s"].items()]
+        lines.append(f"- n = {r['budget']}: " + "; ".join(parts))
+    (out / "results.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    (out / "summary.json").write_text(json.dumps(rows, indent=1, default=str) + "\n", encoding="utf-8")
+    if rows:
+        _figures(cfg, rows, out)
+    return rows
+
+
+def _figures(cfg: OptimiseConfig, rows, out: Path) -> None:
+    from slicejax import plotting
+    from slicejax.plotting.style import METHOD_COLOURS, ramp
+
+    n = np.asarray([r["budget"] for r in rows])
+    nan = lambda v: math.nan if v is None else v  # noqa: E731
+    curves = {"Table 1": np.asarray([nan(r["table_mre"]) for r in rows]),
+              "optimised": np.asarray([nan(r["opt_mre"]) for r in rows])}
+    fig = plotting.mre_curves_figure([("leave-one-out", n, curves)], title=f"mean MRE over {len(cfg.materials)} "
+                                     "materials", width=6.4, emphasis="optimised",
+                                     colours={"Table 1": METHOD_COLOURS["ref2"], "optimised": METHOD_COLOURS["slices"]})
+    fig.savefig(out / "mre_vs_n.png")
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 3.6), layout="constrained")
+    ax = fig.add_subplot()
+    for i, r in enumerate(rows):
+        if r["elevations"] is None:
+            continue
+        c = ramp(i, len(rows))
+        ax.plot(r["elevations"], [i] * len(r["elevations"]), "o-", color=c, lw=1.6,
+                label=f"n = {r['budget']} (a_s {r['opt_a_s']:g}°)")
+        ax.plot(r["start_elevations"], [i - 0.2] * len(r["start_elevations"]), "|", color=c, ms=8)
+    ax.set_xlabel("elevation (degrees)")
+    ax.set_yticks(range(len(rows)), [str(r["budget"]) for r in rows])
+    ax.set_ylabel("budget n")
+    ax.set_xlim(0, cfg.theta_max)
+    ax.set_title("optimised elevations (dots) and Table 1's (ticks)")
+    fig.savefig(out / "elevations.png")
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def register(sub) -> None:
+    p = sub.add_parser("optimise", help="differentiable placement optimiser: Table 1 vs optimised "
+                       "elevations, leave-one-out (issue 17)")
+    p.add_argument("--config", help="study TOML (default configs/optimise.toml)")
+    p.add_argument("--quick", action="store_true", help="the quick variant (configs/optimise-quick.toml)")
+    p.add_argument("--out", help=f"output folder (default {DEFAULT_OUT}/, with --quick {QUICK_OUT}/); "
+                   "its finished cells are resumed")
+    p.add_argument("--restart", action="store_true", help="discard the finished cells in --out")
+    p.add_argument("--report-only", action="store_true", help="write the report from the cells in --out, "
+                   "computing none")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--update-checked-in", action="store_true",
+                   help="allow rewriting results that git tracks in the output folder (checked-in studies)")
+    p.set_defaults(func=cmd_optimise)
+
+
+def output_folder(args) -> Path:
+    if getattr(args, "out", None) is not None:
+        return Path(args.out)
+    return Path(QUICK_OUT if getattr(args, "quick", False) else DEFAULT_OUT)
+
+
+def cmd_optimise(args) -> int:
+    cfg = load_config(args.config or (QUICK_CONFIG if args.quick else DEFAULT_CONFIG))
+    out = output_folder(args)
+    if args.report_only:
+        rows = write_report(cfg, out)
+        res = {"computed": 0, "cells": len(read_cells(out))}
+    else:
+        res = run_study(cfg, out, restart=args.restart, quiet=args.quiet, argv=getattr(args, "argv", None))
+        rows = _summary(cfg, read_cells(out))
+    if args.json:
+        print(json.dumps({**res, "out": str(out), "summary": rows}, default=str))
+    else:
+        print(f"{res['cells']} cells ({res['computed']} computed) -> {out}/results.md, table1.csv", file=sys.stderr)
+    return 0
