@@ -210,8 +210,8 @@ def minimise_elevations(objectives, x0, theta_max: float, *, min_gap: float = 0.
     """Minimise :func:`mean_log_objective` from interior elevations ``x0`` with an Optimistix
     minimiser ("bfgs" or "nonlinear-cg"), the objectives' selections held fixed.
 
-    Returns ``(interior, F(start), F(end), steps)``; the end is the solver's last iterate
-    after at most ``max_steps`` steps (not refused when the step cap is reached)."""
+    Returns ``(interior, steps)``: the solver's last iterate after at most ``max_steps``
+    steps (a step cap is not an error: callers re-evaluate at a fresh selection anyway)."""
     import optimistix as optx
 
     F = mean_log_objective(objectives, theta_max, min_gap)
@@ -223,10 +223,4 @@ def minimise_elevations(objectives, x0, theta_max: float, *, min_gap: float = 0.
     else:
         raise ValueError(f"solver {solver!r}: use 'bfgs' or 'nonlinear-cg'")
     res = optx.minimise(F, sol, u0, max_steps=max_steps, throw=False)
-    u = res.value
-    f0, f1 = F(u0), F(u)
-    # a step cap or a line search that gave up still leaves a usable iterate; keep the better
-    better = f1 <= f0
-    u = jnp.where(better, u, u0)
-    return (interior_from_logits(u, theta_max, min_gap), float(f0), float(jnp.minimum(f0, f1)),
-            int(res.stats.get("num_steps", max_steps)))
+    return interior_from_logits(res.value, theta_max, min_gap), int(res.stats["num_steps"])

@@ -283,15 +283,17 @@ def run_cell(ctx: _Context, budget: int, a_s: float, left_out: str, note=lambda 
         for r in range(cfg.rounds + 1):
             pl = _placement(cfg, elev, a_s)
             fs, x0 = _objectives(ctx, pl, budget, train)
-            mres = [float(jax.jit(f)(x0)) for f in fs]
+            mres = [float(v) for v in jax.jit(lambda x: jnp.stack([f(x) for f in fs]))(x0)]
             F = float(np.mean(np.log(mres)))
             rounds.append({"elevations": [float(e) for e in elev], "objective": F, "train_mre": mres})
+            if r:
+                rounds[-1]["steps"] = steps
             note(f"{rec['key']} round {r}: mean log MRE {F:.4f}")
             if best is None or F < best[0]:
                 best = (F, elev.copy(), mres)
             if r == cfg.rounds:
                 break
-            x, _, _, _ = minimise_elevations(fs, x0, cfg.theta_max, min_gap=cfg.min_gap, max_steps=cfg.steps,
+            x, steps = minimise_elevations(fs, x0, cfg.theta_max, min_gap=cfg.min_gap, max_steps=cfg.steps,
                                              rtol=cfg.rtol, atol=cfg.atol, solver=cfg.solver)
             x = np.round(np.asarray(x, np.float64) / cfg.resolution) * cfg.resolution
             elev = np.concatenate([[start[0]], x, [start[-1]]])
@@ -307,7 +309,6 @@ def run_cell(ctx: _Context, budget: int, a_s: float, left_out: str, note=lambda 
         rec["test_start_mre"] = _score(ctx, _placement(cfg, start, a_s), budget, left_out)
         rec["test_mre"] = _score(ctx, _placement(cfg, best[1], a_s), budget, left_out)
     rec["seconds"] = time.perf_counter() - t0
-    del jnp
     return rec
 
 

@@ -1,0 +1,123 @@
+"""The placement optimiser study (python -m slicejax.study optimise): the quick configuration
+end to end, its table accepted by simulate and plan, resume, and the checked-in guard."""
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from slicejax.cli import main as cli_main
+from slicejax.study import optimise as op
+from slicejax.cli.study import main
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("optimise") / "quick"
+    rc = main(["optimise", "--quick", "--out", str(out), "--quiet"])
+    assert rc == 0
+    return out
+
+
+def test_quick_study_improves_the_training_objective(quick):
+    cfg = op.load_config(op.QUICK_CONFIG)
+    cells = op.read_cells(quick)
+    assert len(cells) == len(cfg.materials) + 1  # one budget, one a_s: all-material + leave-one-out
+    for c in cells.values():
+        assert c["feasible"]
+        assert c["train_end"] <= c["train_start"]  # never worse than the start on its training set
+        e = np.asarray(c["elevations"])
+        assert e[0] == 0 and e[-1] == cfg.theta_max and np.all(np.diff(e) >= cfg.min_gap - cfg.resolution)
+        if c["left_out"]:
+            assert 0 < c["test_mre"] < 100 and 0 < c["test_start_mre"] < 100
+    run = json.loads((quick / op.RUN).read_text())
+    assert run["fingerprint"] == cfg.fingerprint() and run["commit"] and run["command"][:3] == [
+        "python", "-m", "slicejax.study"]
+    for name in ("results.md", "table1.csv", "summary.json", "mre_vs_n.png", "elevations.png"):
+        assert (quick / name).is_file(), name
+    assert "gain %" in (quick / "results.md").read_text()
+
+
+def test_optimised_table_is_accepted_by_simulate_and_plan(quick, tmp_path, capsys):
+    from slicejax.io.tables import table_placement
+
+    table = quick / "table1.csv"
+    cells = op.read_cells(quick)
+    allc = next(c for c in cells.values() if not c["left_out"])
+    pl, _ = table_placement(888, table)
+    assert list(pl.elevations) == allc["elevations"] and pl.a_s == allc["a_s"]
+    rc = cli_main(["simulate", "--material", "kurt-wood", "--n", "888", "--table", str(table), "--theta-step", "10",
+                   "--phi-step", "30", "--json", "--out", str(tmp_path / "run.h5")])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    d = json.loads(out)
+    assert d["elevations"] == allc["elevations"] and 0 < d["mre_percent"] < 100
+    rc = cli_main(["plan", "--n", "888", "--table", str(table), "--no-estimate", "--out", str(tmp_path / "p.json"),
+                   "--json"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+
+
+def test_resume_computes_nothing(quick, capsys):
+    before = (quick / op.CELLS).read_text()
+    rc = main(["optimise", "--quick", "--out", str(quick), "--quiet", "--json"])
+    out, _ = capsys.readouterr()
+    assert rc == 0
+    d = json.loads(out)
+    assert d["computed"] == 0 and d["cells"] == 3
+    assert (quick / op.CELLS).read_text() == before
+
+
+def test_another_configuration_is_refused(quick, tmp_path, capsys):
+    cfg = tmp_path / "other.toml"
+    cfg.write_text(op.QUICK_CONFIG.read_text().replace("steps = 3", "steps = 4"))
+    rc = main(["optimise", "--config", str(cfg), "--out", str(quick), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "another configuration" in err and len(err.splitlines()) == 1
+
+
+def _git(folder, *args):
+    subprocess.run(["git", *args], cwd=folder, check=True, capture_output=True,
+                   env={"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+                        "GIT_COMMITTER_EMAIL": "t@t", "HOME": str(folder), "PATH": "/usr/bin:/bin"})
+
+
+def test_checked_in_results_are_not_rewritten_unless_asked(quick, tmp_path, capsys):
+    repo = tmp_path / "repo"
+    out = repo / "studies" / "optimise"
+    out.mkdir(parents=True)
+    for name in (op.CELLS, op.RUN):
+        (out / name).write_bytes((quick / name).read_bytes())
+    _git(repo, "init", "-q")
+    _git(repo, "add", ".")
+    _git(repo, "commit", "-qm", "results")
+    rc = main(["optimise", "--quick", "--out", str(out), "--report-only"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert "checked-in" in err and "--update-checked-in" in err
+    assert sorted(p.name for p in out.iterdir()) == [op.CELLS, op.RUN]  # nothing written
+    rc = main(["optimise", "--quick", "--out", str(out), "--report-only", "--update-checked-in", "--quiet"])
+    assert rc == 0 and (out / "table1.csv").read_text() == (quick / "table1.csv").read_text()
+
+
+def test_default_output_folder_is_guarded():
+    """Without --out the guard looks at studies/optimise (the integrator's checked-in folder)."""
+    from slicejax.cli.study import _output_folder, build_parser
+
+    args = build_parser().parse_args(["optimise"])
+    assert _output_folder(args)[0].as_posix() == op.DEFAULT_OUT
+    args = build_parser().parse_args(["optimise", "--quick"])
+    assert _output_folder(args)[0].as_posix() == op.QUICK_OUT
+
+
+def test_elevations_stay_increasing_under_any_logits():
+    import jax.numpy as jnp
+
+    from slicejax.optimise import interior_from_logits, logits_from_interior
+
+    x = interior_from_logits(jnp.array([5.0, -3.0, 0.0, 40.0]), 80.0, 2.0)
+    e = np.concatenate([[0], np.asarray(x), [80]])
+    assert np.all(np.diff(e) >= 2.0 - 1e-5)
+    x0 = jnp.array([14.0, 36.0, 60.0])
+    np.testing.assert_allclose(interior_from_logits(logits_from_interior(x0, 80.0, 2.0), 80.0, 2.0), x0, rtol=1e-6)
