@@ -454,12 +454,13 @@ def _figures(cfg: OptimiseConfig, rows, out: Path) -> None:
         c = ramp(i, len(rows))
         ax.plot(r["elevations"], [i] * len(r["elevations"]), "o-", color=c, lw=1.6,
                 label=f"n = {r['budget']} (a_s {r['opt_a_s']:g}°)")
-        ax.plot(r["start_elevations"], [i - 0.2] * len(r["start_elevations"]), "|", color=c, ms=8)
+        ax.plot(r["start_elevations"], [i] * len(r["start_elevations"]), "|", color="0.35", ms=16, mew=1.5)
     ax.set_xlabel("elevation (degrees)")
     ax.set_yticks(range(len(rows)), [str(r["budget"]) for r in rows])
     ax.set_ylabel("budget n")
+    ax.set_ylim(-0.6, len(rows) - 0.4)
     ax.set_xlim(0, cfg.theta_max)
-    ax.set_title("optimised elevations (dots) and Table 1's (ticks)")
+    ax.set_title("optimised elevations (dots) and Table 1's (grey ticks)")
     fig.savefig(out / "elevations.png")
 
 
