@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from slicejax.cli import main as cli_main
-from slicejax.study import optimise as op
 from slicejax.cli.study import main
+from slicejax.study import optimise as op
 
 
 @pytest.fixture(scope="module")

@@ -278,7 +278,7 @@ def run_cell(ctx: _Context, budget: int, a_s: float, left_out: str, note=lambda 
     rec = {"key": _cell_key(budget, a_s, left_out), "budget": budget, "a_s": a_s, "left_out": left_out,
            "table_a_s": float(row.a_s), "start_elevations": start}
     train = [m for m in cfg.materials if m != left_out]
-    elev, rounds, best = np.asarray(start), [], None
+    elev, rounds, best, steps = np.asarray(start), [], None, 0
     try:
         for r in range(cfg.rounds + 1):
             pl = _placement(cfg, elev, a_s)
