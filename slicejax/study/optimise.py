@@ -295,7 +295,11 @@ def run_cell(ctx: _Context, budget: int, a_s: float, left_out: str, note=lambda 
                 break
             x, steps = minimise_elevations(fs, x0, cfg.theta_max, min_gap=cfg.min_gap, max_steps=cfg.steps,
                                              rtol=cfg.rtol, atol=cfg.atol, solver=cfg.solver)
-            x = np.round(np.asarray(x, np.float64) / cfg.resolution) * cfg.resolution
+            x = np.asarray(x, np.float64)
+            if not np.all(np.isfinite(x)):
+                break  # the solver left the objective's domain: keep the best round so far
+            # the nearest double to the decimal, so a table's text reads back the same elevations
+            x = np.round(np.round(x / cfg.resolution) * cfg.resolution, 10)
             elev = np.concatenate([[start[0]], x, [start[-1]]])
             if np.any(np.diff(elev) <= 0) or np.allclose(elev, rounds[-1]["elevations"]):
                 break  # converged at this resolution (or rounding merged two elevations)
@@ -340,16 +344,17 @@ def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = 
         if old.get("fingerprint") != cfg.fingerprint():
             raise OptimiseConfigError(f"{out}: holds cells of another configuration ({old.get('name')}); "
                                       "pass --restart to discard them, or give another --out")
+    commit = git_commit()
     run_file.write_text(json.dumps({"name": cfg.name, "fingerprint": cfg.fingerprint(), "config": cfg.to_dict(),
                                     "command": ["python", "-m", "slicejax.study", *(argv or [])],
-                                    "commit": git_commit()}, indent=1) + "\n", encoding="utf-8")
+                                    "commit": commit}, indent=1) + "\n", encoding="utf-8")
     done = read_cells(out)
     todo = [c for c in _cells(cfg) if _cell_key(*c) not in done]
     ctx = _Context(cfg) if todo else None
     computed = 0
     with progress(f"optimise {cfg.name}", len(todo), unit="cells", quiet=quiet) as bar:
         for b, a, m in todo:
-            rec = run_cell(ctx, b, a, m, note=bar.note)
+            rec = {**run_cell(ctx, b, a, m, note=bar.note), "commit": commit}
             with open(cells_file, "a", encoding="utf-8") as f:
                 f.write(json.dumps(rec) + "\n")
             computed += 1
