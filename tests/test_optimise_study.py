@@ -121,3 +121,20 @@ def test_elevations_stay_increasing_under_any_logits():
     assert np.all(np.diff(e) >= 2.0 - 1e-5)
     x0 = jnp.array([14.0, 36.0, 60.0])
     np.testing.assert_allclose(interior_from_logits(logits_from_interior(x0, 80.0, 2.0), 80.0, 2.0), x0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("solver", ["bfgs", "nonlinear-cg"])
+def test_minimiser_finds_the_optimum_of_a_smooth_objective(solver):
+    """Two 'materials' whose MREs are smallest at the same increasing elevations."""
+    import jax.numpy as jnp
+
+    from slicejax.optimise import minimise_elevations
+
+    target = jnp.array([10.0, 35.0, 62.0])
+    fs = [lambda x, s=s: 5.0 + s * jnp.sum((x - target) ** 2) for s in (0.1, 0.3)]
+    x, steps = minimise_elevations(fs, jnp.array([20.0, 40.0, 60.0]), 80.0, min_gap=2.0, max_steps=200,
+                                   solver=solver)
+    np.testing.assert_allclose(np.asarray(x), np.asarray(target), atol=0.05)
+    assert 0 < steps <= 200
+    with pytest.raises(ValueError, match="solver"):
+        minimise_elevations(fs, target, 80.0, solver="adam")
