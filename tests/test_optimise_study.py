@@ -138,3 +138,21 @@ def test_minimiser_finds_the_optimum_of_a_smooth_objective(solver):
     assert 0 < steps <= 200
     with pytest.raises(ValueError, match="solver"):
         minimise_elevations(fs, target, 80.0, solver="adam")
+
+
+def test_a_cell_cut_off_while_written_is_computed_again(quick, tmp_path, monkeypatch):
+    lines = (quick / op.CELLS).read_text().splitlines()
+    (tmp_path / op.CELLS).write_text("\n".join(lines[:-1]) + "\n" + lines[-1][:40])
+    (tmp_path / op.RUN).write_bytes((quick / op.RUN).read_bytes())
+    assert op.read_cells(tmp_path).keys() == op.read_cells(quick).keys() - {json.loads(lines[-1])["key"]}
+    todo = []
+
+    def fake_cell(ctx, b, a, m, note=None):
+        todo.append((b, a, m))
+        return json.loads(lines[-1])
+
+    monkeypatch.setattr(op, "run_cell", fake_cell)
+    assert op.run_study(op.load_config(op.QUICK_CONFIG), tmp_path, quiet=True)["computed"] == 1
+    assert todo == [(888, 180.0, "kurt-wood")]  # only the cut-off cell
+    assert [json.loads(x)["key"] for x in (tmp_path / op.CELLS).read_text().splitlines()] == [
+        json.loads(x)["key"] for x in lines]

@@ -321,10 +321,15 @@ def read_cells(out) -> dict[str, dict]:
     if not p.is_file():
         return {}
     cells = {}
-    for line in p.read_text(encoding="utf-8").splitlines():
-        if line.strip():
+    lines = [x for x in p.read_text(encoding="utf-8").splitlines() if x.strip()]
+    for i, line in enumerate(lines):
+        try:
             c = json.loads(line)
-            cells[c["key"]] = c
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                break  # a run stopped while writing its last cell: that cell is computed again
+            raise OptimiseConfigError(f"{p}: line {i + 1} is not a cell record") from None
+        cells[c["key"]] = c
     return cells
 
 
@@ -349,6 +354,10 @@ def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = 
                                     "command": ["python", "-m", "slicejax.study", *(argv or [])],
                                     "commit": commit}, indent=1) + "\n", encoding="utf-8")
     done = read_cells(out)
+    if cells_file.is_file():
+        text = cells_file.read_text(encoding="utf-8")
+        if text and not text.endswith("\n"):  # drop a record cut off while written
+            cells_file.write_text(text[: text.rfind("\n") + 1], encoding="utf-8")
     todo = [c for c in _cells(cfg) if _cell_key(*c) not in done]
     ctx = _Context(cfg) if todo else None
     computed = 0
