@@ -1,0 +1,112 @@
+"""First-order noise propagation through the slices reconstruction (issue 17; docs/uncertainty.md).
+
+Each measured value v_kc (sample k, channel c) carries independent Gaussian noise of standard
+deviation sigma_kc = sqrt((rel * v_kc)**2 + floor**2). The reconstruction at a grid point p is a
+function out_pc(v); to first order its variance is
+
+    var(out_pc) = sum_k (d out_pc / d v_kc)**2 sigma_kc**2
+
+(channels do not mix: the interpolation and the value transform act per channel). The
+Jacobian columns are computed exactly by forward mode, a chunk of samples at a time (one
+``jvp`` per sample, vmapped), each column scaled by its sigma, squared and summed inside one
+jitted loop so that the dense Jacobian is never held. Held fixed (no gradient): the measured
+mask, every index the reconstruction picks and the value transform's offset (the sampler fixed
+it from the first batch). With ``interp = "linear"`` and no transform the reconstruction is
+linear in the values and the result is the exact variance of the Gaussian output.
+
+Pure JAX; no I/O.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from slicejax.defaults import DEFAULT_INTERP
+from slicejax.reconstruct.ongrid import ReconGeometry
+from slicejax.reconstruct.ongrid import reconstruct_grid as _grid_kernel
+from slicejax.transform import ValueTransform
+
+__all__ = ["noise_sigma", "propagated_std_grid", "propagated_std_points", "DEFAULT_CHUNK"]
+
+DEFAULT_CHUNK = 8  # samples per vmapped jvp: memory is chunk x the grid's size x 4 bytes
+
+
+def noise_sigma(values, rel: float, floor: float = 0.0):
+    """Per-value noise standard deviation (N, 3): sqrt((rel v)**2 + floor**2), in 1/sr."""
+    v = jnp.asarray(values)
+    return jnp.sqrt((rel * v) ** 2 + jnp.asarray(floor, v.dtype) ** 2)
+
+
+def _accumulate(fn, base, ids, sigma, chunk: int):
+    """sum_k (J e_k sigma_k)**2 of ``fn(base with values[ids] replaced)``, chunk samples at a time."""
+    n = ids.shape[0]
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+    sig = jnp.concatenate([sigma, jnp.zeros((pad, 3), sigma.dtype)])  # padded columns add 0
+    vals = base[ids]
+
+    def g(v):
+        return fn(base.at[ids].set(v))
+
+    out0 = jax.eval_shape(g, vals)
+
+    def one(k):
+        t = jnp.zeros_like(vals).at[jnp.minimum(k, n - 1)].set(sig[k])
+        return jax.jvp(g, (vals,), (t,))[1]
+
+    def body(acc, start):
+        cols = jax.vmap(one)(start + jnp.arange(chunk))
+        return acc + jnp.sum(cols.astype(jnp.float32) ** 2, axis=0), None
+
+    acc0 = jnp.zeros(out0.shape, jnp.float32)
+    acc, _ = jax.lax.scan(body, acc0, jnp.arange(n_chunks) * chunk)
+    return jnp.sqrt(acc)
+
+
+@partial(jax.jit, static_argnames=("interp", "chunk"))
+def _std_grid(rg, measured, values, ids, sigma, interp, transform, chunk):
+    return _accumulate(lambda v: _grid_kernel(rg, measured, v, interp, transform), values, ids, sigma, chunk)
+
+
+def propagated_std_grid(rg: ReconGeometry, measured, values, rel: float, floor: float = 0.0,
+                        interp: str = DEFAULT_INTERP, transform: ValueTransform | None = None,
+                        chunk: int = DEFAULT_CHUNK):
+    """Standard deviation of the dense reconstruction (float32, [theta_i, theta_v, phi_i,
+    phi_v, 3], 1/sr) under relative noise ``rel`` (and absolute ``floor``, 1/sr) on every
+    measured value, by first-order propagation (module docstring).
+
+    Args:
+        rg: the placement's geometry on the grid (:func:`slicejax.reconstruct.recon_geometry`).
+        measured, values: the sampler state's mask (U,) and values (U, 3).
+        rel, floor: the noise model, sigma = sqrt((rel v)**2 + floor**2).
+        interp, transform: as :func:`slicejax.reconstruct.reconstruct_grid`.
+        chunk: samples per vmapped forward pass (cost: n_measured / chunk passes).
+    """
+    m = np.asarray(measured)
+    ids = jnp.asarray(np.flatnonzero(m), jnp.int32)
+    values = jnp.asarray(values)
+    sigma = noise_sigma(values[ids], rel, floor)
+    return _std_grid(rg, jnp.asarray(m), values, ids, sigma, interp, transform, int(chunk))
+
+
+@partial(jax.jit, static_argnames=("interp", "chunk"))
+def _std_points(pg, measured, values, ids, sigma, interp, transform, chunk):
+    from slicejax.reconstruct.pointwise import reconstruct_at
+
+    return _accumulate(lambda v: reconstruct_at(pg, measured, v, interp, transform), values, ids, sigma, chunk)
+
+
+def propagated_std_points(pg, measured, values, rel: float, floor: float = 0.0,
+                          interp: str = DEFAULT_INTERP, transform: ValueTransform | None = None,
+                          chunk: int = 64):
+    """As :func:`propagated_std_grid` at the query points of a
+    :func:`slicejax.reconstruct.pointwise.point_geometry`: (Q, 3)."""
+    m = np.asarray(measured)
+    ids = jnp.asarray(np.flatnonzero(m), jnp.int32)
+    values = jnp.asarray(values)
+    sigma = noise_sigma(values[ids], rel, floor)
+    return _std_points(pg, jnp.asarray(m), values, ids, sigma, interp, transform, int(chunk))

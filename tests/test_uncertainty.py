@@ -1,0 +1,77 @@
+"""First-order noise propagation (slicejax.uncertainty) against Monte Carlo, and the
+material sensitivity of the MRE (slicejax.sensitivity)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from slicejax import pipeline, uncertainty
+from slicejax.grid import Grid
+from slicejax.io.sources import resolve
+from slicejax.slices import Placement
+from slicejax.transform import TransformSpec
+
+PLACEMENT = Placement(20, 60)
+GRID = Grid(10, 15)  # a_s / phi_step = 4: the cell layout
+REL = 0.05
+R = 200
+
+
+@pytest.fixture(scope="module")
+def acquisition():
+    n = pipeline.structure_for(PLACEMENT).n0 + 300
+    spec = TransformSpec("log")
+    state = pipeline.simulate(resolve("kurt-purple-satin").brdf, n, PLACEMENT, transform=spec)
+    return state, pipeline.value_transform(spec, state)
+
+
+def _monte_carlo(rg, measured, values, interp, tf, seed=0):
+    ids = np.flatnonzero(np.asarray(measured))
+    v0 = jnp.asarray(values)
+    rec = jax.jit(lambda v: pipeline.rec.reconstruct_grid(rg, measured, v, interp, tf))
+    keys = jax.random.split(jax.random.PRNGKey(seed), R)
+    s1 = s2 = 0.0
+    mean = np.asarray(rec(v0), np.float64)
+    for k in keys:
+        e = jax.random.normal(k, (len(ids), 3), v0.dtype)
+        v = v0.at[ids].multiply(1.0 + REL * e)
+        d = np.asarray(rec(v), np.float64) - mean  # centred on the noiseless value: first-order mean
+        s1 = s1 + d
+        s2 = s2 + d * d
+    return np.sqrt(s2 / R - (s1 / R) ** 2)
+
+
+# share of points within 15 % of Monte Carlo: PCHIP's slope limiter is not smooth where a
+# slope changes sign (noise there flips it), so first order overestimates some of its points
+@pytest.mark.parametrize("interp,transformed,within", [("linear", False, 1.0), ("linear", True, 0.95),
+                                                        ("pchip", True, 0.75)])
+def test_propagated_std_matches_monte_carlo(acquisition, interp, transformed, within):
+    state, tf = acquisition
+    tf = tf if transformed else None
+    rg = pipeline.recon_geometry(PLACEMENT, GRID)
+    std = np.asarray(uncertainty.propagated_std_grid(rg, state.measured, state.values, REL, interp=interp,
+                                                     transform=tf))
+    assert std.shape == GRID.shape and std.dtype == np.float32 and np.all(np.isfinite(std))
+    mc = _monte_carlo(rg, state.measured, state.values, interp, tf)
+    ok = std > 1e-6 * std.max()
+    rel = np.abs(mc[ok] / std[ok] - 1.0)
+    corr = np.corrcoef(mc[ok], std[ok])[0, 1]
+    mc_err = 1.0 / np.sqrt(2 * R)  # relative standard error of an empirical std
+    if not transformed:  # linear in the values: the propagated std is the exact one
+        assert np.quantile(rel, 0.99) < 4.5 * mc_err
+        assert corr > 0.99
+    else:
+        assert np.mean(rel < 0.15) > within
+        assert np.median(rel) < 0.1
+        assert corr > 0.98
+
+
+def test_floor_and_zero_noise(acquisition):
+    state, _ = acquisition
+    rg = pipeline.recon_geometry(PLACEMENT, GRID)
+    zero = np.asarray(uncertainty.propagated_std_grid(rg, state.measured, state.values, 0.0, interp="linear"))
+    assert np.all(zero == 0)
+    a = np.asarray(uncertainty.propagated_std_grid(rg, state.measured, state.values, 0.0, 1e-3, interp="linear"))
+    b = np.asarray(uncertainty.propagated_std_grid(rg, state.measured, state.values, 0.0, 2e-3, interp="linear"))
+    np.testing.assert_allclose(b, 2 * a, rtol=1e-5, atol=1e-12)  # linear: std scales with sigma
