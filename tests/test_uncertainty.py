@@ -75,3 +75,28 @@ def test_floor_and_zero_noise(acquisition):
     a = np.asarray(uncertainty.propagated_std_grid(rg, state.measured, state.values, 0.0, 1e-3, interp="linear"))
     b = np.asarray(uncertainty.propagated_std_grid(rg, state.measured, state.values, 0.0, 2e-3, interp="linear"))
     np.testing.assert_allclose(b, 2 * a, rtol=1e-5, atol=1e-12)  # linear: std scales with sigma
+
+
+def test_cli_reconstruct_writes_std(tmp_path):
+    import h5py
+
+    from slicejax.cli.main import main
+    from slicejax.io.runs import read_brdf
+
+    run, out = tmp_path / "run.h5", tmp_path / "brdf.h5"
+    n = str(pipeline.structure_for(PLACEMENT).n0 + 50)
+    assert main(["simulate", "--material", "kurt-purple-satin", "--n", n, "--e-s", "20", "--a-s", "60",
+                 "--interp", "linear", "--out", str(run), "--no-mre"]) == 0
+    grid = ["--theta-step", "20", "--phi-step", "30"]
+    assert main(["reconstruct", str(run), "--out", str(out), "--noise-sigma", "0.05", *grid]) == 0
+    brdf, g, attrs = read_brdf(out)  # the /brdf reader is unchanged by /std
+    with h5py.File(out) as f:
+        std = f["std"][...]
+        assert f["std"].attrs["units"] == "1/sr"
+    assert std.shape == brdf.shape and std.dtype == np.float32
+    assert np.all(std >= 0) and np.median(std / np.maximum(brdf, 1e-9)) < 0.05
+    assert attrs["noise"]["rel"] == 0.05
+    assert main(["reconstruct", str(run), "--out", str(tmp_path / "b2.h5"), *grid]) == 0
+    with h5py.File(tmp_path / "b2.h5") as f:
+        assert "std" not in f and "noise" not in f.attrs
+    assert main(["reconstruct", str(run), "--out", str(tmp_path / "b3.h5"), "--noise-sigma", "-1", *grid]) != 0

@@ -395,15 +395,38 @@ def cmd_reconstruct(args) -> int:
 
     with timed("  reconstructing on the grid"):
         brdf = rec.on_grid(grid)
+    std, noise = _noise_std(args, rec, grid)
     record = _transform_record(spec, tf)
     ref = file_ref(args.run, args.out)
     write_brdf(args.out, brdf, grid, {"run": ref["path"], "run_sha256": ref["sha256"], "interp": interp,
                                       "transform": record, "placement": placement.to_dict(),
-                                      "source": run.attrs.get("source", ""), "command": command_line()})
+                                      "source": run.attrs.get("source", ""), "command": command_line(),
+                                      **({"noise": noise} if noise else {})}, std=std)
     out = {"path": str(args.out), "shape": list(brdf.shape), "interp": interp, "transform": record,
            "seconds": time.perf_counter() - t0}
     _emit(args, out, f"wrote {args.out} {brdf.shape} ({out['seconds']:.1f} s)")
     return 0
+
+
+def _noise_std(args, rec, grid):
+    """(/std, its noise record) under ``--noise-sigma``/``--noise-floor``, else (None, None)."""
+    rel, floor = getattr(args, "noise_sigma", None), getattr(args, "noise_floor", None)
+    if rel is None and floor is None:
+        return None, None
+    rel, floor = float(rel or 0.0), float(floor or 0.0)
+    for name, v in (("--noise-sigma", rel), ("--noise-floor", floor)):
+        if not (np.isfinite(v) and v >= 0):
+            raise UserError(f"{name} {v:g} must be a finite number >= 0")
+    from slicejax import pipeline, uncertainty
+    from slicejax.io.progress import step as timed
+
+    n = int(np.asarray(rec.measured).sum())
+    with timed(f"  propagating noise through {n} samples"):
+        rg = pipeline.recon_geometry(rec.placement, grid)
+        std = np.asarray(uncertainty.propagated_std_grid(rg, rec.measured, rec.values, rel, floor, rec.interp,
+                                                         rec.transform), np.float32)
+    return std, {"model": "independent gaussian, sigma = sqrt((rel * value)^2 + floor^2)", "rel": rel,
+                 "floor": floor, "method": "first-order propagation (exact Jacobian)"}
 
 
 def run_slices(args, run):
@@ -587,6 +610,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--interp", choices=INTERPOLATIONS,
                    help=f"interpolation along slices (default: the run's, else {DEFAULT_INTERP})")
     add_transform_options(p, default=False)
+    p.add_argument("--noise-sigma", type=float, metavar="S",
+                   help="also write /std: the per-point standard deviation of the reconstruction under "
+                   "independent relative Gaussian noise sigma_k = S x value_k on each measured value "
+                   "(first-order propagation, docs/uncertainty.md; costs about n_samples / 8 grid "
+                   "reconstructions: use coarser --theta-step/--phi-step)")
+    p.add_argument("--noise-floor", type=float, metavar="A",
+                   help="with --noise-sigma: an absolute noise term A in 1/sr, sigma_k = "
+                   "sqrt((S value_k)^2 + A^2) (default 0)")
     _add_grid(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reconstruct)

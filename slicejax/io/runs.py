@@ -333,10 +333,13 @@ def read_run(path) -> Run:
 BRDF_STORAGE = {"compression": None, "shuffle": False}
 
 
-def write_brdf(path, brdf: np.ndarray, grid: Grid, attrs: dict) -> Path:
-    """Write a dense BRDF atomically, with dimension scales (netCDF-readable)."""
+def write_brdf(path, brdf: np.ndarray, grid: Grid, attrs: dict, std: np.ndarray | None = None) -> Path:
+    """Write a dense BRDF atomically, with dimension scales (netCDF-readable); ``std``, the
+    reconstruction's propagated standard deviation on the same grid, goes to /std."""
     if brdf.shape != grid.shape:
         raise ValueError(f"brdf shape {brdf.shape} does not match the grid {grid.shape}")
+    if std is not None and std.shape != grid.shape:
+        raise ValueError(f"std shape {std.shape} does not match the grid {grid.shape}")
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             ds = f.create_dataset("brdf", data=np.asarray(brdf, np.float32), chunks=(1, 1) + grid.shape[2:],
@@ -352,6 +355,12 @@ def write_brdf(path, brdf: np.ndarray, grid: Grid, attrs: dict) -> Path:
             scales["channel"] = _scale(f, "channel", np.array(CHANNELS, dtype=object), None,
                                        "RGB channel (linear sRGB primaries)")
             _attach(ds, BRDF_DIMS, scales)
+            if std is not None:  # readers of /brdf ignore it: older readers still read the file
+                sd = f.create_dataset("std", data=np.asarray(std, np.float32), chunks=(1, 1) + grid.shape[2:],
+                                      **BRDF_STORAGE)
+                sd.attrs["units"] = "1/sr"
+                sd.attrs["long_name"] = "standard deviation of the BRDF value under measurement noise, first order"
+                _attach(sd, BRDF_DIMS, scales)
             for name, axis in (("axes/theta", grid.theta), ("axes/phi", grid.phi)):
                 f.create_dataset(name, data=axis).attrs["units"] = "degree"
             _attrs_out(f, {"format": BRDF_FORMAT, "format_version": FORMAT_VERSION,
