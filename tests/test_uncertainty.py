@@ -100,3 +100,28 @@ def test_cli_reconstruct_writes_std(tmp_path):
     with h5py.File(tmp_path / "b2.h5") as f:
         assert "std" not in f and "noise" not in f.attrs
     assert main(["reconstruct", str(run), "--out", str(tmp_path / "b3.h5"), "--noise-sigma", "-1", *grid]) != 0
+
+
+def test_mre_gradient_matches_finite_differences():
+    import equinox as eqx
+
+    from slicejax import sensitivity
+    from slicejax.grid import subset_points
+
+    st = pipeline.structure_for(PLACEMENT)
+    model = resolve("kurt-purple-satin").brdf
+    spec = TransformSpec("log")
+    state = pipeline.simulate(model, st.n0 + 300, PLACEMENT, transform=spec)
+    tf = pipeline.value_transform(spec, state)
+    q = subset_points(GRID, 3000, 1)
+    mre, g = sensitivity.mre_gradient(model, st, state.measured, q, "linear", tf)
+    f = eqx.filter_jit(sensitivity.mre_objective(st, state.measured, q, "linear", tf))
+    assert mre == pytest.approx(float(f(model)), rel=1e-5)
+    el = sensitivity.normalised(model, g, mre)
+    assert set(el) == set(type(model).SCHEMA.params) and all(np.isfinite(v) for v in el.values())
+    h = 1e-2
+    for name in ("kd", "mx"):
+        x = getattr(model, name)
+        up, down = (eqx.tree_at(lambda b: getattr(b, name), model, x * (1 + s * h)) for s in (1, -1))
+        fd = (float(f(up)) - float(f(down))) / (2 * h) / mre
+        assert el[name] == pytest.approx(fd, rel=0.1, abs=0.02)
