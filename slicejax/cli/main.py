@@ -421,6 +421,9 @@ def _noise_std(args, rec, grid):
     from slicejax.io.progress import step as timed
 
     n = int(np.asarray(rec.measured).sum())
+    if n * grid.size > 1e11:  # about 50 ns per value and sample on a small CPU: hours
+        _log(f"  --noise-sigma costs about {n} passes over {grid.size:.3g} values; coarser "
+             "--theta-step/--phi-step make it minutes (docs/uncertainty.md)")
     with timed(f"  propagating noise through {n} samples"):
         rg = pipeline.recon_geometry(rec.placement, grid)
         std = np.asarray(uncertainty.propagated_std_grid(rg, rec.measured, rec.values, rel, floor, rec.interp,
