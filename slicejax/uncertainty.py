@@ -30,7 +30,8 @@ from slicejax.reconstruct.ongrid import ReconGeometry
 from slicejax.reconstruct.ongrid import reconstruct_grid as _grid_kernel
 from slicejax.transform import ValueTransform
 
-__all__ = ["noise_sigma", "propagated_std_grid", "propagated_std_points", "DEFAULT_CHUNK"]
+__all__ = ["noise_sigma", "propagated_std_grid", "propagated_std_grid_coloured", "propagated_std_points",
+           "DEFAULT_CHUNK"]
 
 DEFAULT_CHUNK = 8  # samples per vmapped jvp: memory is chunk x the grid's size x 4 bytes
 
@@ -110,3 +111,71 @@ def propagated_std_points(pg, measured, values, rel: float, floor: float = 0.0,
     values = jnp.asarray(values)
     sigma = noise_sigma(values[ids], rel, floor)
     return _std_points(pg, jnp.asarray(m), values, ids, sigma, interp, transform, int(chunk))
+
+
+@partial(jax.jit, static_argnames=("interp",))
+def _grid_jvp_batch(rg, measured, values, ids, tangents, interp, transform):
+    """Forward derivatives (B, grid) of the grid reconstruction along tangents (B, N, 3) of the measured values."""
+    vals = values[ids]
+
+    def g(v):
+        return _grid_kernel(rg, measured, values.at[ids].set(v), interp, transform)
+
+    return jax.vmap(lambda t: jax.jvp(g, (vals,), (t,))[1])(tangents)
+
+
+def propagated_std_grid_coloured(rg: ReconGeometry, measured, values, rel: float, floor: float = 0.0,
+                                 interp: str = DEFAULT_INTERP, transform: ValueTransform | None = None,
+                                 group: int = 32, seed: int = 0):
+    """As :func:`propagated_std_grid`, by compressed columns: random groups of ``group``
+    samples share one forward pass, accepted where their influence regions do not overlap
+    (then the pass holds each point's single nonzero column) and split in halves otherwise.
+    Overlap is detected by a second pass with the j-th member's tangent scaled by 2**j:
+    without overlap each point of it is its first pass times an exact power of two (scaling
+    by 2**j is exact in floating point), with overlap almost never. Tested equal to the direct
+    columns with linear interpolation; with PCHIP and the log transform 0.2 % of the points
+    differ (tests/test_uncertainty.py), so the CLI uses :func:`propagated_std_grid`."""
+    if not 1 <= group <= 32:
+        raise ValueError(f"group = {group} must be in 1..32 (the check scales tangents by up to 2**(group - 1))")
+    m = np.asarray(measured)
+    ids_np = np.flatnonzero(m)
+    ids = jnp.asarray(ids_np, jnp.int32)
+    values = jnp.asarray(values)
+    sigma = np.asarray(noise_sigma(values[ids], rel, floor))
+    n = len(ids_np)
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(n)
+    todo = [order[i:i + group] for i in range(0, n, group)]
+    acc = None
+    mask = jnp.asarray(m)
+    per_call = max(1, min(4, (1 << 28) // (8 * int(np.prod(rg_shape(rg))))))  # <= 256 MB of passes
+    while todo:
+        batch, todo = todo[:per_call], todo[per_call:]
+        t = np.zeros((2 * len(batch), n, 3), np.float32)
+        for b, members in enumerate(batch):
+            t[2 * b, members] = sigma[members]
+            t[2 * b + 1, members] = sigma[members] * np.exp2(np.arange(len(members)))[:, None]
+        y = np.asarray(_grid_jvp_batch(rg, mask, values, ids, jnp.asarray(t, values.dtype), interp, transform),
+                       np.float32)
+        for b, members in enumerate(batch):
+            a = y[2 * b]
+            if len(members) == 1 or _single_columns(a, y[2 * b + 1]):
+                acc = a * a if acc is None else acc + a * a
+            else:
+                h = len(members) // 2
+                todo += [members[:h], members[h:]]
+    return np.sqrt(acc) if acc is not None else np.zeros(rg_shape(rg), np.float32)
+
+
+def _single_columns(y1: np.ndarray, y2: np.ndarray) -> bool:
+    """Whether every point of ``y2`` is ``y1`` times an exact power of two (zero where it is zero)."""
+    nz = y1 != 0
+    if np.any(y2[~nz] != 0):
+        return False
+    mant, _ = np.frexp(y2[nz] / y1[nz])
+    return bool(np.all(mant == 0.5))
+
+
+def rg_shape(rg: ReconGeometry) -> tuple:
+    G, N = rg.slices.theta.shape[0], rg.slices.n_phi
+    return (G, G, N, N, 3)
