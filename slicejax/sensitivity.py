@@ -106,9 +106,13 @@ def figure(sens: dict, mres: dict | None = None):
     ax = fig.add_subplot()
     w = 0.8 / max(len(names), 1)
     x = np.arange(len(params))
+    import matplotlib
+
+    colours = matplotlib.colormaps["tab20"]  # distinct colours for up to 20 materials
     for k, name in enumerate(names):
         label = name if mres is None else f"{name} ({mres[name]:.2f} %)"
-        ax.bar(x + (k - (len(names) - 1) / 2) * w, [sens[name][p] for p in params], w, label=label)
+        ax.bar(x + (k - (len(names) - 1) / 2) * w, [sens[name][p] for p in params], w, label=label,
+               color=colours(k % 20))
     ax.axhline(0.0, color="k", lw=0.6)
     ax.set_xticks(x, params)
     ax.set_ylabel("elasticity of the MRE, (theta / MRE) dMRE/dtheta")

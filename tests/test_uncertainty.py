@@ -139,3 +139,11 @@ def test_mre_gradient_matches_finite_differences():
         up, down = (eqx.tree_at(lambda b: getattr(b, name), model, x * (1 + s * h)) for s in (1, -1))
         fd = (float(f(up)) - float(f(down))) / (2 * h) / mre
         assert el[name] == pytest.approx(fd, rel=0.1, abs=0.02)
+
+
+def test_sensitivity_figure():
+    from slicejax import sensitivity
+
+    sens = {"a": {"kd": -0.3, "mx": 1.0}, "b": {"kd": 0.1, "mx": -0.5}}
+    fig = sensitivity.figure(sens, {"a": 1.0, "b": 2.0})
+    assert len(fig.axes[0].patches) == 4
