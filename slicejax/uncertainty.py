@@ -133,8 +133,9 @@ def propagated_std_grid_coloured(rg: ReconGeometry, measured, values, rel: float
     Overlap is detected by a second pass with the j-th member's tangent scaled by 2**j:
     without overlap each point of it is its first pass times an exact power of two (scaling
     by 2**j is exact in floating point), with overlap almost never. Tested equal to the direct
-    columns with linear interpolation; with PCHIP and the log transform 0.2 % of the points
-    differ (tests/test_uncertainty.py), so the CLI uses :func:`propagated_std_grid`."""
+    columns with linear interpolation; with PCHIP 0.2 % of the points differ, on flat stretches
+    where PCHIP's slope limiter sits at a kink and the two programs' rounding picks different
+    one-sided derivatives (the CLI uses :func:`propagated_std_grid`)."""
     if not 1 <= group <= 32:
         raise ValueError(f"group = {group} must be in 1..32 (the check scales tangents by up to 2**(group - 1))")
     m = np.asarray(measured)

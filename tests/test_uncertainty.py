@@ -67,8 +67,8 @@ def test_propagated_std_matches_monte_carlo(acquisition, interp, transformed, wi
         assert corr > 0.98
 
 
-# PCHIP with the log transform: 0.2 % of the points differ from the direct columns, not understood
-# yet; the CLI uses the direct method
+# PCHIP: on flat stretches (the diffuse floor) its slope limiter sits at a kink, where the two
+# compiled programs' rounding picks different one-sided derivatives at 0.2 % of the points
 @pytest.mark.parametrize("interp,transformed", [("linear", False)])
 def test_coloured_columns_equal_direct(acquisition, interp, transformed):
     state, tf = acquisition
