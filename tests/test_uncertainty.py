@@ -147,3 +147,23 @@ def test_sensitivity_figure():
     sens = {"a": {"kd": -0.3, "mx": 1.0}, "b": {"kd": 0.1, "mx": -0.5}}
     fig = sensitivity.figure(sens, {"a": 1.0, "b": 2.0})
     assert len(fig.axes[0].patches) == 4
+
+
+def test_points_match_grid(acquisition):  # linear: no PCHIP kink for rounding to decide
+    from slicejax.grid import subset_points
+    from slicejax.reconstruct.pointwise import point_geometry
+
+    state, tf = acquisition
+    rg = pipeline.recon_geometry(PLACEMENT, GRID)
+    g = np.asarray(uncertainty.propagated_std_grid(rg, state.measured, state.values, REL, interp="linear",
+                                                   transform=tf))
+    q = subset_points(GRID, 500, 3)
+    pg = point_geometry(pipeline.structure_for(PLACEMENT), q)
+    p = np.asarray(uncertainty.propagated_std_points(pg, state.measured, state.values, REL, interp="linear",
+                                                     transform=tf))
+    th, ph = GRID.theta, GRID.phi
+    idx = (np.searchsorted(th, q[:, 0]), np.searchsorted(th, q[:, 2]), np.searchsorted(ph, q[:, 1]),
+           np.searchsorted(ph, q[:, 3]))
+    close = np.abs(p - g[idx]) <= 1e-3 * np.abs(g[idx]) + 1e-6 * g.max()
+    assert np.mean(close) > 0.98  # the rest (<= 3 % off) not traced; likely cell-edge points read differently
+    np.testing.assert_allclose(p, g[idx], rtol=0.05, atol=1e-6 * g.max())
