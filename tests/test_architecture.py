@@ -35,8 +35,10 @@ CORE = (
     "slicejax.pipeline",
     "slicejax.reconstruct",
     "slicejax.sampling",
+    "slicejax.sensitivity",
     "slicejax.slices",
     "slicejax.transform",
+    "slicejax.uncertainty",
 )
 """Core modules; a name also covers its submodules (``slicejax.models.kurt``,
 ``slicejax.reconstruct.pointwise``), except for ``slicejax`` itself."""

@@ -142,10 +142,10 @@ def test_mre_gradient_matches_finite_differences():
 
 
 def test_sensitivity_figure():
-    from slicejax import sensitivity
+    from slicejax.plotting import sensitivity_figure
 
     sens = {"a": {"kd": -0.3, "mx": 1.0}, "b": {"kd": 0.1, "mx": -0.5}}
-    fig = sensitivity.figure(sens, {"a": 1.0, "b": 2.0})
+    fig = sensitivity_figure(sens, {"a": 1.0, "b": 2.0})
     assert len(fig.axes[0].patches) == 4
 
 
@@ -167,3 +167,11 @@ def test_points_match_grid(acquisition):  # linear: no PCHIP kink for rounding t
     close = np.abs(p - g[idx]) <= 1e-3 * np.abs(g[idx]) + 1e-6 * g.max()
     assert np.mean(close) > 0.98  # the rest (<= 3 % off) not traced; likely cell-edge points read differently
     np.testing.assert_allclose(p, g[idx], rtol=0.05, atol=1e-6 * g.max())
+
+
+def test_sensitivity_command_refuses_an_unknown_family(tmp_path, capsys):
+    from slicejax.cli.study import main
+
+    assert main(["sensitivity", "--out", str(tmp_path / "s.png"), "--model", "nosuch"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--model nosuch" in err and not (tmp_path / "s.png").exists()

@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     from slicejax.study.acquisition import register as register_acquisition
 
     register_acquisition(sub)
+    from slicejax.study.sensitivity import register as register_sensitivity
+
+    register_sensitivity(sub)
     from slicejax.study.optimise import register as register_optimise
 
     register_optimise(sub)

@@ -43,6 +43,7 @@ from .posterior import corner_figure as corner_figure
 from .renders import render_comparison_figure as render_comparison_figure
 from .renders import render_figure as render_figure
 from .renders import sphere_coverage as sphere_coverage
+from .sensitivity import sensitivity_figure as sensitivity_figure
 from .slices import allocation_figure as allocation_figure
 from .slices import slice_figure as slice_figure
 from .study import mre_bars_figure as mre_bars_figure
@@ -73,6 +74,7 @@ __all__ = [
     "mosaic_figure",
     "mre_bars_figure",
     "mre_curves_figure",
+    "sensitivity_figure",
     "placement_label",
     "placement_map_figure",
     "reconstruct_dirs",
