@@ -45,7 +45,7 @@ CORE = (
 
 EDGE_LIBRARIES = ("h5py", "matplotlib", "argparse", "socket", "dask")
 EDGE_MODULES = ("slicejax.io", "slicejax.cli", "slicejax.study", "slicejax.runner",
-                "slicejax.plotting", "slicejax.fit.io", "slicejax.baselines.tune_rbf")
+                "slicejax.plotting", "slicejax.baselines.tune_rbf")
 """Edge modules (with their submodules); any ``*.cli`` or ``*.__main__`` module is one too."""
 
 FILE_CALLS = {"open", "read_text", "write_text", "read_bytes", "write_bytes", "unlink", "mkdir",

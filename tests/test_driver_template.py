@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from slicejax.cli import _setup_jax, main
+from slicejax.io import plan_file as PF
 from slicejax.runner import devices as D
 from slicejax.runner import drivers as DR
 from slicejax.runner import plan as P
@@ -295,7 +296,7 @@ def test_a_plan_is_acquired_through_the_driver_with_faults(tmp_path, capsys):
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert attrs["device"] == uri and "GONIO-4" in attrs["device_info"]
     # the same from the command line
-    pf = P.write_plan(plan, tmp_path / "p.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
     rc = main(["acquire", str(pf), "--device", uri, "--journal", str(tmp_path / "cli.h5"), "--no-fsync", "--json"])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and out["complete"] and out["n"] == 80

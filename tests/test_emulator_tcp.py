@@ -468,10 +468,11 @@ def test_good_tcp_uris(uri, host, port, timeout, connect):
 
 
 def test_a_bad_tcp_uri_is_exit_2_before_anything_else(capsys, tmp_path):
+    from slicejax.io import plan_file as PF
     from slicejax.runner import plan as P
     from slicejax.slices import Placement
 
-    pf = P.write_plan(P.make_plan(60, Placement(28.0, 180.0), estimate_material=None), tmp_path / "p.json")
+    pf = PF.write_plan(P.make_plan(60, Placement(28.0, 180.0), estimate_material=None), tmp_path / "p.json")
     rc = main(["acquire", str(pf), "--device", "tcp://127.0.0.1:0", "--journal", str(tmp_path / "r.h5")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "port 0 is outside 1..65535" in err and _one_line(err), err

@@ -20,10 +20,10 @@ from slicejax.brdf import evaluate
 from slicejax.cli import main
 from slicejax.fit import FitInputError, fit, layout_for, prepare_data, residuals
 from slicejax.fit import _fit as F
-from slicejax.fit import io as fio
 from slicejax.fit._points import continuous_points, grid_directions, grid_points
 from slicejax.fit.mcmc import run_ensemble, sample_posterior, summarize
 from slicejax.grid import Grid
+from slicejax.io import fit_file as fio
 from slicejax.io.runs import write_brdf, write_run
 from slicejax.io.sources import resolve
 from slicejax.models import make_model

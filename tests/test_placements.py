@@ -221,7 +221,7 @@ def test_tables_name_non_uniform_placements(capsys, tmp_path):
                            "--json")
     assert rc == 0, err
     assert json.loads(out)["table"] == str(c) and json.loads(out)["a_s"] == 60
-    from slicejax.runner.plan import read_plan
+    from slicejax.io.plan_file import read_plan
 
     assert read_plan(tmp_path / "p.json").placement == Placement.from_elevations([0, 10, 30, 50, 80], 60, phi_0=7)
     c.write_text("n_max,e_s,a_s,elevations\ninf,,60,0 30 20 80\n")
@@ -302,13 +302,13 @@ def _bit_equal_pairs(d, canon):
 
 
 def test_plan_and_acquire_follow_a_non_uniform_placement(capsys, tmp_path):
-    from slicejax.runner import plan as P
+    from slicejax.io import plan_file as PF
 
     f = _file(tmp_path, "elevations = [0, 18, 44, 80]\na_s = 180\nphi_0 = 30\n")
     pf = tmp_path / "p.json"
     rc, out, err = run_cli(capsys, "plan", "--n", 120, "--placement", f, "--no-estimate", "--out", pf, "--json")
     assert rc == 0, err
-    plan = P.read_plan(pf)
+    plan = PF.read_plan(pf)
     pl = load_placement(f)
     assert plan.placement == pl and json.loads(out)["fingerprint"] == plan.fingerprint()
     st = build_structure(pl)

@@ -17,12 +17,14 @@ import numpy as np
 import pytest
 
 from slicejax.cli import _setup_jax, main
+from slicejax.io import journal as J
+from slicejax.io import plan_file as PF
+from slicejax.io.device_profile import load_profile, profile_from_dict
 from slicejax.pipeline import structure_for
 from slicejax.runner import devices as D
-from slicejax.runner import journal as J
 from slicejax.runner import plan as P
 from slicejax.runner.acquire import INVALID_CHECK_AFTER, AcquireOptions, acquire
-from slicejax.runner.profile import load_profile, move_seconds, profile_from_dict, travel
+from slicejax.runner.profile import move_seconds, travel
 from slicejax.slices import Placement
 
 PL = Placement(28.0, 180.0)
@@ -190,7 +192,7 @@ def test_noise_statistics():
     ("tcp://127.0.0.1:5000?timeout=0", "timeout='0' must be > 0"),
 ])
 def test_bad_device_uri_is_one_line_exit_2(capsys, tmp_path, plan, uri, msg):
-    pf = P.write_plan(plan, tmp_path / "p.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
     rc, out, err = run_cli(capsys, "acquire", pf, "--device", uri, "--journal", tmp_path / "r.h5")
     assert rc == 2, err
     assert msg in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
@@ -206,9 +208,9 @@ def test_plan_cli_json_h5_roundtrip_and_show(capsys, tmp_path):
     d = json.loads(out)
     assert {"n", "e_s", "a_s", "n0", "estimated_hours", "estimated_hours_naive"} <= set(d)
     assert (d["n"], d["e_s"], d["a_s"], d["n0"]) == (120, 28, 180, 55)  # Table 1: n <= 667
-    p = P.read_plan(tmp_path / "p.json")
-    P.write_plan(p, tmp_path / "p.h5")
-    q = P.read_plan(tmp_path / "p.h5")
+    p = PF.read_plan(tmp_path / "p.json")
+    PF.write_plan(p, tmp_path / "p.h5")
+    q = PF.read_plan(tmp_path / "p.h5")
     assert q.fingerprint() == p.fingerprint() == d["fingerprint"]
     assert np.array_equal(q.initial_directions, p.initial_directions)
     assert q.estimate["hours"] == p.estimate["hours"]
@@ -228,15 +230,15 @@ def test_plan_cli_h5_without_table_reads_back(capsys, tmp_path):
         fp = json.loads(out)["fingerprint"]
         rc, out, err = run_cli(capsys, "plan", "--show", tmp_path / name, "--json")
         assert rc == 0, err
-        assert json.loads(out)["fingerprint"] == fp and P.read_plan(tmp_path / name).fingerprint() == fp
-    p = P.read_plan(tmp_path / "p.h5")
+        assert json.loads(out)["fingerprint"] == fp and PF.read_plan(tmp_path / name).fingerprint() == fp
+    p = PF.read_plan(tmp_path / "p.h5")
     assert p.table == ""
-    q = P.write_plan(dataclasses.replace(p, table="[tables]/t.csv"), tmp_path / "r.h5")
-    assert P.read_plan(q).table == "[tables]/t.csv"
+    q = PF.write_plan(dataclasses.replace(p, table="[tables]/t.csv"), tmp_path / "r.h5")
+    assert PF.read_plan(q).table == "[tables]/t.csv"
 
 
 def _plan_variants(plan, tmp_path):
-    good = json.loads(P.write_plan(plan, tmp_path / "good.json").read_text())
+    good = json.loads(PF.write_plan(plan, tmp_path / "good.json").read_text())
     yield "not json", "{oops", "not a JSON plan"
     yield "list", "[1, 2]", "top level is list"
     yield "format", json.dumps({**good, "format": "slicejax-run"}), "expected 'slicejax-plan'"
@@ -314,10 +316,10 @@ def test_plan_cli_bounds_are_one_line_exit_2(capsys, tmp_path, argv, msg):
 
 def test_budget_beyond_capacity_is_refused_by_the_library(plan):
     cap = structure_for(PL).n_samples
-    with pytest.raises(P.PlanError, match=f"n = {cap + 1} is more than the {cap} distinct samples"):
+    with pytest.raises(PF.PlanError, match=f"n = {cap + 1} is more than the {cap} distinct samples"):
         P.make_plan(cap + 1, PL, estimate_material=None)
-    assert P.check_budget(cap, PL) == cap
-    with pytest.raises(P.PlanError, match="more than the"):
+    assert PF.check_budget(cap, PL) == cap
+    with pytest.raises(PF.PlanError, match="more than the"):
         acquire(dataclasses.replace(plan, n=2**32 + 100), D.SimulatedDevice(MATERIAL), "/nonexistent/r.h5")
 
 
@@ -375,8 +377,9 @@ def test_journal_recovers_from_wal(tmp_path):
 def test_journal_refuses_overwrite_and_damage(tmp_path):
     path = tmp_path / "run.h5"
     J.Journal.create(path, {}, fsync=False).close()
-    with pytest.raises(J.JournalError, match="exists; pass --resume"):
+    with pytest.raises(J.JournalError, match="exists; resume it to continue") as e:
         J.Journal.create(path, {}, fsync=False)
+    assert "--" not in str(e.value) and e.value.advice == "resume"  # the CLI words it: --resume
     lines = J.wal_path(path).read_bytes().split(b"\n")
     J.wal_path(path).write_bytes(lines[0] + b"\nnot json\n" + _fake_line(1) + b"\n")
     with pytest.raises(J.JournalError, match="damaged in the middle"):
@@ -397,7 +400,7 @@ def _read(path):
 
 
 def test_acquire_completes_and_reconstructs(capsys, tmp_path, plan):
-    pf = P.write_plan(plan, tmp_path / "p.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
     run = tmp_path / "run.h5"
     rc, out, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}?noise=0.01&seed=2",
                            "--journal", run, "--no-fsync", "--json")
@@ -433,7 +436,7 @@ def test_acquire_completes_and_reconstructs(capsys, tmp_path, plan):
     assert rc == 0 and d["measured_now"] == 0 and d["replayed"] == N
     # another plan's journal is refused
     other = P.make_plan(N + 1, PL, profile=plan.profile, estimate_material=None)
-    pf2 = P.write_plan(other, tmp_path / "p2.json")
+    pf2 = PF.write_plan(other, tmp_path / "p2.json")
     rc, _, err = run_cli(capsys, "acquire", pf2, "--device", f"sim:{MATERIAL}", "--journal", run, "--resume")
     assert rc == 2 and "written for another plan" in err
 
@@ -549,17 +552,39 @@ def _one_line(rc, err, code=2):
     (["--max-invalid", "1.5"], "--max-invalid 1.5: must be a share in [0, 1]"),
 ])
 def test_bad_acquire_options_are_one_line_exit_2(capsys, tmp_path, plan, opt, msg):
-    pf = P.write_plan(plan, tmp_path / "p.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
     rc, _, err = run_cli(capsys, "acquire", pf, "--device", "tcp://127.0.0.1:9", "--journal",
                          tmp_path / "r.h5", *opt)
     assert msg in _one_line(rc, err)
     assert sorted(os.listdir(tmp_path)) == ["p.json"]
 
 
+def test_library_errors_name_fields_the_cli_names_options(plan):
+    """The library's messages name no command-line option; the error carries the advice and
+    its facts, which the CLI words with its flags (the test above)."""
+    from slicejax.cli.acquire import worded
+    from slicejax.runner.acquire import AcquireError
+
+    with pytest.raises(AcquireError) as e:
+        AcquireOptions(retries=-1).check()
+    assert str(e.value) == "retries -1: must be an integer in 0..1000" and e.value.advice == "option"
+    assert worded(str(e.value), e.value.advice, e.value.facts) == "--retries -1: must be an integer in 0..1000"
+    with pytest.raises(AcquireError, match=r"^backoff_max_s -1: ") as e:  # no option sets it
+        AcquireOptions(backoff_max_s=-1).check()
+    assert worded(str(e.value), e.value.advice, e.value.facts) == str(e.value)
+    cap = int(structure_for(PL).n_samples)
+    with pytest.raises(PF.PlanError) as e:
+        PF.check_budget(cap + 1, PL)
+    assert "--" not in str(e.value) and str(e.value).endswith("(smaller e_s / a_s)")
+    inner = e.value.within("plan.json: ")
+    assert str(inner).startswith("plan.json: n = ")
+    assert worded(str(inner), inner.advice, inner.facts) == str(inner).replace("e_s / a_s)", "--e-s / --a-s)")
+
+
 def test_bad_journal_paths_fail_before_any_device_io(capsys, tmp_path, plan):
     """A journal path that is a folder, or in a missing or read-only folder: one line, exit
     2, nothing written. The device is a closed port: opening it would retry and exit 1."""
-    pf = P.write_plan(plan, tmp_path / "p.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
     (tmp_path / "dir.h5").mkdir()
     cases = [(tmp_path / "dir.h5", "is a folder"), (tmp_path / "none" / "r.h5", "does not exist")]
     if os.geteuid() != 0:  # root writes anywhere
@@ -580,7 +605,7 @@ def test_resume_on_a_simulate_result_is_refused_untouched(capsys, tmp_path, plan
                          "--no-mre", "--out", run)
     assert rc == 0, err
     before = run.read_bytes()
-    pf = P.write_plan(plan, tmp_path / "p.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
     rc, _, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}", "--journal", run, "--resume")
     assert "sim.h5 is a simulate result, not an acquisition journal" in _one_line(rc, err)
     assert run.read_bytes() == before and sorted(os.listdir(tmp_path)) == ["p.json", "sim.h5"]
@@ -613,7 +638,7 @@ def test_a_symlink_to_a_journal_in_use_is_refused(capsys, tmp_path, plan):
     link = tmp_path / "link.h5"
     link.symlink_to(path)
     assert J.lock_path(link) == J.lock_path(path) and J.wal_path(link) == J.wal_path(path)
-    pf = P.write_plan(plan, tmp_path / "p.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
     with J.JournalLock(path):  # an acquisition holding the journal (not created yet)
         rc, _, err = run_cli(capsys, "acquire", pf, "--device", f"sim:{MATERIAL}", "--journal", link,
                              "--resume", "--no-fsync")
@@ -733,7 +758,7 @@ def test_timeouts_of_one_in_two_eventually_finish(plan, tmp_path):
 
 @pytest.mark.parametrize("kind", ["nan", "inf", "huge", "status", "negative"])
 def test_a_device_of_invalid_readings_stops_with_exit_1(capsys, tmp_path, plan, kind):
-    pf = P.write_plan(plan, tmp_path / "p.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
     run = tmp_path / "run.h5"
     argv = ["acquire", pf, "--device", f"sim:{MATERIAL}?faults={kind}:1.0", "--journal", run, "--no-fsync",
             "--json", "--progress-interval", "1000"]
@@ -808,7 +833,7 @@ def test_exhaustion_names_invalid_readings_not_the_placement(plan, tmp_path):
 
 
 def test_resume_with_another_device_is_refused_or_recorded(capsys, tmp_path, plan):
-    pf = P.write_plan(plan, tmp_path / "p.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
     run = tmp_path / "run.h5"
     first = f"sim:{MATERIAL}?noise=0.01&seed=2&latency=0"
     ctl = _Interrupting(MATERIAL, noise=0.01, seed=2, at=80)  # a stopped journal to resume
@@ -855,8 +880,8 @@ def _snapshot(folder):
 def test_refused_resumes_leave_the_journal_untouched(capsys, tmp_path, plan):
     """Another plan, another device (URI or self-description), or invalid rows: refused in one
     line on a read-only look, before anything is written (no .wal, same bytes)."""
-    pf = P.write_plan(plan, tmp_path / "p.json")
-    other = P.write_plan(P.make_plan(N + 1, PL, profile=plan.profile, estimate_material=None), tmp_path / "p2.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
+    other = PF.write_plan(P.make_plan(N + 1, PL, profile=plan.profile, estimate_material=None), tmp_path / "p2.json")
     uri = f"sim:{MATERIAL}?noise=0.01&seed=2"
     done, stopped = tmp_path / "done.h5", tmp_path / "stopped.h5"
     assert acquire(plan, D.SimulatedDevice(MATERIAL, noise=0.01, seed=2), done, uri=uri, options=FAST,
@@ -925,7 +950,7 @@ def test_plan_with_transform_acquires_as_simulate_decides(capsys, tmp_path, prof
                            "--transform", "log", "--transform-rel", "1e-4", "--out", pf, "--json")
     assert rc == 0, err
     assert json.loads(out)["transform"] == spec.to_dict()
-    plan = P.read_plan(pf)
+    plan = PF.read_plan(pf)
     assert plan.transform == spec
     assert plan.fingerprint() != dataclasses.replace(plan, transform=TransformSpec()).fingerprint()
     run = tmp_path / "run.h5"
@@ -953,7 +978,7 @@ def test_plan_with_transform_acquires_as_simulate_decides(capsys, tmp_path, prof
 
 
 def test_plan_transform_is_checked(tmp_path, plan):
-    pf = P.write_plan(plan, tmp_path / "p.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
     d = json.loads(pf.read_text())
     assert d["transform"]["kind"] == "none"
     for bad, msg in (({"kind": "sqrt", "rel": 1e-4}, "'sqrt'"), ({"kind": "log", "rel": -1}, "rel"),
@@ -962,9 +987,9 @@ def test_plan_transform_is_checked(tmp_path, plan):
                      ({"kind": "log", "d": 1}, "not a table")):
         d["transform"] = bad
         pf.write_text(json.dumps(d))
-        with pytest.raises(P.PlanError, match=msg):
-            P.read_plan(pf)
+        with pytest.raises(PF.PlanError, match=msg):
+            PF.read_plan(pf)
     del d["transform"]  # a plan from before transforms: the untransformed method, same fingerprint
     pf.write_text(json.dumps(d))
-    old = P.read_plan(pf)
+    old = PF.read_plan(pf)
     assert old.transform.kind == "none" and old.fingerprint() == plan.fingerprint()

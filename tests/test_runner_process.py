@@ -15,12 +15,13 @@ import h5py
 import numpy as np
 import pytest
 
+from slicejax.io import journal as J
+from slicejax.io import plan_file as PF
+from slicejax.io.device_profile import default_profile_path
 from slicejax.runner import devices as D
-from slicejax.runner import journal as J
 from slicejax.runner import plan as P
 from slicejax.runner.acquire import AcquireOptions, acquire
 from slicejax.runner.emulator import Emulator
-from slicejax.runner.profile import default_profile_path
 from slicejax.slices import Placement
 
 PL = Placement(28.0, 180.0)
@@ -34,7 +35,7 @@ PROFILE = default_profile_path()
 @pytest.fixture(scope="module")
 def plan_file(tmp_path_factory):
     p = P.make_plan(N, PL, estimate_material=None)
-    return P.write_plan(p, tmp_path_factory.mktemp("plan") / "plan.json")
+    return PF.write_plan(p, tmp_path_factory.mktemp("plan") / "plan.json")
 
 
 def _env():

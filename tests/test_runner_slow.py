@@ -18,9 +18,10 @@ import h5py
 import numpy as np
 import pytest
 
+from slicejax.io import journal as J
+from slicejax.io import plan_file as PF
 from slicejax.pipeline import structure_for
 from slicejax.runner import devices as D
-from slicejax.runner import journal as J
 from slicejax.runner import plan as P
 from slicejax.slices import Placement
 
@@ -65,7 +66,7 @@ def _journal_rows(path):
 @pytest.mark.slow
 def test_n8911_faults_outages_and_kills_lose_nothing(tmp_path):
     plan = P.make_plan(N, Placement(14.0, 36.0), estimate_material=None)
-    pf = P.write_plan(plan, tmp_path / "plan.json")
+    pf = PF.write_plan(plan, tmp_path / "plan.json")
     run = tmp_path / "run.h5"
     rng = np.random.default_rng(8911)
     # sessions: outages (dead_after) and kills mixed with random faults; the last runs clean
@@ -159,7 +160,7 @@ def test_kill_campaign_resume_is_identical_to_an_uninterrupted_run(tmp_path):
     run's in every row, value and flag."""
     n = 400
     plan = P.make_plan(n, Placement(28.0, 180.0), estimate_material=None)
-    pf = P.write_plan(plan, tmp_path / "plan.json")
+    pf = PF.write_plan(plan, tmp_path / "plan.json")
     dev = "sim:kurt-red-velvet?noise=0.02&seed=11&faults=nan:0.03,status:0.02,timeout:0.03&fault_seed=5"
 
     def cmd(run, uri, *extra):

@@ -14,10 +14,11 @@ import pytest
 
 from slicejax.cli import _setup_jax, main
 from slicejax.cli.main import _brdf_lookup
+from slicejax.io import journal as J
+from slicejax.io import plan_file as PF
+from slicejax.io.device_profile import load_profile
 from slicejax.io.runs import read_brdf, read_run
-from slicejax.runner import journal as J
 from slicejax.runner import plan as P
-from slicejax.runner.profile import load_profile
 from slicejax.slices import Placement
 
 MATERIAL = "kurt-purple-satin"
@@ -248,7 +249,7 @@ def test_an_old_journal_resumes_with_nan_times_for_its_old_rows(tmp_path, lose):
 
 def test_acquire_journal_records_the_device_description_the_command_and_times(tmp_path, monkeypatch):
     plan = P.make_plan(80, Placement(28.0, 180.0), "", profile=load_profile(), estimate_material=None)
-    pf = P.write_plan(plan, tmp_path / "p.json")
+    pf = PF.write_plan(plan, tmp_path / "p.json")
     run = tmp_path / "run.h5"
     cmd = _cli(monkeypatch, "acquire", pf, "--device", "sim:kurt-red-velvet?noise=0.01&seed=2", "--journal", run,
                "--no-fsync")

@@ -22,18 +22,60 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def _user_error(e: Exception):
-    from slicejax.cli import UserError
+# the options of `acquire` by the AcquireOptions field they set
+_OPTION_FLAGS = {"retries": "--retries", "request_size": "--request-size", "backoff_s": "--backoff",
+                 "progress_interval_s": "--progress-interval", "max_invalid": "--max-invalid"}
 
-    return UserError(" ".join(str(e).split()))
+
+def _invalid_share(f: dict) -> str:
+    return (f"{f['bad']} of {f['n']} {f['readings']} readings are invalid ({100 * f['bad'] / f['n']:.1f} %, "
+            f"more than --max-invalid {100 * f['share']:g} %): check the device, then --resume"
+            + (" with a --max-invalid above that share to accept them" if f["final"] else ""))
+
+
+# the library's advice (the `advice` key of an error or a stop) as the CLI words it, with its options
+_ADVICE = {
+    "resume": lambda f: f"{f['journal']}: exists; pass --resume to continue it, or choose a new name",
+    "new_journal": lambda f: f"{f['journal']}: {f['name']} is a simulate result, not an acquisition journal; "
+                             f"give acquire a new --journal path",
+    "device_change": lambda f: f"{f['journal']} was measured with --device {f['old']}, not {f['new']}; "
+                               f"--allow-device-change continues it, recording the change",
+    "device_describes": lambda f: f"{f['journal']}: the device describes itself otherwise than the journal's "
+                                  f"({f['diff']}); --allow-device-change continues on it, recording the change",
+    "denser_placement": lambda f: f"{f.get('where', '')}n = {f['n']} is more than the {f['cap']} distinct samples "
+                                  f"of the placement e_s={f['e_s']:g}, a_s={f['a_s']:g}; choose n <= {f['cap']} "
+                                  f"or a denser placement (smaller --e-s / --a-s)",
+    "option": lambda f: (f"{_OPTION_FLAGS[f['option']]} {f['value']!r}: must be {f['expected']}"
+                         if f["option"] in _OPTION_FLAGS else None),
+    "invalid_share": _invalid_share,
+}
+
+
+def worded(message: str, advice: str | None, facts: dict) -> str:
+    """A library message with its advice worded for the command line (the message itself
+    when it has none)."""
+    word = _ADVICE.get(advice)
+    return (word(facts) if word else None) or message
+
+
+def _user_error(e: Exception, journal=None):
+    """The CLI's one-line error for a runner error; one that names the ``journal`` file
+    first names its option too."""
+    from slicejax.cli import UserError
+    from slicejax.io.journal import JournalError
+
+    msg = worded(str(e), getattr(e, "advice", None), getattr(e, "facts", {}))
+    if journal is not None and isinstance(e, JournalError) and msg.startswith(str(journal)):
+        msg = f"--journal {msg}"  # the library names the file, the CLI its option
+    return UserError(" ".join(msg.split()))
 
 
 def _runner_errors() -> tuple[type[BaseException], ...]:
+    from slicejax.io.device_profile import ProfileError
+    from slicejax.io.journal import JournalError
+    from slicejax.io.plan_file import PlanError
     from slicejax.runner.acquire import AcquireError
     from slicejax.runner.devices import DeviceURIError
-    from slicejax.runner.journal import JournalError
-    from slicejax.runner.plan import PlanError
-    from slicejax.runner.profile import ProfileError
 
     return (AcquireError, DeviceURIError, JournalError, PlanError, ProfileError)
 
@@ -43,7 +85,7 @@ def _load_profile(option: str, path):
     from pathlib import Path
 
     from slicejax.cli import UserError
-    from slicejax.runner.profile import load_profile
+    from slicejax.io.device_profile import load_profile
 
     if path and not Path(path).is_file():
         raise UserError(f"{option} {Path(path)}: no such file")
@@ -62,6 +104,7 @@ def _emit(args, obj: dict, text: str) -> None:
 
 def cmd_plan(args) -> int:
     from slicejax.cli import UserError
+    from slicejax.io import plan_file
     from slicejax.pipeline import structure_for
     from slicejax.runner import plan as planmod
     from slicejax.slices import Placement
@@ -70,7 +113,7 @@ def cmd_plan(args) -> int:
         if args.show:
             if args.n is not None or args.out:
                 raise UserError("--show PLAN takes no --n or --out")
-            p = planmod.read_plan(args.show)
+            p = plan_file.read_plan(args.show)
             _emit(args, {**p.summary(), "path": args.show, "estimate": p.estimate}, planmod.describe(p))
             return 0
         if args.n is None or not args.out:
@@ -103,7 +146,7 @@ def cmd_plan(args) -> int:
             placement, table = table_placement(args.n, args.table, args.theta_max, args.min_step)
         elif args.e_s is None or args.a_s is None:
             raise UserError("give both --e-s and --a-s, or neither (then the placement table decides)")
-        algo = planmod.check_algorithm(args.k, args.p1, args.p2)
+        algo = plan_file.check_algorithm(args.k, args.p1, args.p2)
         if placement is None:
             placement = Placement(e_s=args.e_s, a_s=args.a_s, theta_max=args.theta_max, min_step=args.min_step)
         e_s, a_s = placement.e_s, placement.a_s
@@ -111,7 +154,7 @@ def cmd_plan(args) -> int:
         if args.n < st.n0:
             raise UserError(f"--n {args.n} is smaller than n0 = {st.n0} (the slice intersections of "
                             f"e_s={e_s:g}, a_s={a_s:g})")
-        planmod.check_budget(args.n, placement)
+        plan_file.check_budget(args.n, placement)
         profile = _load_profile("--device-profile", args.device_profile)
         material = None if args.no_estimate else args.estimate_material
         if material:
@@ -126,7 +169,7 @@ def cmd_plan(args) -> int:
             _log(f"  estimate: {sampler.measured}/{args.n} samples, batch {sampler.batch}")
 
         p = planmod.make_plan(args.n, placement, table, algo, profile, material, progress, transform)
-        planmod.write_plan(p, args.out)
+        plan_file.write_plan(p, args.out)
         _log(f"  wrote {args.out}")
         _emit(args, {**p.summary(), "path": str(args.out)}, planmod.describe(p))
         return 0
@@ -138,10 +181,10 @@ def cmd_plan(args) -> int:
 
 
 def cmd_acquire(args) -> int:
+    from slicejax.io.journal import check_journal_path
+    from slicejax.io.plan_file import read_plan
     from slicejax.runner import devices
     from slicejax.runner.acquire import AcquireOptions, acquire
-    from slicejax.runner.journal import check_journal_path
-    from slicejax.runner.plan import read_plan
 
     try:
         opts = AcquireOptions(retries=args.retries, backoff_s=args.backoff, request_size=args.request_size,
@@ -164,14 +207,14 @@ def cmd_acquire(args) -> int:
 
         res = acquire(plan, device, args.journal, uri=args.device, plan_path=args.plan, resume=args.resume,
                       options=opts, log=log)
+        if res.stopped is not None:
+            res.stopped = worded(res.stopped, res.advice, res.facts)
+            log(f"acquire: stopped: {res.stopped}; {res.n} samples journaled in {res.journal} "
+                f"(continue with --resume)")
         if header:  # a run that had nothing to say (a complete journal resumed)
             _log(header.pop())
     except _runner_errors() as e:
-        from slicejax.runner.journal import JournalError
-
-        if isinstance(e, JournalError) and str(e).startswith(str(args.journal)):
-            e = JournalError(f"--journal {e}")  # the library names the file, the CLI its option
-        raise _user_error(e) from None
+        raise _user_error(e, args.journal) from None
     d = res.to_dict()
     text = (f"{args.journal}: {res.n}/{res.budget} samples, "
             + ("complete" if res.complete else f"stopped ({res.stopped})")

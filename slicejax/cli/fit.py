@@ -95,7 +95,7 @@ def _positive(name: str, v: int, zero_ok: bool = False, most: int | None = None)
 def _check_outputs(args) -> None:
     """--out, its chains file and --corner: writable and none of them an input."""
     from slicejax.cli import UserError
-    from slicejax.fit import io as fio
+    from slicejax.io import fit_file as fio
     from slicejax.io.files import check_output, same_file
 
     inputs = (args.input, args.bsdf, args.material)
@@ -116,8 +116,8 @@ def _load_samples(args):
     from slicejax.brdf import evaluate
     from slicejax.cli import UserError
     from slicejax.fit import _points
-    from slicejax.fit import io as fio
     from slicejax.grid import FULL_GRID
+    from slicejax.io import fit_file as fio
 
     given = [x is not None for x in (args.input, args.bsdf, args.material)]
     if sum(given) != 1:
@@ -279,7 +279,7 @@ def cmd_fit(args) -> int:
     attrs = {"starts_run": res.starts_run, "starts_agreeing": res.starts_agreeing, "agree": args.agree,
              "source": source, "command": command_line(), **extra}
     if args.out:
-        from slicejax.fit import io as fio
+        from slicejax.io import fit_file as fio
 
         fio.write_fit(args.out, res, d, v, attrs, posterior=post)
         out["out"] = str(args.out)
@@ -288,7 +288,7 @@ def cmd_fit(args) -> int:
             out["chains"] = str(cp)
     corner = args.corner
     if corner is None and post is not None and args.out:
-        from slicejax.fit import io as fio
+        from slicejax.io import fit_file as fio
 
         corner = str(fio.chains_path(args.out)).replace(".chains.h5", ".corner.png")
     if corner and post is not None:

@@ -36,7 +36,7 @@ def register(sub) -> None:
 
 
 def _kind(path: str) -> str:
-    from slicejax.fit.io import FitFormatError, input_kind
+    from slicejax.io.fit_file import FitFormatError, input_kind
 
     try:
         return input_kind(path)

@@ -1,7 +1,7 @@
 """Fitting analytic BRDF models (Kurt, Ward, Ward–Dür, Ward–GMD) to measured samples.
 
 `fit` (Levenberg–Marquardt in Optimistix on weighted log residuals) and its named
-`FitResult`; `slicejax.fit.mcmc` samples posteriors with emcee; `slicejax.fit.io` reads and
+`FitResult`; `slicejax.fit.mcmc` samples posteriors with emcee; `slicejax.io.fit_file` reads and
 writes FIT.h5 files (a fitted model is usable as a material: `load_fit`); the CLI command
 `slicejax fit` lives in `slicejax.cli.fit`. This package's core (`_fit`, the log-probability
 in `mcmc`) is pure JAX; h5py and matplotlib are imported only by io and plotting functions.

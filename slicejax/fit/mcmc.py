@@ -26,7 +26,7 @@ honest uncertainty (treat it as a lower bound).
 The log-probability is one pure JAX function of one parameter vector, vmapped over the
 walkers and jitted; emcee calls it with `vectorize=True` (one call per ensemble half-step).
 This module imports neither h5py nor matplotlib at import time: chains are written by
-`slicejax.fit.io.write_chains`; `slicejax.plotting.corner_figure` draws them.
+`slicejax.io.fit_file.write_chains`; `slicejax.plotting.corner_figure` draws them.
 """
 
 from __future__ import annotations

@@ -68,7 +68,7 @@ def resolve(material: str | None = None, bsdf: str | None = None) -> Source:
             spec = load_material_file(p)
             return Source(spec.name, "material", spec.build(), _sha256(p), str(p))
         if p.suffix == ".h5" and p.is_file():  # a fitted model (slicejax fit --out FIT.h5)
-            from slicejax.fit.io import FitFormatError, load_fit
+            from slicejax.io.fit_file import FitFormatError, load_fit
 
             try:
                 brdf = load_fit(p)
@@ -90,7 +90,7 @@ def load_source(spec) -> Source:
     if p.suffix.lower() == ".bsdf":
         return resolve(bsdf=str(spec))
     if p.suffix.lower() in (".h5", ".hdf5") and p.is_file():
-        from slicejax.fit.io import FitFormatError, input_kind
+        from slicejax.io.fit_file import FitFormatError, input_kind
 
         try:
             kind = input_kind(p)

@@ -109,7 +109,7 @@ def bsdf_dict(spec: str, grid=None, workdir=None, swap: bool = True) -> dict:
     import tempfile
     from pathlib import Path
 
-    from slicejax.fit.io import FitFormatError, input_kind
+    from slicejax.io.fit_file import FitFormatError, input_kind
 
     p = Path(spec)
     if p.suffix.lower() == ".bsdf" and p.is_file():

@@ -3,7 +3,7 @@
 The runner drives the same :class:`slicejax.sampling.Sampler` that a simulation runs in a
 ``lax.while_loop``, from a host loop (:class:`slicejax.runner._host.HostSampler`): the
 pending batch is ordered for travel (:func:`slicejax.runner.plan.order_batch`), measured
-request by request, every reading journaled (:class:`slicejax.runner.journal.Journal`)
+request by request, every reading journaled (:class:`slicejax.io.journal.Journal`)
 before the next request, and the batch's values handed to ``step`` for the next batch.
 
 Resume is a replay: the journaled values are fed batch by batch through the same ``step``,
@@ -20,7 +20,7 @@ Reliability rules:
   journal closed and resumable;
 * a reading that is non-finite, negative, beyond float32 range or flagged by the device is
   measured once more; the row records whether that helped (flags in
-  :mod:`slicejax.runner.journal`) and the result reports it; a session whose readings are
+  :mod:`slicejax.io.journal`) and the result reports it; a session whose readings are
   invalid twice clearly more often than ``max_invalid`` (judged from ``INVALID_CHECK_AFTER``
   readings on), or a journal that holds more than that share at the end, stops the run,
   resumable, rather than being reported complete;
@@ -30,6 +30,9 @@ Reliability rules:
 * one process at a time: the journal's lock is taken before anything is read or written;
 * SIGINT (Ctrl-C) stops after the current request; a second SIGINT stops at once (the
   write-ahead log keeps the journal safe even then).
+
+Messages name values and files, not command-line options: an error or a stop whose advice
+names an option carries ``advice`` (a key) and ``facts``, which the CLI words with its flags.
 """
 
 from __future__ import annotations
@@ -49,12 +52,8 @@ import jax
 import numpy as np
 
 from slicejax.errors import UsageError
-from slicejax.io.progress import format_line
-from slicejax.io.runs import command_line
-from slicejax.pipeline import structure_for
-from slicejax.runner._host import HostSampler
-from slicejax.runner.devices import MAX_BATCH, DeviceError, DeviceProtocolError, Reading
-from slicejax.runner.journal import (
+from slicejax.io.files import Advised
+from slicejax.io.journal import (
     FLAG_INVALID,
     FLAG_OK,
     FLAG_REMEASURED,
@@ -64,7 +63,13 @@ from slicejax.runner.journal import (
     check_journal_path,
     wal_path,
 )
-from slicejax.runner.plan import Plan, check_budget, order_batch
+from slicejax.io.plan_file import Plan, check_budget
+from slicejax.io.progress import format_line
+from slicejax.io.runs import command_line
+from slicejax.pipeline import structure_for
+from slicejax.runner._host import HostSampler
+from slicejax.runner.devices import MAX_BATCH, DeviceError, DeviceProtocolError, Reading
+from slicejax.runner.plan import order_batch
 from slicejax.runner.profile import axis_positions
 
 __all__ = ["AcquireOptions", "AcquireResult", "AcquireError", "acquire", "reading_valid",
@@ -75,8 +80,9 @@ MAX_RETRIES = 1000
 _F32_MAX = float(np.finfo(np.float32).max)
 
 
-class AcquireError(UsageError):
-    """Bad options of an acquisition (one-line message)."""
+class AcquireError(Advised, UsageError):
+    """Bad options of an acquisition (one-line message; advice "option" names the
+    :class:`AcquireOptions` field, its value and what it takes)."""
 
 
 def reading_valid(values, status) -> np.ndarray:
@@ -115,21 +121,24 @@ class AcquireOptions:
     allow_device_change: bool = False
 
     def check(self) -> None:
-        """Refuse options that cannot run (one line naming the CLI option)."""
+        """Refuse options that cannot run (one line naming the field, its value and what it takes)."""
+        def refuse(name, v, what):
+            raise AcquireError(f"{name} {v!r}: must be {what}", "option", option=name, value=v, expected=what)
+
         def num(name, v, lo, hi, what):
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
                     or not math.isfinite(v) or not lo <= v <= hi:
-                raise AcquireError(f"{name} {v!r}: must be {what}")
+                refuse(name, v, what)
 
-        for name, v in (("--retries", self.retries), ("--request-size", self.request_size)):
+        for name, v in (("retries", self.retries), ("request_size", self.request_size)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                raise AcquireError(f"{name} {v!r}: must be an integer")
-        num("--retries", self.retries, 0, MAX_RETRIES, f"an integer in 0..{MAX_RETRIES}")
-        num("--request-size", self.request_size, 1, MAX_BATCH, f"an integer in 1..{MAX_BATCH}")
-        num("--backoff", self.backoff_s, 0, 86400, "a finite number of seconds in [0, 86400]")
+                refuse(name, v, "an integer")
+        num("retries", self.retries, 0, MAX_RETRIES, f"an integer in 0..{MAX_RETRIES}")
+        num("request_size", self.request_size, 1, MAX_BATCH, f"an integer in 1..{MAX_BATCH}")
+        num("backoff_s", self.backoff_s, 0, 86400, "a finite number of seconds in [0, 86400]")
         num("backoff_max_s", self.backoff_max_s, 0, 86400, "a finite number of seconds in [0, 86400]")
-        num("--progress-interval", self.progress_interval_s, 0, 1e12, "a finite number of seconds >= 0")
-        num("--max-invalid", self.max_invalid, 0, 1, "a share in [0, 1] (0.01 = 1 %)")
+        num("progress_interval_s", self.progress_interval_s, 0, 1e12, "a finite number of seconds >= 0")
+        num("max_invalid", self.max_invalid, 0, 1, "a share in [0, 1] (0.01 = 1 %)")
 
 
 @dataclass
@@ -161,15 +170,22 @@ class AcquireResult:
     exhausted_reason: str | None = None
     device_info: dict | None = None
     device_changed: bool = False
+    # the stop's advice key and facts (as on an Advised error), for callers that word it
+    advice: str | None = field(default=None, repr=False)
+    facts: dict = field(default_factory=dict, repr=False)
 
     def to_dict(self) -> dict:
-        d = dict(self.__dict__)
+        d = {k: v for k, v in self.__dict__.items() if k not in ("advice", "facts")}
         d["rate_per_s"] = self.measured_now / self.seconds if self.seconds > 0 else None
         return d
 
 
 class _Stop(Exception):
-    """Ends the measuring loop cleanly (reason in args[0])."""
+    """Ends the measuring loop cleanly (reason in args[0]; advice and facts as on an Advised error)."""
+
+    def __init__(self, reason: str, advice: str | None = None, **facts):
+        super().__init__(reason)
+        self.advice, self.facts = advice, facts
 
 
 class _Runner:
@@ -331,7 +347,7 @@ def acquire(plan: Plan, device, journal_path, *, uri: str = "", plan_path: str =
     Returns:
         An :class:`AcquireResult`; ``complete`` is False when the run stopped (device
         failure, too many invalid readings, interrupt) with the journal closed and
-        resumable.
+        resumable: ``stopped`` says why (the caller reports it; ``log`` only follows the run).
 
     Raises:
         AcquireError: bad options.
@@ -372,8 +388,9 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
             old_uri, _ = _current_identity(jattrs)
             uri_changed = isinstance(old_uri, str) and device_key(old_uri) != device_key(uri)
             if uri_changed and not options.allow_device_change:
-                raise JournalError(f"{journal_path} was measured with --device {old_uri[:60]}, "
-                                   f"not {uri[:60]}; --allow-device-change continues it, recording the change")
+                raise JournalError(f"{journal_path} was measured with device {old_uri[:60]}, not {uri[:60]}; "
+                                   f"allowing a device change continues it, recording the change",
+                                   "device_change", journal=str(journal_path), old=old_uri[:60], new=uri[:60])
 
         journal = Journal.resume(journal_path, fsync=options.fsync, lock=lock, check=check)
         old = journal.attrs.get("sampler", {})
@@ -409,8 +426,9 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
         if not options.allow_device_change:
             msg = f"the device describes itself otherwise than the journal's ({_diff(old_info, info)})"
             if first:
-                raise JournalError(f"{journal_path}: {msg}; --allow-device-change continues "
-                                   f"on it, recording the change")
+                raise JournalError(f"{journal_path}: {msg}; allowing a device change continues on it, "
+                                   f"recording the change", "device_describes", journal=str(journal_path),
+                                   diff=_diff(old_info, info))
             raise _Stop(f"the device changed during the run: {msg}")
         changes = list(journal.attrs.get("device_changes") or [])
         changes.append({"row": len(journal), "device": uri, "info": info,
@@ -439,9 +457,10 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
             allowed += 3.0 * math.sqrt(allowed)
         if n == 0 or (n < INVALID_CHECK_AFTER and not final) or bad <= allowed:
             return
-        raise _Stop(f"{bad} of {n} {where} readings are invalid ({100 * bad / n:.1f} %, more than --max-invalid "
-                    f"{100 * options.max_invalid:g} %): check the device, then --resume"
-                    + (" with a --max-invalid above that share to accept them" if final else ""))
+        raise _Stop(f"{bad} of {n} {where} readings are invalid ({100 * bad / n:.1f} %, more than the "
+                    f"allowed {100 * options.max_invalid:g} %): check the device, then resume"
+                    + (", allowing a larger share to accept them" if final else ""),
+                    "invalid_share", bad=bad, n=n, readings=where, share=options.max_invalid, final=final)
 
     old_handler = None
     if threading.current_thread() is threading.main_thread():
@@ -531,9 +550,8 @@ def _acquire_locked(plan: Plan, device, journal_path: Path, lock: JournalLock, u
                 log(f"acquire: {res.exhausted_reason}")
     except _Stop as e:
         res.stopped = str(e.args[0])
+        res.advice, res.facts = e.advice, e.facts
         res.interrupted = res.stopped == "interrupted"
-        log(f"acquire: stopped: {res.stopped}; {len(journal)} samples journaled in {journal_path} "
-            f"(continue with --resume)")
     except JournalError as e:
         res.stopped = str(e)
         refused = True

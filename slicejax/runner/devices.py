@@ -33,6 +33,7 @@ from urllib.parse import parse_qsl
 import numpy as np
 
 from slicejax.errors import DeviceError
+from slicejax.io.device_profile import DeviceProfile
 from slicejax.runner.device_types import (  # re-exported: the runner's device vocabulary
     DeviceDisconnected,
     DeviceProtocolError,
@@ -40,7 +41,6 @@ from slicejax.runner.device_types import (  # re-exported: the runner's device v
     DeviceURIError,
     Reading,
 )
-from slicejax.runner.profile import DeviceProfile
 
 __all__ = [
     "PROTOCOL_VERSION",
@@ -658,7 +658,7 @@ def from_uri(uri: str):
         p = _params(uri, query, _SIM_PARAMS)
         profile = None
         if "profile" in p:
-            from slicejax.runner.profile import ProfileError, load_profile
+            from slicejax.io.device_profile import ProfileError, load_profile
 
             try:
                 profile = load_profile(p["profile"])

@@ -150,7 +150,7 @@ def _recon(name: str, out: Path, holdout: int, once) -> list[dict]:
     import numpy as np
 
     from slicejax.brdf import evaluate
-    from slicejax.fit import io as fio
+    from slicejax.io import fit_file as fio
     from slicejax.io.bsdf import load_bsdf
 
     bsdf = RGL / f"{name}_rgb.bsdf"

@@ -55,7 +55,7 @@ import numpy as np
 
 import slicejax
 from slicejax.errors import InputError
-from slicejax.io.files import atomic_path, atomic_write
+from slicejax.io.files import Advised, atomic_path, atomic_write
 from slicejax.io.runs import (
     FORMAT_VERSION,
     RUN_FORMAT,
@@ -75,8 +75,9 @@ FLAG_OK, FLAG_REMEASURED, FLAG_INVALID = 0, 1, 2
 _CHUNK = 512
 
 
-class JournalError(InputError):
-    """A journal cannot be created or resumed (one-line message)."""
+class JournalError(Advised, InputError):
+    """A journal cannot be created or resumed (one-line message; ``advice`` "resume" or
+    "new_journal" with the fact ``journal``, the path, when the caller may word the advice)."""
 
 
 @dataclass
@@ -319,7 +320,8 @@ def _journal_kind(path: Path, attrs: dict) -> None:
     if "journal_state" not in attrs:
         # slicejax writes run files without a journal state only from `slicejax simulate`
         raise JournalError(f"{path}: {path.name} is a simulate result, not an acquisition "
-                           f"journal; give acquire a new --journal path")
+                           f"journal; give acquire a new journal path", "new_journal",
+                           journal=str(path), name=path.name)
 
 
 def _sane(rows: JournalRows) -> bool:
@@ -488,7 +490,8 @@ class Journal:
         lock = lock or JournalLock(path)
         try:
             if path.exists() or wal_path(path).exists():
-                raise JournalError(f"{path}: exists; pass --resume to continue it, or choose a new name")
+                raise JournalError(f"{path}: exists; resume it to continue, or choose a new name", "resume",
+                                   journal=str(path))
             attrs = {**attrs, "journal_state": "running"}
             rows = JournalRows.empty()
             _create_wal(wal_path(path), attrs, rows, fsync)

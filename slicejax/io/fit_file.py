@@ -14,7 +14,7 @@ FIT.h5 layout
     /parameters/stderr  (P,) float64 linearised standard errors (inf: undetermined)
     /data/directions    (N, 4) float64  the fitted direction pairs, DEGREES
     /data/values        (N, 3) float64  their values, 1/sr
-    /posterior/{median, lo, hi}  (P,)  with --mcmc: 50th, 16th, 84th percentiles;
+    /posterior/{median, lo, hi}  (P,)  after MCMC: 50th, 16th, 84th percentiles;
                 attributes chains (file name, relative to FIT.h5), nwalkers, nsteps, burn,
                 seed, acceptance
 
@@ -208,7 +208,7 @@ def read_fit(path) -> FitFile:
 
 
 def load_fit(path) -> BRDF:
-    """The fitted model of a FIT.h5 as a `BRDF` (what `--material FIT.h5` evaluates).
+    """The fitted model of a FIT.h5 as a `BRDF` (what a FIT.h5 named as a material evaluates).
 
     Raises:
         FitFormatError: unreadable file or parameters out of their model's range.
