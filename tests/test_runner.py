@@ -104,7 +104,7 @@ def test_profile_validation(tmp_path):
         profile_from_dict(d)
     d = load_profile().to_dict()
     d["warp"] = 1
-    with pytest.raises(Exception, match="unknown key 'warp'"):
+    with pytest.raises(Exception, match=r"unknown key warp \(allowed keys: name, "):
         profile_from_dict(d)
 
 

@@ -18,14 +18,14 @@ A file holds
     alpha = 0.5
 
 Any problem (bad TOML, unknown/missing key, wrong type, value out of range, unknown
-model) raises `MaterialError` with one line naming the file, the key and what is allowed.
+model) raises `MaterialError` with one line naming the file, the key and what is allowed
+(the checks of `slicejax.io.schema`, and the model's own for `[params]`).
 Specs are built on the host; `spec.build()` gives the JAX model.
 """
 
 from __future__ import annotations
 
 import os
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,7 +33,7 @@ from typing import Any
 from slicejax import data
 from slicejax.brdf import BRDF
 from slicejax.errors import ConfigError, OneLineError
-from slicejax.io.files import not_utf8
+from slicejax.io import schema
 from slicejax.models import MODELS, make_model, normalize_params, param_bounds
 
 ENV_VAR = "SLICEJAX_MATERIALS"
@@ -108,40 +108,20 @@ def load_material_file(path: str | os.PathLike) -> MaterialSpec:
         MaterialError: one line `FILE: problem`, naming the key and the allowed range.
     """
     path = Path(path)
-    if path.is_dir():
-        raise MaterialError(f"{path}: is a directory, expected a material .toml file")
-    try:
-        with path.open("rb") as f:
-            data = tomllib.load(f)
-    except OSError as e:
-        raise MaterialError(f"{path}: cannot read: {e.strerror or e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise MaterialError(f"{path}: invalid TOML: {e}") from None
-    except UnicodeDecodeError as e:
-        raise MaterialError(not_utf8(path, e)) from None
+    data = schema.read_toml(path, "a material .toml file", MaterialError)
 
     def fail(msg: str) -> MaterialError:
         return MaterialError(f"{path}: {msg}")
 
-    for key in data:
-        if key not in _ALLOWED:
-            raise fail(f"unknown key {key} (allowed keys: {', '.join(_ALLOWED)})")
-    for key, what in _REQUIRED_TEXT.items():
-        if key not in data:
-            raise fail(f"missing key {key} ({what})")
-        if not isinstance(data[key], str) or not data[key].strip():
-            raise fail(f"{key} = {data[key]!r} must be {what}")
+    schema.unknown_keys(str(path), data, _ALLOWED, MaterialError)
+    text = {key: schema.text(str(path), data, key, what, MaterialError) for key, what in _REQUIRED_TEXT.items()}
     if data["name"] != path.stem:
         raise fail(f"name = {data['name']!r} must equal the file name {path.stem!r}")
     model = data["model"]
     if model not in MODELS:
         raise fail(f"model = {model!r} is unknown (allowed: {', '.join(sorted(MODELS))})")
-    bounds = param_bounds(model)["gamma_deg"]
-    gamma = data.get("gamma_deg", 0.0)
-    if isinstance(gamma, bool) or not isinstance(gamma, int | float):
-        raise fail(f"gamma_deg = {gamma!r} must be a number of degrees in {bounds}")
-    if not bounds.contains(gamma):
-        raise fail(f"gamma_deg = {gamma!r} is out of range {bounds}")
+    gamma = schema.in_interval(str(path), "gamma_deg", data.get("gamma_deg", 0.0), param_bounds(model)["gamma_deg"],
+                               "a number of degrees", MaterialError)
     if "params" not in data:
         raise fail("missing key params (a table of the model's parameters)")
     try:
@@ -152,9 +132,9 @@ def load_material_file(path: str | os.PathLike) -> MaterialSpec:
         name=data["name"],
         model=model,
         params=params,
-        gamma_deg=float(gamma),
-        source=data["source"].strip(),
-        description=data["description"].strip(),
+        gamma_deg=gamma,
+        source=text["source"],
+        description=text["description"],
         path=path,
     )
 
