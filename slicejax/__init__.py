@@ -30,6 +30,7 @@ _EXPORTS = {
     "build_structure": "slices",
     "placement_for": "io.tables",
     "table_placement": "io.tables",
+    "load_table": "io.tables",
     "load_placement": "io.placement_file",
     "Grid": "grid",
     "FULL_GRID": "grid",
