@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 
 __all__ = ["SlicejaxError", "InputError", "UsageError", "ConfigError", "FormatError", "BudgetError",
-           "DeviceError", "OneLineError", "MemoryBoundError", "memory_limit", "check_memory"]
+           "DeviceError", "Advised", "OneLineError", "MemoryBoundError", "memory_limit", "check_memory"]
 
 
 class SlicejaxError(Exception):
@@ -45,6 +45,21 @@ class BudgetError(InputError):
 
 class DeviceError(SlicejaxError):
     """A device failure the runner may retry (after reopening the device)."""
+
+
+class Advised:
+    """Mixin of an error whose message ends in advice that its caller may word otherwise (the
+    CLI names its options): ``advice`` is the key of that advice, ``facts`` the values its
+    wording needs, ``where`` a prefix callers added (:meth:`within`)."""
+
+    def __init__(self, message: str, advice: str | None = None, **facts):
+        super().__init__(message)
+        self.advice, self.facts = advice, facts
+
+    def within(self, prefix: str):
+        """The same error with ``prefix`` before its message (and its ``where`` fact)."""
+        facts = {**self.facts, "where": prefix + self.facts.get("where", "")}
+        return type(self)(prefix + str(self), self.advice, **facts)
 
 
 class OneLineError(InputError):

@@ -11,23 +11,8 @@ from pathlib import Path
 
 from slicejax.errors import OneLineError
 
-__all__ = ["Advised", "OutputPathError", "atomic_path", "atomic_write", "temp_beside", "check_output",
+__all__ = ["OutputPathError", "atomic_path", "atomic_write", "temp_beside", "check_output",
            "same_file"]
-
-
-class Advised:
-    """Mixin of an error whose message ends in advice that its caller may word otherwise (the
-    CLI names its options): ``advice`` is the key of that advice, ``facts`` the values its
-    wording needs, ``where`` a prefix callers added (:meth:`within`)."""
-
-    def __init__(self, message: str, advice: str | None = None, **facts):
-        super().__init__(message)
-        self.advice, self.facts = advice, facts
-
-    def within(self, prefix: str):
-        """The same error with ``prefix`` before its message (and its ``where`` fact)."""
-        facts = {**self.facts, "where": prefix + self.facts.get("where", "")}
-        return type(self)(prefix + str(self), self.advice, **facts)
 
 
 class OutputPathError(OneLineError):

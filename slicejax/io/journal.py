@@ -54,8 +54,8 @@ import h5py
 import numpy as np
 
 import slicejax
-from slicejax.errors import InputError
-from slicejax.io.files import Advised, atomic_path, atomic_write
+from slicejax.errors import Advised, InputError
+from slicejax.io.files import atomic_path, atomic_write
 from slicejax.io.runs import (
     FORMAT_VERSION,
     RUN_FORMAT,

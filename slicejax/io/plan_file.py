@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 import slicejax
-from slicejax.errors import InputError
+from slicejax.errors import Advised, InputError
 from slicejax.io.device_profile import DeviceProfile, ProfileError, profile_from_dict
-from slicejax.io.files import Advised, atomic_path, atomic_write
+from slicejax.io.files import atomic_path, atomic_write
 from slicejax.pipeline import AlgorithmError, AlgorithmParams, structure_for
 from slicejax.pipeline import check_algorithm as _check_algorithm
 from slicejax.slices import Placement, PlacementError

@@ -51,8 +51,7 @@ from urllib.parse import urlsplit
 import jax
 import numpy as np
 
-from slicejax.errors import UsageError
-from slicejax.io.files import Advised
+from slicejax.errors import Advised, UsageError
 from slicejax.io.journal import (
     FLAG_INVALID,
     FLAG_OK,
