@@ -153,6 +153,11 @@ def _check_args(args) -> None:
         msg = refuse_checked_in(out, what)
         if msg:
             raise _ArgError(msg)
+    if getattr(args, "scheduler", None):
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            raise _ArgError("--scheduler needs dask.distributed: pip install 'slicejax[cluster]'") from None
     if args.command in ("bench", "acquisition"):
         ns = args.n if isinstance(args.n, list) else [args.n]
         for n in ns:

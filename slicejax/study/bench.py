@@ -193,7 +193,7 @@ def run_bench(args) -> int:
     pl = Placement(e_s, a_s)
     st = pipeline.structure_for(pl)
     log(f"bench: {src.name}, n={n}, e_s={e_s:g}, a_s={a_s:g} ({table}), n0={st.n0}, {jax.devices()[0]}")
-    from slicejax.study.placement import git_commit
+    from slicejax.study.framework import git_commit
 
     res: dict = {"material": src.name, "n": n, "e_s": e_s, "a_s": a_s, "commit": git_commit(),
                  "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),

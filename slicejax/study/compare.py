@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import csv
 import glob
-import hashlib
 import json
 import math
 import os
@@ -36,12 +35,15 @@ import time
 import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 import slicejax
 from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL
 from slicejax.errors import ConfigError
+from slicejax.io import schema
+from slicejax.study.framework import JournalStore, Study, file_digest, fingerprint, git_commit, run
 
 __all__ = ["CompareConfig", "CompareConfigError", "load_config", "run_compare", "summarize", "cmd_compare",
            "DEFAULT_CONFIG", "DEFAULT_OUT", "METHODS"]
@@ -50,6 +52,7 @@ ROOT = Path(slicejax.__file__).resolve().parents[1]
 DEFAULT_CONFIG = ROOT / "configs" / "compare.toml"
 DEFAULT_OUT = ROOT / "studies" / "compare"
 METHODS = ("slices", "ref2", "barycentric", "rbf")
+CELLS = "cells.jsonl"  # the cells' journal in the output folder
 LABELS = {"slices": "Ours (slices)", "ref2": "Ref. [2]", "barycentric": "Baryc.", "rbf": "RBF"}
 METRICS = ["mre_percent", "log_rmse"]  # what every cell holds (part of its fingerprint)
 PAPER = {"mean_mre_ratio": {"barycentric/slices": 7.5, "rbf/slices": 3.9}, "fewer_samples": "2-5x"}
@@ -133,10 +136,8 @@ class CompareConfig:
                    "setting": setting}
         if method in ("slices", "ref2"):
             tables = [Path(self.placement_table) if self.placement_table else default_table_path(), PAPER_TABLE]
-            d.update(algorithm=self.algorithm,
-                     tables=[hashlib.sha256(t.read_bytes()).hexdigest()[:16] if t.is_file() else str(t)
-                             for t in tables])
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+            d.update(algorithm=self.algorithm, tables=[file_digest(t) for t in tables])
+        return fingerprint(d)
 
 
 _ALLOWED = {
@@ -173,14 +174,14 @@ def load_config(path: str | os.PathLike) -> CompareConfig:
     def bad(msg):
         raise CompareConfigError(f"{path}: {msg}")
 
+    def number(key, v, **kw):
+        return schema.number(str(path), key, v, error=CompareConfigError, **kw)
+
     for sec, keys in _ALLOWED.items():
         d = raw if sec == "" else raw.get(sec, {})
         if not isinstance(d, dict):
             bad(f"[{sec}] must be a table")
-        extra = set(d) - keys
-        if extra:
-            bad(f"unknown key{'s' if len(extra) > 1 else ''} {sorted(extra)} in [{sec or 'top level'}]; "
-                f"allowed: {sorted(keys)}")
+        schema.unknown_keys(f"{path}: [{sec or 'top level'}]", d, sorted(keys), error=CompareConfigError)
     m = raw.get("materials", {})
     lib = library()
     names = list(m.get("names", []))
@@ -203,13 +204,15 @@ def load_config(path: str | os.PathLike) -> CompareConfig:
     if not names and not files:
         bad("[materials]: no material and no .bsdf file")
     b = raw.get("budgets", {})
-    table = tuple(int(k) for k in b.get("table", (14, 19)))
-    curve = tuple(int(k) for k in b.get("curve", (1, 5, 8, 11, 14, 16, 19, 22)))
+    table = tuple(number("[budgets] table: scheme", k, integer=True)
+                  for k in b.get("table", (14, 19)))
+    curve = tuple(number("[budgets] curve: scheme", k, integer=True)
+                  for k in b.get("curve", (1, 5, 8, 11, 14, 16, 19, 22)))
     for k in table + curve:
         if not 1 <= k <= N_SCHEMES:
             bad(f"[budgets]: scheme {k} does not exist (1..{N_SCHEMES})")
     counts = {h * (h + 1) // 2 for h in scheme_sizes()}
-    ref_n = int(b.get("reference_n", 8911))
+    ref_n = number("[budgets] reference_n", b.get("reference_n", 8911), integer=True)
     if ref_n not in counts or ref_n not in {scheme_sizes()[k - 1] * (scheme_sizes()[k - 1] + 1) // 2
                                             for k in set(curve) | set(table)}:
         bad(f"[budgets] reference_n = {ref_n} must be the sample count of one of the budgets' schemes")
@@ -226,23 +229,22 @@ def load_config(path: str | os.PathLike) -> CompareConfig:
     transform = s.get("transform", DEFAULT_TRANSFORM)
     if transform not in ("none", "log"):
         bad(f"[slices] transform = {transform!r}; allowed: none, log")
-    t_rel = s.get("transform_rel", DEFAULT_TRANSFORM_REL)
-    if not (isinstance(t_rel, (int, float)) and not isinstance(t_rel, bool) and math.isfinite(t_rel)
-            and 0 < t_rel <= 1e3):
-        bad(f"[slices] transform_rel = {t_rel!r} must be a number in (0, 1000]")
-    tuning = _load_tuning(raw.get("tuning"), set(curve) | set(table), bad)
+    t_rel = number("[slices] transform_rel", s.get("transform_rel", DEFAULT_TRANSFORM_REL), lo=0, lo_open=True,
+                   hi=1e3)
+    tuning = _load_tuning(raw.get("tuning"), set(curve) | set(table), bad, number)
     r = dict(raw.get("rbf", {}))
     if r.get("kernel", RBF_KERNELS[0]) not in RBF_KERNELS:
         bad(f"[rbf] kernel = {r['kernel']!r}; allowed: {list(RBF_KERNELS)}")
     if r.get("transform", RBF_TRANSFORMS[0]) not in RBF_TRANSFORMS:
         bad(f"[rbf] transform = {r['transform']!r}; allowed: {list(RBF_TRANSFORMS)}")
-    if "shape" in r and not float(r["shape"]) > 0:
-        bad(f"[rbf] shape = {r['shape']} must be > 0")
+    if "shape" in r:
+        number("[rbf] shape", r["shape"], lo=0, lo_open=True)
     ev = raw.get("evaluation", {})
     from slicejax.grid import Grid
 
+    steps = [number(f"[evaluation] {k}", ev.get(k, 2.0), lo=0, lo_open=True) for k in ("theta_step", "phi_step")]
     try:
-        Grid(float(ev.get("theta_step", 2.0)), float(ev.get("phi_step", 2.0)), 80.0)
+        Grid(*steps, 80.0)
     except ValueError as e:
         bad(f"[evaluation] {e}")
     rd = raw.get("render", {})
@@ -251,20 +253,22 @@ def load_config(path: str | os.PathLike) -> CompareConfig:
     for n in rmats:
         if n not in stems:
             bad(f"[render] materials: {n!r} is not one of the study's materials")
-    rs = int(rd.get("scheme", table[0]))
+    rs = number("[render] scheme", rd.get("scheme", table[0]), integer=True)
     if rs not in set(curve) | set(table):
         bad(f"[render] scheme = {rs} must be one of the budgets' schemes")
     return CompareConfig(
         name=str(raw.get("name", p.stem)), materials=tuple(names), bsdf=tuple(files), table_schemes=table,
         curve_schemes=curve, reference_n=ref_n, methods=methods,
         placement_table=str(resolve_path(s["table"])) if s.get("table") else None, interp=interp,
-        transform=transform, transform_rel=float(t_rel), tuning=tuning,
-        algorithm={"k": float(s.get("k", 0.9)), "p1": int(s.get("p1", 5)), "p2": int(s.get("p2", 5))},
-        rbf=r, theta_step=float(ev.get("theta_step", 2.0)), phi_step=float(ev.get("phi_step", 2.0)),
-        render_materials=rmats, render_scheme=rs, render_size=int(rd.get("size", 128)))
+        transform=transform, transform_rel=t_rel, tuning=tuning,
+        algorithm={"k": number("[slices] k", s.get("k", 0.9), lo=0, hi=1),
+                   "p1": number("[slices] p1", s.get("p1", 5), lo=0, integer=True),
+                   "p2": number("[slices] p2", s.get("p2", 5), lo=0, integer=True)},
+        rbf=r, theta_step=steps[0], phi_step=steps[1], render_materials=rmats, render_scheme=rs,
+        render_size=number("[render] size", rd.get("size", 128), lo=1, integer=True))
 
 
-def _load_tuning(t, schemes, bad) -> dict | None:
+def _load_tuning(t, schemes, bad, num) -> dict | None:
     """The checked ``[tuning]`` section, or None when there is none."""
     if t is None:
         return None
@@ -279,21 +283,16 @@ def _load_tuning(t, schemes, bad) -> dict | None:
             bad(f"[tuning] {key} = {str(v)[:60]}: expected a non-empty list of {what}")
         return list(v)
 
-    def number(key, default):
-        v = t.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            bad(f"[tuning] {key} = {v!r}: expected a number")
-        return float(v)
+    def number(key, default, **kw):
+        return num(f"[tuning] {key}", t.get(key, default), **kw)
 
-    out = {"folds": t.get("folds", 2), "schemes": items("schemes", None, int, "scheme numbers"),
+    out = {"folds": number("folds", 2, lo=2, integer=True), "schemes": items("schemes", None, int, "scheme numbers"),
            "theta_step": number("theta_step", 4.0), "phi_step": number("phi_step", 6.0),
            "transform": items("transform", ["none"], str, "'none' / 'log:REL' strings"),
            "interp": items("interp", [DEFAULT_INTERP], str, "interpolations"),
            "rbf_kernel": items("rbf_kernel", ["matern32"], str, "kernel names"),
            "rbf_shape": items("rbf_shape", [0.3], (int, float), "numbers"),
            "rbf_transform": items("rbf_transform", ["log:1e-3"], str, "'none' / 'log:REL' strings")}
-    if isinstance(out["folds"], bool) or not isinstance(out["folds"], int) or out["folds"] < 2:
-        bad(f"[tuning] folds = {out['folds']!r} must be an integer >= 2")
     if not set(out["schemes"]) <= schemes:
         bad(f"[tuning] schemes = {out['schemes']} must be a subset of the budgets' schemes")
     try:
@@ -392,16 +391,99 @@ def journaled(cfg: CompareConfig, out: Path) -> tuple[list[dict], dict | None]:
     return [c for c in cells if c["scheme"] in cfg.schemes and c["method"] in cfg.methods], choice
 
 
+class CompareTask(NamedTuple):
+    """One unit of work: a (material, method, scheme) cell, or (method "render") Fig. 10 of a
+    render material, which is drawn on every run that visits it."""
+
+    source: int  # index into the study's sources
+    material: str
+    kind: str
+    method: str
+    scheme: int
+
+    @property
+    def key(self) -> tuple:
+        return (self.material, self.method, self.scheme)
+
+
+def cell_key(c: dict) -> tuple:
+    """The task key of a journaled cell."""
+    return (c["material"], c["method"], c["scheme"])
+
+
 def _journaled_cells(cfg: CompareConfig, out: Path, choice, kinds):
     """(settings per material, their fingerprints, the cells of ``out/cells.jsonl`` computed
     with them)."""
-    from slicejax.study.tuning import read_journal
+    from slicejax.io.study_store import read_journal
 
     settings = material_settings(cfg, choice, kinds)
     fps = {m: {meth: cfg.fingerprint(meth, st) for meth, st in row.items()} for m, row in settings.items()}
-    cells = read_journal(out / "cells.jsonl",
-                         lambda c: c.get("config") == fps.get(c.get("material"), {}).get(c.get("method")))
+    cells = read_journal(out / CELLS, _keep(fps))
     return settings, fps, cells
+
+
+def _keep(fps):
+    return lambda c: c.get("config") == fps.get(c.get("material"), {}).get(c.get("method"))
+
+
+class _CellStore(JournalStore):
+    """``cells.jsonl`` (a cell is done when the journal holds it with its method's fingerprint
+    for that material); a render task is never done, and its figure is written at once."""
+
+    def __init__(self, out: Path, fps: dict, commit: str):
+        super().__init__(out / CELLS, _keep(fps), cell_key,
+                         stamp=lambda c: {"config": fps[c["material"]][c["method"]], "commit": commit})
+        self.out = out
+
+    def done(self, task) -> bool:
+        return task.method != "render" and super().done(task)
+
+    def put(self, task, result) -> None:
+        if task.method == "render":  # written at once: a stopped run keeps the renders it made
+            _save_render(self.out, task.material, result)
+        else:
+            super().put(task, result)
+
+
+class _Cells:
+    """The compute function of the comparison's tasks: the material's reference on the
+    evaluation grid is kept while its cells come, one material at a time."""
+
+    def __init__(self, cfg: CompareConfig, sources, settings: dict, grid, progress: bool):
+        self.cfg, self.sources, self.settings, self.grid, self.progress = cfg, sources, settings, grid, progress
+        self._ref: tuple | None = None
+
+    def __call__(self, t: CompareTask):
+        from slicejax.io.reference import reference_grid
+
+        src = self.sources[t.source][1]
+        if t.method == "render":
+            return _render(self.cfg, src, self.settings[src.name])
+        if self._ref is None or self._ref[0] != t.source:
+            self._ref = None  # free the previous material's reference first
+            self._ref = (t.source, reference_grid(src, self.grid, progress=self.progress))
+        return _cell(self.cfg, src, t.kind, t.method, t.scheme, self.settings[src.name][t.method], self._ref[1],
+                     self.grid)
+
+
+def plan(cfg: CompareConfig, sources) -> list[CompareTask]:
+    """Every material's table budgets first, then the curves (an interrupted run has its
+    headline cells); a material's cells together, its Fig. 10 after its table cells."""
+    phases = [list(cfg.table_schemes), [k for k in cfg.schemes if k not in cfg.table_schemes]]
+    tasks = []
+    for phase, schemes in enumerate(phases):
+        for i, (kind, src) in enumerate(sources):
+            tasks += [CompareTask(i, src.name, kind, m, k) for k in schemes for m in cfg.methods]
+            if phase == 0 and src.name in cfg.render_materials:
+                tasks.append(CompareTask(i, src.name, kind, "render", 0))
+    return tasks
+
+
+def _cell_line(t: CompareTask, cell) -> str | None:
+    if t.method == "render":
+        return None
+    return (f"  {t.material}: {t.method} n={cell['n']}: MRE {cell['mre_percent']:.3f} %, log-RMSE "
+            f"{cell['log_rmse']:.4f} ({cell['seconds']:.1f} s)")
 
 
 def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[list[dict], dict | None]:
@@ -409,8 +491,6 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[l
     after the tuning cells (``tuning.jsonl``) when the configuration has [tuning]. Returns
     (cells, choice) with choice the tuning's per-fold settings (None without tuning)."""
     from slicejax.grid import Grid
-    from slicejax.io.reference import reference_grid
-    from slicejax.study.placement import git_commit
 
     out.mkdir(parents=True, exist_ok=True)
     grid = Grid(cfg.theta_step, cfg.phi_step, 80.0)
@@ -424,35 +504,20 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[l
             _log(f"tuning: {len(sources)} materials, schemes {cfg.tuning['schemes']}, grid "
                  f"{cfg.tuning['theta_step']:g}/{cfg.tuning['phi_step']:g} deg")
         choice = choose(cfg, run_tuning(cfg, out, sources, progress), kinds)
-    settings, fps, cells = _journaled_cells(cfg, out, choice, kinds)
-    commit = git_commit()  # the code computing this run's cells (each cell says which)
-    path = out / "cells.jsonl"
-    done = {(c["material"], c["method"], c["scheme"]) for c in cells}
-    # every material's table budgets first, then the curves: an interrupted run has its headline cells
-    phases = [list(cfg.table_schemes), [k for k in cfg.schemes if k not in cfg.table_schemes]]
-    with open(path, "a") as fh:
-        for phase, schemes in enumerate(phases):
-            for kind, src in sources:
-                todo = [(m, k) for k in schemes for m in cfg.methods if (src.name, m, k) not in done]
-                want_render = phase == 0 and src.name in cfg.render_materials
-                if not todo and not want_render:
-                    continue
-                ref = reference_grid(src, grid, progress=progress)
-                for method, k in todo:
-                    cell = _cell(cfg, src, kind, method, k, settings[src.name][method], ref, grid)
-                    cell.update(config=fps[src.name][method], commit=commit)
-                    fh.write(json.dumps(cell) + "\n")
-                    fh.flush()
-                    cells.append(cell)
-                    if progress:
-                        _log(f"  {src.name}: {method} n={cell['n']}: MRE {cell['mre_percent']:.3f} %, log-RMSE "
-                             f"{cell['log_rmse']:.4f} ({cell['seconds']:.1f} s)")
-                if want_render:  # written at once: a stopped run keeps the renders it made
-                    _save_render(out, src.name, _render(cfg, src, settings[src.name]))
-                del ref
+    settings = material_settings(cfg, choice, kinds)
+    fps = {m: {meth: cfg.fingerprint(meth, st) for meth, st in row.items()} for m, row in settings.items()}
+    store = _CellStore(out, fps, git_commit())  # the code computing this run's cells (each cell says which)
+    tasks = plan(cfg, sources)
+    study = Study(name="compare", fingerprint=fingerprint(fps), tasks=tasks,
+                  compute=_Cells(cfg, sources, settings, grid, progress),
+                  cells=lambda t: 0 if t.method == "render" else 1,
+                  label=lambda t, c: f"{t.material} {t.method} n={_n_of(t.scheme)}" if t.method != "render" else None,
+                  line=_cell_line)
+    run(study, store, quiet=not progress)
     # the journal may hold cells of materials, schemes or methods this config no longer has
     names = set(kinds)
-    cells = [c for c in cells if c["material"] in names and c["scheme"] in cfg.schemes and c["method"] in cfg.methods]
+    cells = [c for c in store.records
+             if c["material"] in names and c["scheme"] in cfg.schemes and c["method"] in cfg.methods]
     return cells, choice
 
 

@@ -30,9 +30,8 @@ placements are far more precise than each cell's standard error suggests.
 
 from __future__ import annotations
 
+import functools
 import json
-import os
-import subprocess
 import sys
 import threading
 import time
@@ -50,10 +49,24 @@ from slicejax.defaults import DEFAULT_TRANSFORM_REL
 from slicejax.errors import ConfigError, OneLineError
 from slicejax.grid import subset_points
 from slicejax.io import schema
-from slicejax.io.files import atomic_path
+from slicejax.io.study_store import PLACEMENT_RESULTS
+from slicejax.study.framework import (
+    SchedulerError,
+    Study,
+    StudyProgress,
+    add_commit,
+    executor,
+    git_commit,  # noqa: F401  (optimise.py imports it from here)
+    run,
+    runtime_attrs,
+)
 
 __all__ = [
     "StudyConfigError",
+    "StoreMismatch",
+    "SchedulerError",
+    "PlacementStore",
+    "study",
     "EvaluationConfig",
     "StudyConfig",
     "Task",
@@ -69,7 +82,6 @@ __all__ = [
     "QUICK_CONFIG",
     "DEFAULT_OUT",
     "QUICK_OUT",
-    "git_commit",
 ]
 
 ROOT = Path(slicejax.__file__).resolve().parents[1]
@@ -77,7 +89,7 @@ DEFAULT_CONFIG = ROOT / "configs" / "placement.toml"
 QUICK_CONFIG = ROOT / "configs" / "placement-quick.toml"
 DEFAULT_OUT = ROOT / "studies" / "placement"
 QUICK_OUT = ROOT / "studies" / "placement-quick"
-RESULTS = "results.h5"
+RESULTS = PLACEMENT_RESULTS
 # prepared dense references kept in memory in full mode (0.65 GB each on the paper's grid):
 # the protocol's ten materials at one a_s, the budget-major order's working set
 MAX_FULL_REFERENCES = 10
@@ -225,7 +237,7 @@ def load_config(path) -> StudyConfig:
     try:
         data = tomllib.loads(path.read_text())
     except OSError as e:
-        raise StudyConfigError(f"--config {path}: cannot read: {e.strerror or e}") from None
+        raise StudyConfigError(f"{path}: cannot read: {e.strerror or e}") from None
     except tomllib.TOMLDecodeError as e:
         raise StudyConfigError(f"{path}: invalid TOML: {e}") from None
     return _parse(data, str(path))
@@ -823,100 +835,35 @@ class Results:
             self.task_cpu[t.ia, t.ie, k] += r.cpu_seconds / len(ib)
             self.task_compile[t.ia, t.ie, k] += r.compile_seconds / len(ib)
 
+    def arrays(self) -> dict:
+        """The arrays as :func:`slicejax.io.study_store.write_placement` takes them."""
+        return {k: getattr(self, k) for k in ("err", "se", "n_used", "exhausted", "done", "skipped", "n0",
+                                              "capacity", "task_seconds", "task_cpu", "task_compile")}
 
-def git_commit() -> str:
-    """The repository's HEAD commit, with ``-dirty`` when tracked files differ from it;
-    ``unknown`` outside a git checkout."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
-                              text=True, timeout=10)
-        if head.returncode != 0:
-            return "unknown"
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, timeout=10)
-        return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+    def write(self, path) -> None:
+        """Write ``results.h5`` atomically (:func:`slicejax.io.study_store.write_placement`)."""
+        from slicejax.io.study_store import write_placement
 
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return f"{line.split(':', 1)[1].strip()} x {os.cpu_count()}"
-    except OSError:
-        pass
-    import platform
-
-    return f"{platform.processor() or platform.machine()} x {os.cpu_count()}"
-
-
-def _runtime_attrs() -> dict:
-    import jax
-
-    dev = jax.devices()[0]
-    return {"slicejax_version": slicejax.__version__, "jax_version": jax.__version__,
-            "x64": bool(jax.config.jax_enable_x64), "git_commit": git_commit(),
-            "backend": jax.default_backend(),
-            "device": _cpu_name() if dev.platform == "cpu" else str(dev.device_kind)}
-
-
-def write_results(path: Path, res: Results) -> None:
-    """Write ``results.h5`` atomically: a temporary file in the same folder, flushed and
-    synced, then renamed over the old one, so a kill at any moment leaves either the old or
-    the new complete file."""
-    import h5py
-
-    cfg = res.config
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            for name in ("err", "se", "n_used", "exhausted", "done"):
-                f.create_dataset(name, data=getattr(res, name))
-            f.create_dataset("skipped", data=res.skipped)
-            f.create_dataset("n0", data=res.n0)
-            f.create_dataset("capacity", data=res.capacity)
-            f.create_dataset("a_s", data=np.asarray(cfg.a_s))
-            f.create_dataset("e_s", data=np.asarray(cfg.e_s))
-            f.create_dataset("budgets", data=np.asarray(cfg.budgets, np.int64))
-            f.create_dataset("materials", data=np.asarray(cfg.materials, dtype=object),
-                             dtype=h5py.string_dtype())
-            g = f.create_group("timing")
-            g.create_dataset("seconds", data=res.task_seconds)
-            g.create_dataset("cpu_seconds", data=res.task_cpu)
-            g.create_dataset("compile_seconds", data=res.task_compile)
-            f.attrs["config"] = cfg.to_json()
-            f.attrs["axes"] = "err[material, a_s, e_s, budget]: MRE in percent; se: standard error"
-            f.attrs["evaluation_mode"] = cfg.evaluation.mode
-            for k, v in res.attrs.items():
-                f.attrs[k] = v
+        cfg = self.config
+        write_placement(path, self.arrays(), config_json=cfg.to_json(), evaluation_mode=cfg.evaluation.mode,
+                        a_s=cfg.a_s, e_s=cfg.e_s, budgets=cfg.budgets, materials=cfg.materials, attrs=self.attrs)
 
 
 def read_results(path) -> Results:
-    """Read a ``results.h5`` written by :func:`write_results`.
+    """Read a placement ``results.h5`` (or the one in a folder).
 
     Raises:
         StudyConfigError: the file is missing or not a study results file.
     """
-    import h5py
+    from slicejax.io.study_store import read_placement
 
-    path = Path(path)
-    if path.is_dir():
-        path = path / RESULTS
-    if not path.is_file():
-        raise StudyConfigError(f"{path}: no such file (run `python -m slicejax.study placement` first)")
+    config_json, arr, attrs = read_placement(path, error=StudyConfigError)
     try:
-        with h5py.File(path, "r") as f:
-            cfg = config_from_json(f.attrs["config"])
-            arr = {k: f[k][...] for k in ("err", "se", "n_used", "exhausted", "done", "skipped", "n0")}
-            arr["capacity"] = f["capacity"][...] if "capacity" in f else np.zeros(arr["n0"].shape, np.int64)
-            tim = {k: f["timing"][k][...] for k in ("seconds", "cpu_seconds", "compile_seconds")}
-            attrs = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()
-                     if k not in ("config", "axes", "evaluation_mode")}
-    except (OSError, KeyError, TypeError, ValueError) as e:
+        cfg = config_from_json(config_json)
+    except (KeyError, TypeError, ValueError) as e:
         raise StudyConfigError(f"{path}: not a placement-study results file ({e})") from None
-    return Results(cfg, arr["err"], arr["se"], arr["n_used"], arr["exhausted"].astype(bool),
-                   arr["done"].astype(bool), arr["skipped"].astype(bool), arr["n0"], tim["seconds"],
-                   tim["cpu_seconds"], tim["compile_seconds"], arr["capacity"], attrs)
+    return Results(cfg, arr["err"], arr["se"], arr["n_used"], arr["exhausted"], arr["done"], arr["skipped"],
+                   arr["n0"], arr["task_seconds"], arr["task_cpu"], arr["task_compile"], arr["capacity"], attrs)
 
 
 # --------------------------------------------------------------------------- planning and running
@@ -982,24 +929,77 @@ def _task_weight(cfg: StudyConfig, t: Task, n0) -> float:
     return len(t.im) * len(t.ib) * (float(n0[t.ia, t.ie]) + 2000.0)
 
 
-class _Progress:
-    """The study's progress line (slicejax.io.progress): cells done, the ETA from the tasks'
-    weights (`_task_weight`), the last task as the note."""
+class StoreMismatch(StudyConfigError):
+    """An existing results.h5 belongs to another study: ``what`` is "configuration" or
+    "precision" (the CLI says how to go on)."""
 
-    def __init__(self, total_cells: int, done_cells: int, total_w: float, done_w: float, quiet: bool):
-        from slicejax.io.progress import Progress
+    def __init__(self, message: str, what: str):
+        super().__init__(message)
+        self.what = what
 
-        self.tw, self.dw = max(total_w, 1e-9), done_w
-        self.bar = Progress("placement", total_cells, unit="cells", quiet=quiet, initial=done_cells,
-                            initial_work=done_w / self.tw)
 
-    def update(self, cells: int, w: float, label: str) -> None:
-        self.dw += w
-        self.bar.work(self.dw / self.tw)
-        self.bar.update(cells, note=label)
+class PlacementStore:
+    """The framework's store of a placement study: ``out/results.h5``, resumed when its
+    configuration (and precision) equal this one's, rewritten atomically after every task."""
+
+    def __init__(self, cfg: StudyConfig, out, n0: np.ndarray, restart: bool = False, quiet: bool = False):
+        import jax
+
+        self.path = Path(out) / RESULTS
+        x64 = bool(jax.config.jax_enable_x64)
+        if self.path.is_file() and not restart:
+            res = read_results(self.path)
+            diff = _config_diff(res.config.to_dict(), cfg.to_dict())
+            if diff:
+                raise StoreMismatch(f"{self.path} was made with a different configuration ({diff})",
+                                    "configuration")
+            if bool(res.attrs.get("x64", False)) != x64:
+                raise StoreMismatch(f"{self.path} was computed with jax_enable_x64={res.attrs.get('x64')}, "
+                                    f"this process has {x64}", "precision")
+            if res.attrs.get("slicejax_version") != slicejax.__version__ and not quiet:
+                print(f"placement: note: {self.path} was written by slicejax {res.attrs.get('slicejax_version')}, "
+                      f"this is {slicejax.__version__}", file=sys.stderr)
+        else:
+            res = Results.empty(cfg, n0)
+        self.res = res
+
+    def done(self, t: Task) -> bool:
+        return _task_done(self.res, t)
+
+    def begin(self, todo) -> None:
+        """Record which code computes the cells: a resume that computes nothing leaves the file
+        as it is; one that adds cells appends its commit to ``git_commits``."""
+        res = self.res
+        if todo or "git_commit" not in res.attrs:
+            rt = runtime_attrs()
+            commits = add_commit(res.attrs.get("git_commits") or res.attrs.get("git_commit"), rt["git_commit"])
+            if commits:
+                rt["git_commits"] = commits
+            res.attrs.update(rt)
+            res.attrs.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S"))
+            res.write(self.path)
+
+    def put(self, t: Task, r: TaskResult) -> None:
+        self.res.absorb(r)
+        self.res.attrs["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+        self.res.write(self.path)
 
     def close(self) -> None:
-        self.bar.close()
+        pass
+
+
+def _label(cfg: StudyConfig, t: Task) -> str:
+    return (f"a_s={cfg.a_s[t.ia]:g} e_s={cfg.e_s[t.ie]:g} n={cfg.budgets[t.ib[0]]}"
+            + (f"..{cfg.budgets[t.ib[-1]]}" if len(t.ib) > 1 else ""))
+
+
+def study(cfg: StudyConfig, n0: np.ndarray, x64: bool | None = None) -> Study:
+    """The placement study as the framework runs it (``x64``: the precision a Dask worker
+    adopts; None keeps the computing process's)."""
+    return Study(name="placement", fingerprint=cfg.to_json(), tasks=plan_tasks(cfg, n0),
+                 compute=functools.partial(run_task, cfg.to_json(), x64=x64),
+                 cells=lambda t: len(t.im) * len(t.ib), weight=lambda t: _task_weight(cfg, t, n0),
+                 label=lambda t, r: _label(cfg, t), unit="cells")
 
 
 def _config_diff(a: dict, b: dict, prefix: str = "") -> str | None:
@@ -1019,7 +1019,8 @@ def _config_diff(a: dict, b: dict, prefix: str = "") -> str | None:
 
 def run_study(cfg: StudyConfig, out, scheduler=None, restart: bool = False, quiet: bool = False,
               stop_after: int | None = None, on_task=None) -> dict:
-    """Run (or resume) a study into ``out/results.h5``.
+    """Run (or resume) a study into ``out/results.h5`` (:func:`slicejax.study.framework.run`
+    with a :class:`PlacementStore`).
 
     Args:
         cfg: the configuration.
@@ -1035,109 +1036,39 @@ def run_study(cfg: StudyConfig, out, scheduler=None, restart: bool = False, quie
         A summary: tasks run, cells done/total/skipped, seconds, cpu_seconds, complete.
 
     Raises:
-        StudyConfigError: the existing results.h5 was made with another configuration or
+        StoreMismatch: the existing results.h5 was made with another configuration or
             precision (one line naming the first difference).
+        SchedulerError: dask.distributed is missing or the scheduler cannot be reached.
     """
     import jax
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / RESULTS
     n0 = placement_n0(cfg)
-    x64 = bool(jax.config.jax_enable_x64)
-    if path.is_file() and not restart:
-        res = read_results(path)
-        diff = _config_diff(res.config.to_dict(), cfg.to_dict())
-        if diff:
-            raise StudyConfigError(f"{path} was made with a different configuration ({diff}); "
-                                   "use --restart to discard it, or another --out")
-        if bool(res.attrs.get("x64", False)) != x64:
-            raise StudyConfigError(f"{path} was computed with jax_enable_x64={res.attrs.get('x64')}, "
-                                   f"this process has {x64}; use the same precision or --restart")
-        if res.attrs.get("slicejax_version") != slicejax.__version__ and not quiet:
-            print(f"placement: note: {path} was written by slicejax {res.attrs.get('slicejax_version')}, "
-                  f"this is {slicejax.__version__}", file=sys.stderr)
-    else:
-        res = Results.empty(cfg, n0)
-    tasks = plan_tasks(cfg, n0)
-    todo = [t for t in tasks if not _task_done(res, t)]
-    if stop_after is not None:
-        todo = todo[:stop_after]
-    if todo or "git_commit" not in res.attrs:
-        # the file says which code computed its cells: a resume that computes nothing leaves
-        # it as it is; one that adds cells appends its commit to ``git_commits``
-        rt = _runtime_attrs()
-        prev = res.attrs.get("git_commits") or res.attrs.get("git_commit")
-        if prev and rt["git_commit"] not in str(prev).split():
-            rt["git_commits"] = f"{prev} {rt['git_commit']}"
-        res.attrs.update(rt)
-        res.attrs.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S"))
-        write_results(path, res)
+    runner = executor(scheduler)
+    store = PlacementStore(cfg, out, n0, restart=restart, quiet=quiet)
+    res, path = store.res, store.path
+    st = study(cfg, n0, x64=bool(jax.config.jax_enable_x64) if runner.remote else None)
     M = len(cfg.materials)
     total = M * int((~res.skipped).sum())
-    wt = {t: _task_weight(cfg, t, n0) for t in tasks}
-    done_w = sum(w for t, w in wt.items() if _task_done(res, t))
-    prog = _Progress(total, int((res.done & ~res.skipped[None]).sum()), sum(wt.values()), done_w, quiet or not todo)
-    cfg_json = cfg.to_json()
-    t0, c0 = time.perf_counter(), time.process_time()
-    n_run = 0
-    worker_cpu = 0.0
-
-    def absorb(r: TaskResult):
-        nonlocal n_run, worker_cpu
-        res.absorb(r)
-        res.attrs["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-        write_results(path, res)
-        n_run += 1
-        worker_cpu += r.cpu_seconds
-        t = r.task
-        prog.update(len(t.im) * len(t.ib), wt[t],
-                    f"a_s={cfg.a_s[t.ia]:g} e_s={cfg.e_s[t.ie]:g} n={cfg.budgets[t.ib[0]]}"
-                    + (f"..{cfg.budgets[t.ib[-1]]}" if len(t.ib) > 1 else ""))
-        if on_task is not None:
-            on_task(r)
-
+    todo = [t for t in st.tasks if not store.done(t)]
+    if stop_after is not None:
+        todo = todo[:stop_after]
+    store.begin(todo)
+    prog = StudyProgress(st, store.done, quiet or not todo, total_cells=total,
+                         done_cells=int((res.done & ~res.skipped[None]).sum()))
     if not quiet and not todo:
         print(f"placement: {path}: all {total} cells done, nothing to compute", file=sys.stderr)
-    if scheduler is None:
-        for t in todo:
-            absorb(run_task(cfg_json, t))
-    else:
-        _run_dask(scheduler, cfg_json, todo, x64, absorb)
-    prog.close()
-    skipped_cells = int(res.skipped.sum()) * M
+    ran = run(st, store, runner, progress=prog, stop_after=stop_after, begin=False,
+              on_result=None if on_task is None else lambda t, r: on_task(r))
     return {
         "results": str(path),
-        "tasks_run": n_run,
-        "tasks_total": len(tasks),
+        "tasks_run": ran.tasks_run,
+        "tasks_total": len(st.tasks),
         "cells_done": int((res.done & ~res.skipped[None]).sum()),
         "cells_total": total,
-        "cells_skipped": skipped_cells,
+        "cells_skipped": int(res.skipped.sum()) * M,
         "complete": res.complete,
-        "seconds": time.perf_counter() - t0,
-        "cpu_seconds": time.process_time() - c0 if scheduler is None else worker_cpu,
+        "seconds": ran.seconds,
+        "cpu_seconds": ran.cpu_seconds,
     }
-
-
-def _run_dask(scheduler, cfg_json: str, tasks: list[Task], x64: bool, absorb) -> None:
-    """Submit the tasks to a dask.distributed cluster and absorb results as they finish.
-    The workers run :func:`run_task` on the same inputs, so they give the in-process
-    numbers bit for bit (same machine type and library versions assumed)."""
-    try:
-        from distributed import Client, as_completed
-    except ImportError:
-        raise StudyConfigError("--scheduler needs dask.distributed: pip install 'slicejax[cluster]'") from None
-    own = not hasattr(scheduler, "submit")
-    try:
-        client = Client(scheduler, timeout="30s") if own else scheduler
-    except (OSError, TimeoutError, ValueError) as e:
-        raise StudyConfigError(f"--scheduler {scheduler}: cannot connect ({e})") from None
-    try:
-        futs = [client.submit(run_task, cfg_json, t, x64, pure=False, priority=-i)
-                for i, t in enumerate(tasks)]
-        for fut in as_completed(futs):
-            absorb(fut.result())
-            fut.release()
-    finally:
-        if own:
-            client.close()

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -14,18 +13,14 @@ import numpy as np
 
 from slicejax.study import placement as pl
 from slicejax.study import tables as tb
+from slicejax.study.framework import command_line, git_commit
 
-__all__ = ["cmd_placement", "cmd_stability", "write_reports", "write_stability", "cost_model", "command_line"]
-
-
-def command_line(args) -> str:
-    argv = getattr(args, "argv", None)
-    return "python -m slicejax.study " + " ".join(shlex.quote(a) for a in (argv or [args.command]))
+__all__ = ["cmd_placement", "cmd_stability", "write_reports", "write_stability", "cost_model"]
 
 
 def _commit(res) -> str:
     """The commit that computed the results, and the one drawing the reports when different."""
-    now = pl.git_commit()
+    now = git_commit()
     produced = str(res.attrs.get("git_commits") or res.attrs.get("git_commit") or now).replace(" ", ", ")
     return produced if produced == now else f"{produced}` (results), reports written at `{now}"
 
@@ -344,6 +339,12 @@ def cmd_placement(args) -> int:
         try:
             summary = pl.run_study(cfg, out, scheduler=args.scheduler, restart=args.restart,
                                    quiet=args.quiet)
+        except pl.StoreMismatch as e:
+            remedy = ("use --restart to discard it, or another --out" if e.what == "configuration"
+                      else "use the same precision or --restart")
+            raise pl.StudyConfigError(f"{e}; {remedy}") from None
+        except pl.SchedulerError as e:
+            raise pl.StudyConfigError(f"--scheduler {e}") from None
         except KeyboardInterrupt:
             print(f"\nplacement: interrupted; {out / pl.RESULTS} holds every finished cell — rerun the "
                   "same command to resume, or add --report-only for the finished budgets' tables",

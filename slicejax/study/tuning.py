@@ -18,17 +18,19 @@ only what is missing.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
+from slicejax.study.framework import JournalStore, Study, file_digest, fingerprint, git_commit, run
+
 __all__ = ["TUNED", "settings", "setting_key", "folds_of", "run_tuning", "choose", "parse_transform", "build",
-           "read_journal"]
+           "TuneTask"]
 
 TUNED = ("slices", "ref2", "rbf")
 
@@ -94,21 +96,6 @@ def build(cfg, method: str, src, k: int, setting: dict):
     return build_method(method, src.brdf, scheme(k).n, **study, **setting)
 
 
-def read_journal(path: Path, keep) -> list[dict]:
-    """The cells of a JSONL journal that ``keep`` accepts (a line cut by a kill is dropped:
-    that cell is recomputed)."""
-    cells = []
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                c = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if keep(c):
-                cells.append(c)
-    return cells
-
-
 def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -119,87 +106,144 @@ def _fingerprint(cfg, method: str, grid) -> str:
     d = {"method": method, "grid": [grid.theta_step, grid.phi_step], "stage": "tuning"}
     if method in ("slices", "ref2"):
         tables = [Path(cfg.placement_table) if cfg.placement_table else default_table_path(), PAPER_TABLE]
-        d.update(algorithm=cfg.algorithm,
-                 tables=[hashlib.sha256(t.read_bytes()).hexdigest()[:16] if t.is_file() else str(t) for t in tables])
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+        d.update(algorithm=cfg.algorithm, tables=[file_digest(t) for t in tables])
+    return fingerprint(d)
 
 
 def journaled_cells(cfg, out: Path) -> list[dict]:
     """The tuning cells ``out/tuning.jsonl`` holds for this configuration."""
     from slicejax.grid import Grid
+    from slicejax.io.study_store import read_journal
+
     grid = Grid(cfg.tuning["theta_step"], cfg.tuning["phi_step"], 80.0)
     fp = {m: _fingerprint(cfg, m, grid) for m in cfg.methods if m in TUNED}
     return read_journal(out / "tuning.jsonl", lambda c: c.get("config") == fp.get(c.get("method")))
 
 
+class TuneTask(NamedTuple):
+    """One unit of tuning work on a material at a tuning scheme: one candidate of a method
+    without an acquisition of its own (RBF, barycentric), or for slices / Ref. [2] one
+    acquisition per value transform with every interpolation of ``settings`` scored on it."""
+
+    source: int
+    material: str
+    kind: str
+    scheme: int
+    method: str
+    settings: tuple[str, ...]  # setting keys (:func:`setting_key`)
+    last: bool = False  # the material's last task (its progress line follows)
+    todo: int = 0  # the material's cells left (for that line)
+
+    @property
+    def record_keys(self) -> tuple:
+        return tuple((self.material, self.method, s, self.scheme) for s in self.settings)
+
+
+def _record_key(c: dict) -> tuple:
+    return (c["material"], c["method"], c["setting"], c["scheme"])
+
+
+def _plan(cfg, sources, done) -> list[TuneTask]:
+    """The tuning tasks left, material by material, scheme by scheme, method by method."""
+    from slicejax.methods import SLICE_METHODS
+
+    tu = cfg.tuning
+    methods = [m for m in cfg.methods if m in TUNED]
+    tasks = []
+    for i, (kind, src) in enumerate(sources):
+        todo = [(m, setting_key(s), k) for m in methods for s in settings(m, tu) for k in tu["schemes"]]
+        todo = [t for t in todo if (src.name, *t) not in done]
+        mine_tasks = []
+        for k in tu["schemes"]:
+            for method in methods:
+                mine = [s for (m, s, kk) in todo if m == method and kk == k]
+                if method not in SLICE_METHODS:
+                    mine_tasks += [TuneTask(i, src.name, kind, k, method, (key,)) for key in mine]
+                    continue
+                by_tf: dict = {}
+                for key in mine:
+                    st = json.loads(key)
+                    by_tf.setdefault((st["transform"], st["rel"]), []).append(key)
+                mine_tasks += [TuneTask(i, src.name, kind, k, method, tuple(g)) for g in by_tf.values()]
+        if mine_tasks:
+            mine_tasks[-1] = mine_tasks[-1]._replace(last=True, todo=len(todo))
+        tasks += mine_tasks
+    return tasks
+
+
+class _Tuner:
+    """The compute function of the tuning tasks (the material's reference on the tuning grid
+    kept while its tasks come)."""
+
+    def __init__(self, cfg, sources, grid, fp: dict, commit: str):
+        self.cfg, self.sources, self.grid, self.fp, self.commit = cfg, sources, grid, fp, commit
+        self._ref = None
+        self.t_material = time.perf_counter()
+
+    def __call__(self, t: TuneTask) -> list[dict]:
+        from slicejax.baselines.schemes import scheme
+        from slicejax.io.reference import reference_grid
+        from slicejax.methods import SLICE_METHODS
+        from slicejax.sampling import BudgetError
+
+        cfg, src = self.cfg, self.sources[t.source][1]
+        if self._ref is None or self._ref[0] != t.source:
+            self._ref = None
+            self._ref = (t.source, reference_grid(src, self.grid, progress=False))
+            self.t_material = time.perf_counter()
+        ref, grid = self._ref[1], self.grid
+        base = {"config": None, "material": src.name, "kind": t.kind, "scheme": t.scheme, "n": scheme(t.scheme).n,
+                "commit": self.commit}
+        out = []
+
+        def put(key, mre):
+            out.append({**base, "config": self.fp[t.method], "method": t.method, "setting": key,
+                        "mre_percent": float(mre)})
+
+        if t.method not in SLICE_METHODS:
+            for key in t.settings:
+                try:
+                    mre = build(cfg, t.method, src, t.scheme, json.loads(key)).score(ref, grid, mre_only=True).mre
+                except ValueError:  # an RBF shape too small to factor: no candidate
+                    mre = math.nan
+                put(key, mre)
+            return out
+        # slices / Ref. [2]: one acquisition per transform, every interpolation on it
+        s0 = json.loads(t.settings[0])
+        try:
+            acq = build(cfg, t.method, src, t.scheme, {"transform": s0["transform"], "rel": s0["rel"]})
+        except BudgetError:
+            acq = None
+        for key in t.settings:
+            interp = json.loads(key)["interp"]
+            put(key, math.nan if acq is None else
+                dataclasses.replace(acq, interp=interp).score(ref, grid, mre_only=True).mre)
+        return out
+
+
 def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
     """Every (material, method, candidate, tuning scheme) cell not yet in ``out/tuning.jsonl``."""
-    from slicejax.baselines.schemes import scheme
     from slicejax.grid import Grid
-    from slicejax.io.reference import reference_grid
-    from slicejax.methods import SLICE_METHODS
-    from slicejax.sampling import BudgetError
-    from slicejax.study.placement import git_commit
 
     tu = cfg.tuning
     grid = Grid(tu["theta_step"], tu["phi_step"], 80.0)
-    methods = [m for m in cfg.methods if m in TUNED]
-    fp = {m: _fingerprint(cfg, m, grid) for m in methods}
-    path = out / "tuning.jsonl"
-    cells = journaled_cells(cfg, out)
-    done = {(c["material"], c["method"], c["setting"], c["scheme"]) for c in cells}
-    commit = git_commit()
+    fp = {m: _fingerprint(cfg, m, grid) for m in cfg.methods if m in TUNED}
+    store = JournalStore(out / "tuning.jsonl", lambda c: c.get("config") == fp.get(c.get("method")), _record_key)
+    done = {_record_key(c) for c in store.records}
+    tuner = _Tuner(cfg, sources, grid, fp, git_commit())
     t_start = time.perf_counter()
-    with open(path, "a") as fh:
-        def put(cell):
-            fh.write(json.dumps(cell) + "\n")
-            fh.flush()
-            cells.append(cell)
 
-        for kind, src in sources:
-            todo = [(m, setting_key(s), k) for m in methods for s in settings(m, tu) for k in tu["schemes"]]
-            todo = [t for t in todo if (src.name, *t) not in done]
-            if not todo:
-                continue
-            ref = reference_grid(src, grid, progress=False)
-            t0 = time.perf_counter()
-            for k in tu["schemes"]:
-                n = scheme(k).n
-                base = {"config": None, "material": src.name, "kind": kind, "scheme": k, "n": n, "commit": commit}
-                for method in methods:
-                    mine = [s for (m, s, kk) in todo if m == method and kk == k]
-                    if not mine:
-                        continue
-                    if method not in SLICE_METHODS:
-                        for key in mine:
-                            try:
-                                mre = build(cfg, method, src, k, json.loads(key)).score(ref, grid, mre_only=True).mre
-                            except ValueError:  # an RBF shape too small to factor: no candidate
-                                mre = math.nan
-                            put({**base, "config": fp[method], "method": method, "setting": key,
-                                 "mre_percent": float(mre)})
-                        continue
-                    # slices / Ref. [2]: one acquisition per transform, every interpolation on it
-                    by_tf: dict = {}
-                    for key in mine:
-                        s = json.loads(key)
-                        by_tf.setdefault((s["transform"], s["rel"]), []).append((key, s))
-                    for (tk, rel), group in by_tf.items():
-                        try:
-                            acq = build(cfg, method, src, k, {"transform": tk, "rel": rel})
-                        except BudgetError:
-                            acq = None
-                        for key, s in group:
-                            if acq is None:
-                                mre = math.nan
-                            else:
-                                mre = dataclasses.replace(acq, interp=s["interp"]).score(ref, grid, mre_only=True).mre
-                            put({**base, "config": fp[method], "method": method, "setting": key,
-                                 "mre_percent": float(mre)})
-            if progress:
-                _log(f"  tuning {src.name}: {len(todo)} cells ({time.perf_counter() - t0:.1f} s, "
-                     f"{time.perf_counter() - t_start:.0f} s so far)")
-    return cells
+    def line(t: TuneTask, _) -> str | None:
+        if not t.last:
+            return None
+        now = time.perf_counter()
+        return (f"  tuning {t.material}: {t.todo} cells ({now - tuner.t_material:.1f} s, "
+                f"{now - t_start:.0f} s so far)")
+
+    study = Study(name="tuning", fingerprint=fingerprint(fp), tasks=_plan(cfg, sources, done), compute=tuner,
+                  cells=lambda t: len(t.settings), line=line)
+    run(study, store, quiet=not progress)
+    return store.records
 
 
 def _score(cells, method, names, schemes) -> dict[str, float]:

@@ -16,7 +16,7 @@ from slicejax.io.reference import reference_grid
 from slicejax.io.tables import placement_for
 from slicejax.slices import Placement
 from slicejax.study import compare
-from slicejax.study.placement import git_commit
+from slicejax.study.framework import git_commit
 from slicejax.transform import TransformSpec, ValueTransform
 
 

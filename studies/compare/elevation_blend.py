@@ -15,12 +15,12 @@ import numpy as np
 
 from slicejax import pipeline
 from slicejax.brdf import evaluate
-from slicejax.grid import FULL_GRID
+from slicejax.grid import FULL_GRID, subset_points
 from slicejax.io.sources import resolve
 from slicejax.reconstruct.lattice import brackets
 from slicejax.reconstruct.pointwise import point_geometry, reconstruct_at_jit
 from slicejax.slices import Placement
-from slicejax.study.placement import git_commit, subset_points
+from slicejax.study.framework import git_commit
 from slicejax.transform import TransformSpec, ValueTransform
 
 

@@ -17,7 +17,7 @@ from slicejax.grid import FULL_GRID
 from slicejax.io.reference import prepared_reference
 from slicejax.io.sources import resolve
 from slicejax.slices import Placement
-from slicejax.study.placement import git_commit
+from slicejax.study.framework import git_commit
 from slicejax.transform import TransformSpec
 
 mats = sys.argv[1:] or ["kurt-purple-satin", "kurt-wood", "kurt-brushed-aluminium"]
