@@ -119,7 +119,14 @@ class Journal:
         self._fh = None
 
     def __enter__(self) -> Journal:
+        cut = False
+        if self.path.is_file() and self.path.stat().st_size:
+            with open(self.path, "rb") as f:
+                f.seek(-1, 2)
+                cut = f.read(1) != b"\n"
         self._fh = open(self.path, "a")
+        if cut:  # a line cut by a kill: end it, so the next record starts a line of its own
+            self._fh.write("\n")
         return self
 
     def __exit__(self, *exc) -> None:

@@ -16,10 +16,11 @@ Pieces:
   configuration (JSON) and the task's indices, so the in-process executor and a
   dask.distributed worker compute bit-identical numbers, and a resumed study computes
   exactly what an uninterrupted one would.
-* :func:`run_study`: plans the tasks, skips cells whose n0 exceeds the budget, runs the rest
-  in-process or on a Dask cluster, and rewrites ``results.h5`` atomically after every task
-  (write a temporary file, then rename), so a kill at any moment leaves the last complete
-  state; rerunning resumes and recomputes nothing.
+* :func:`run_study`: plans the tasks, skips cells whose n0 exceeds the budget, and runs the
+  rest with :func:`slicejax.study.framework.run` (in-process or on a Dask cluster) into a
+  :class:`PlacementStore`, which rewrites ``results.h5`` (:mod:`slicejax.io.study_store`)
+  atomically after every task, so a kill at any moment leaves the last complete state;
+  rerunning resumes and recomputes nothing.
 
 Evaluation modes (docs/decisions.md decision 5): ``full`` scores the whole grid with
 :func:`slicejax.pipeline.grid_mre`; ``subset`` scores a seeded random subset of grid points
