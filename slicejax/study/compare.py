@@ -32,7 +32,6 @@ import math
 import os
 import sys
 import time
-import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -166,10 +165,7 @@ def load_config(path: str | os.PathLike) -> CompareConfig:
     from slicejax.io.materials import library
 
     p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise CompareConfigError(f"{path}: {e}") from None
+    raw = schema.read_toml(p, "a comparison study TOML file", error=CompareConfigError)
 
     def bad(msg):
         raise CompareConfigError(f"{path}: {msg}")

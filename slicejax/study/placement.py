@@ -36,7 +36,6 @@ import json
 import sys
 import threading
 import time
-import tomllib
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
@@ -235,13 +234,7 @@ def load_config(path) -> StudyConfig:
         StudyConfigError: one line ``FILE: problem`` naming the key and what is allowed.
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as e:
-        raise StudyConfigError(f"{path}: cannot read: {e.strerror or e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise StudyConfigError(f"{path}: invalid TOML: {e}") from None
-    return _parse(data, str(path))
+    return _parse(schema.read_toml(path, "a placement study TOML file", error=StudyConfigError), str(path))
 
 
 def _parse(data: dict, where: str) -> StudyConfig:
