@@ -173,6 +173,130 @@ def grid_objective(structure: SliceStructure, measured, brdf: BRDF, grid: Grid, 
     return f, jnp.asarray(mv.elev0[1:-1])
 
 
+# --------------------------------------------------------------------------- beyond elevations
+
+#: the placement's continuous variables a :func:`placement_objective` may free
+FREE_VARIABLES = ("elevations", "phi_0", "theta_max")
+
+
+class _Material(eqx.Module):
+    """One training material's share of a :func:`placement_objective`: its model, its held
+    selection (``ids``: the measured sample ids, padded with U to a common length so that
+    materials stack), its transform's offset and its reference at the query points."""
+
+    brdf: BRDF
+    measured: jnp.ndarray
+    ids: jnp.ndarray
+    offset: jnp.ndarray
+    ref: jnp.ndarray
+
+
+def stack_materials(materials):
+    """Stack :class:`_Material` records (same model class and selection length) along a
+    leading axis, for ``jax.vmap``."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *materials)
+
+
+class PlacementObjective:
+    """The MRE at query direction pairs as a function of a placement's continuous variables
+    (:data:`FREE_VARIABLES`), each material's selection held fixed, one structure shared by
+    all materials.
+
+    Beyond :func:`elevation_objective` (same held choices): ``phi_0`` rotates every sample's
+    azimuths (phi = 0 at theta = 0 stays) and moves each query within its held lattice cell
+    (the lattice coordinate ``w = phi_i + phi_v`` shifts by ``-2 phi_0``, ``u = phi_v - phi_i``
+    does not: the diagonal weight and the axial slices' targets move, the axial weight and the
+    diagonal targets stay); ``theta_max`` moves the last elevation, the last interval's
+    horizontal positions and the clip of the query thetas (queries above theta_max take the
+    value at theta_max).
+
+    ``value(x, m)`` is the MRE % of material record ``m`` at variables ``x`` (a dict over the
+    free names); ``x0`` the structure's own variables, where it equals the pointwise
+    reconstruction's MRE. Build records with :meth:`material` and batch them with
+    :func:`stack_materials` (``jax.vmap(value, (None, 0))``, :meth:`batched`).
+    """
+
+    def __init__(self, structure: SliceStructure, query_dirs, interp: str = DEFAULT_INTERP,
+                 free=("elevations",), transform_kind: str = "none"):
+        free = tuple(free)
+        bad = [v for v in free if v not in FREE_VARIABLES]
+        if bad or not free:
+            raise ValueError(f"free = {list(free)}: name some of {list(FREE_VARIABLES)}")
+        st = structure
+        self.structure, self.free, self.interp, self.kind = st, free, interp, transform_kind
+        self.elev0 = np.asarray(st.elev, np.float64)
+        if "elevations" in free and len(self.elev0) < 3:
+            raise ValueError("the placement has no interior elevation to move")
+        self.ti, self.tv = sample_theta_indices(st)
+        self.phi = np.asarray(st.dirs[:, [1, 3]], np.float64)
+        self.M_h, self.h_level, self.U = st.h_t.shape[0], st.h_level, st.n_samples
+        q = np.asarray(query_dirs, np.float64).reshape(-1, 4)
+        self.q = q
+        self.pg = point_geometry(st, q)
+        self.a, _ = brackets(q[:, 0], self.elev0)  # held: the bracket of each query theta
+        self.b, _ = brackets(q[:, 2], self.elev0)
+        self.a_s = float(st.placement.a_s)
+        self.x0 = {"elevations": jnp.asarray(self.elev0[1:-1]), "phi_0": jnp.asarray(float(st.placement.phi_0)),
+                   "theta_max": jnp.asarray(self.elev0[-1])}
+        self.x0 = {k: self.x0[k] for k in free}
+
+    def material(self, brdf: BRDF, measured, transform: ValueTransform | None = None, ref=None,
+                 length: int | None = None) -> _Material:
+        """A material's record: its selection padded to ``length`` ids (default its own)."""
+        ids = np.flatnonzero(np.asarray(measured))
+        n = len(ids) if length is None else length
+        if n < len(ids):
+            raise ValueError(f"length = {n} is less than the {len(ids)} measured samples")
+        ids = np.concatenate([ids, np.full(n - len(ids), self.U)])
+        if ref is None:
+            ref = jax.vmap(brdf)(jnp.deg2rad(jnp.asarray(self.q)))
+        tf = transform or _IDENTITY
+        if tf.kind != self.kind:
+            raise ValueError(f"transform {tf.kind!r}: this objective was built for {self.kind!r}")
+        return _Material(brdf, jnp.asarray(measured), jnp.asarray(ids, jnp.int32), jnp.asarray(tf.offset),
+                         jnp.asarray(ref))
+
+    def _elevations(self, x):
+        e0 = self.elev0
+        dt = jnp.result_type(*x.values())
+        interior = x["elevations"] if "elevations" in x else jnp.asarray(e0[1:-1], dt)
+        top = x["theta_max"][None] if "theta_max" in x else jnp.asarray(e0[-1:], dt)
+        return jnp.concatenate([jnp.asarray(e0[:1], dt), interior, top])
+
+    def value(self, x, m: _Material):
+        elev = self._elevations(x)
+        h_t = theta_positions(elev, self.h_level, self.M_h)
+        ids = jnp.minimum(m.ids, self.U - 1)
+        ti, tv, phi = jnp.asarray(self.ti)[ids], jnp.asarray(self.tv)[ids], jnp.asarray(self.phi)[ids]
+        if "phi_0" in x:
+            d = x["phi_0"] - self.structure.placement.phi_0
+            phi = phi + jnp.stack([jnp.where(ti == 0, 0.0, d), jnp.where(tv == 0, 0.0, d)], 1)
+        dirs = jnp.stack([h_t[ti], phi[:, 0], h_t[tv], phi[:, 1]], 1)
+        vals = jax.vmap(m.brdf)(jnp.deg2rad(dirs))
+        values = jnp.zeros((self.U, 3), vals.dtype).at[m.ids].set(vals, mode="drop")
+        q = self.q
+        if "theta_max" in x:
+            th_i, th_v = jnp.clip(q[:, 0], elev[0], elev[-1]), jnp.clip(q[:, 2], elev[0], elev[-1])
+        else:
+            th_i, th_v = (np.clip(q[:, c], self.elev0[0], self.elev0[-1]) for c in (0, 2))
+        z, w = _weight(th_i, elev, self.a), _weight(th_v, elev, self.b)
+        w_sub = jnp.stack([(1 - z) * (1 - w), (1 - z) * w, z * (1 - w), z * w])
+        g = eqx.tree_at(lambda p: (p.w_sub, p.w_z, p.w_w), self.pg,
+                        (w_sub, jnp.stack([1 - z, z]), jnp.stack([1 - w, w])))
+        if g.hv:
+            g = eqx.tree_at(lambda p: p.h_t, g, h_t)
+        if "phi_0" in x:
+            d = x["phi_0"] - self.structure.placement.phi_0
+            g = eqx.tree_at(lambda p: (p.x, p.t_ax), g, (g.x - 2 * d / self.a_s, jnp.mod(g.t_ax - d, 360.0)))
+        tf = ValueTransform(m.offset, self.kind)
+        rec = tf.inverse(_reconstruct_at(g, m.measured, tf.forward(values), self.interp))
+        return mre_percent(m.ref, rec)
+
+    def batched(self, x, materials: _Material):
+        """(M,) MRE % of stacked material records (:func:`stack_materials`), by ``jax.vmap``."""
+        return jax.vmap(self.value, (None, 0))(x, materials)
+
+
 # --------------------------------------------------------------------------- the optimiser
 
 
