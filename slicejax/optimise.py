@@ -33,13 +33,15 @@ from slicejax.metrics import mre_percent
 from slicejax.reconstruct import gather
 from slicejax.reconstruct.lattice import brackets
 from slicejax.reconstruct.ongrid import recon_geometry
-from slicejax.reconstruct.pointwise import _reconstruct_at, point_geometry
+from slicejax.reconstruct.pointwise import PointGeometry, _reconstruct_at, point_geometry
 from slicejax.reconstruct.tables import slice_tables
 from slicejax.slices import SliceStructure
 from slicejax.transform import ValueTransform
 
 __all__ = ["elevation_objective", "grid_objective", "interior_from_logits", "logits_from_interior",
-           "mean_log_objective", "minimise_elevations", "sample_theta_indices", "theta_positions"]
+           "MaterialBatch", "PlacementObjective", "FREE_VARIABLES", "stack_materials",
+           "mean_log_objective", "minimise_elevations", "minimise_placement", "make_bounds",
+           "placement_from_params", "params_from_placement", "weighted_values", "sample_theta_indices", "theta_positions"]
 
 # the untransformed method: ValueTransform's "none" returns its input as it is
 _IDENTITY = ValueTransform(np.zeros(3, np.float32), "none")
@@ -191,13 +193,33 @@ class _Material(eqx.Module):
     ref: jnp.ndarray
 
 
-def stack_materials(materials):
-    """Stack :class:`_Material` records (same model class and selection length) along a
-    leading axis, for ``jax.vmap``."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *materials)
+class MaterialBatch(eqx.Module):
+    """Material records stacked for ``jax.vmap``: one stack per group of alike models (same
+    class and parameter shapes, e.g. Kurt models with one or two lobes), ``order`` mapping
+    the concatenated groups back to the records' order."""
+
+    groups: tuple
+    order: jnp.ndarray
 
 
-class PlacementObjective:
+def _shape_key(m: _Material):
+    leaves, tree = jax.tree.flatten(m)
+    return str(tree), tuple(jnp.shape(x) for x in leaves)
+
+
+def stack_materials(materials) -> MaterialBatch:
+    """Stack :class:`_Material` records (selections padded to one length) for
+    :meth:`PlacementObjective.batched`, grouping records whose models are alike."""
+    keys: dict = {}
+    for i, m in enumerate(materials):
+        keys.setdefault(_shape_key(m), []).append(i)
+    idx = list(keys.values())
+    groups = tuple(jax.tree.map(lambda *xs: jnp.stack(xs), *[materials[i] for i in g]) for g in idx)
+    flat = [i for g in idx for i in g]
+    return MaterialBatch(groups, jnp.asarray(np.argsort(flat), jnp.int32))
+
+
+class PlacementObjective(eqx.Module):
     """The MRE at query direction pairs as a function of a placement's continuous variables
     (:data:`FREE_VARIABLES`), each material's selection held fixed, one structure shared by
     all materials.
@@ -210,11 +232,30 @@ class PlacementObjective:
     horizontal positions and the clip of the query thetas (queries above theta_max take the
     value at theta_max).
 
-    ``value(x, m)`` is the MRE % of material record ``m`` at variables ``x`` (a dict over the
-    free names); ``x0`` the structure's own variables, where it equals the pointwise
-    reconstruction's MRE. Build records with :meth:`material` and batch them with
-    :func:`stack_materials` (``jax.vmap(value, (None, 0))``, :meth:`batched`).
+    A pytree (the held geometry its leaves), so a jitted function taking it as an argument
+    is compiled once for every structure of the same shapes. ``value(x, m)`` is the MRE % of
+    material record ``m`` at variables ``x`` (a dict over the free names); :meth:`x0` the
+    structure's own variables, where it equals the pointwise reconstruction's MRE. Build
+    records with :meth:`material`, batch them with :func:`stack_materials`
+    (:meth:`batched`).
     """
+
+    pg: PointGeometry
+    q: jnp.ndarray
+    a: jnp.ndarray
+    b: jnp.ndarray
+    ti: jnp.ndarray
+    tv: jnp.ndarray
+    phi: jnp.ndarray
+    elev0: jnp.ndarray
+    phi00: jnp.ndarray
+    free: tuple = eqx.field(static=True)
+    interp: str = eqx.field(static=True)
+    kind: str = eqx.field(static=True)
+    h_level: int = eqx.field(static=True)
+    M_h: int = eqx.field(static=True)
+    U: int = eqx.field(static=True)
+    a_s: float = eqx.field(static=True)
 
     def __init__(self, structure: SliceStructure, query_dirs, interp: str = DEFAULT_INTERP,
                  free=("elevations",), transform_kind: str = "none"):
@@ -223,22 +264,26 @@ class PlacementObjective:
         if bad or not free:
             raise ValueError(f"free = {list(free)}: name some of {list(FREE_VARIABLES)}")
         st = structure
-        self.structure, self.free, self.interp, self.kind = st, free, interp, transform_kind
-        self.elev0 = np.asarray(st.elev, np.float64)
-        if "elevations" in free and len(self.elev0) < 3:
+        elev0 = np.asarray(st.elev, np.float64)
+        if "elevations" in free and len(elev0) < 3:
             raise ValueError("the placement has no interior elevation to move")
-        self.ti, self.tv = sample_theta_indices(st)
-        self.phi = np.asarray(st.dirs[:, [1, 3]], np.float64)
-        self.M_h, self.h_level, self.U = st.h_t.shape[0], st.h_level, st.n_samples
+        self.free, self.interp, self.kind = free, interp, transform_kind
+        ti, tv = sample_theta_indices(st)
+        self.ti, self.tv = jnp.asarray(ti), jnp.asarray(tv)
+        self.phi = jnp.asarray(st.dirs[:, [1, 3]])
+        self.M_h, self.h_level, self.U = int(st.h_t.shape[0]), int(st.h_level), int(st.n_samples)
         q = np.asarray(query_dirs, np.float64).reshape(-1, 4)
-        self.q = q
+        self.q = jnp.asarray(q)
         self.pg = point_geometry(st, q)
-        self.a, _ = brackets(q[:, 0], self.elev0)  # held: the bracket of each query theta
-        self.b, _ = brackets(q[:, 2], self.elev0)
+        self.a = jnp.asarray(brackets(q[:, 0], elev0)[0])  # held: the bracket of each query theta
+        self.b = jnp.asarray(brackets(q[:, 2], elev0)[0])
         self.a_s = float(st.placement.a_s)
-        self.x0 = {"elevations": jnp.asarray(self.elev0[1:-1]), "phi_0": jnp.asarray(float(st.placement.phi_0)),
-                   "theta_max": jnp.asarray(self.elev0[-1])}
-        self.x0 = {k: self.x0[k] for k in free}
+        self.elev0, self.phi00 = jnp.asarray(elev0), jnp.asarray(float(st.placement.phi_0))
+
+    def x0(self) -> dict:
+        """The structure's own values of the free variables."""
+        x = {"elevations": self.elev0[1:-1], "phi_0": self.phi00, "theta_max": self.elev0[-1]}
+        return {k: x[k] for k in self.free}
 
     def material(self, brdf: BRDF, measured, transform: ValueTransform | None = None, ref=None,
                  length: int | None = None) -> _Material:
@@ -249,7 +294,7 @@ class PlacementObjective:
             raise ValueError(f"length = {n} is less than the {len(ids)} measured samples")
         ids = np.concatenate([ids, np.full(n - len(ids), self.U)])
         if ref is None:
-            ref = jax.vmap(brdf)(jnp.deg2rad(jnp.asarray(self.q)))
+            ref = jax.vmap(brdf)(jnp.deg2rad(self.q))
         tf = transform or _IDENTITY
         if tf.kind != self.kind:
             raise ValueError(f"transform {tf.kind!r}: this objective was built for {self.kind!r}")
@@ -258,43 +303,40 @@ class PlacementObjective:
 
     def _elevations(self, x):
         e0 = self.elev0
-        dt = jnp.result_type(*x.values())
-        interior = x["elevations"] if "elevations" in x else jnp.asarray(e0[1:-1], dt)
-        top = x["theta_max"][None] if "theta_max" in x else jnp.asarray(e0[-1:], dt)
-        return jnp.concatenate([jnp.asarray(e0[:1], dt), interior, top])
+        interior = x["elevations"] if "elevations" in x else e0[1:-1]
+        top = x["theta_max"][None] if "theta_max" in x else e0[-1:]
+        dt = jnp.result_type(interior, top)
+        return jnp.concatenate([e0[:1].astype(dt), interior.astype(dt), top.astype(dt)])
 
     def value(self, x, m: _Material):
         elev = self._elevations(x)
         h_t = theta_positions(elev, self.h_level, self.M_h)
         ids = jnp.minimum(m.ids, self.U - 1)
-        ti, tv, phi = jnp.asarray(self.ti)[ids], jnp.asarray(self.tv)[ids], jnp.asarray(self.phi)[ids]
+        ti, tv, phi = self.ti[ids], self.tv[ids], self.phi[ids]
+        g = self.pg
         if "phi_0" in x:
-            d = x["phi_0"] - self.structure.placement.phi_0
+            d = x["phi_0"] - self.phi00
             phi = phi + jnp.stack([jnp.where(ti == 0, 0.0, d), jnp.where(tv == 0, 0.0, d)], 1)
+            g = eqx.tree_at(lambda p: (p.x, p.t_ax), g, (g.x - 2 * d / self.a_s, jnp.mod(g.t_ax - d, 360.0)))
         dirs = jnp.stack([h_t[ti], phi[:, 0], h_t[tv], phi[:, 1]], 1)
         vals = jax.vmap(m.brdf)(jnp.deg2rad(dirs))
         values = jnp.zeros((self.U, 3), vals.dtype).at[m.ids].set(vals, mode="drop")
-        q = self.q
-        if "theta_max" in x:
-            th_i, th_v = jnp.clip(q[:, 0], elev[0], elev[-1]), jnp.clip(q[:, 2], elev[0], elev[-1])
-        else:
-            th_i, th_v = (np.clip(q[:, c], self.elev0[0], self.elev0[-1]) for c in (0, 2))
+        top = elev[-1] if "theta_max" in x else self.elev0[-1]
+        th_i, th_v = (jnp.clip(self.q[:, c], self.elev0[0], top) for c in (0, 2))
         z, w = _weight(th_i, elev, self.a), _weight(th_v, elev, self.b)
         w_sub = jnp.stack([(1 - z) * (1 - w), (1 - z) * w, z * (1 - w), z * w])
-        g = eqx.tree_at(lambda p: (p.w_sub, p.w_z, p.w_w), self.pg,
-                        (w_sub, jnp.stack([1 - z, z]), jnp.stack([1 - w, w])))
+        g = eqx.tree_at(lambda p: (p.w_sub, p.w_z, p.w_w), g, (w_sub, jnp.stack([1 - z, z]), jnp.stack([1 - w, w])))
         if g.hv:
             g = eqx.tree_at(lambda p: p.h_t, g, h_t)
-        if "phi_0" in x:
-            d = x["phi_0"] - self.structure.placement.phi_0
-            g = eqx.tree_at(lambda p: (p.x, p.t_ax), g, (g.x - 2 * d / self.a_s, jnp.mod(g.t_ax - d, 360.0)))
         tf = ValueTransform(m.offset, self.kind)
         rec = tf.inverse(_reconstruct_at(g, m.measured, tf.forward(values), self.interp))
         return mre_percent(m.ref, rec)
 
-    def batched(self, x, materials: _Material):
-        """(M,) MRE % of stacked material records (:func:`stack_materials`), by ``jax.vmap``."""
-        return jax.vmap(self.value, (None, 0))(x, materials)
+    def batched(self, x, batch: MaterialBatch):
+        """(M,) MRE % of the records in ``batch`` (:func:`stack_materials`), in their order:
+        one ``jax.vmap`` per group of alike models."""
+        v = jnp.concatenate([jax.vmap(self.value, (None, 0))(x, g) for g in batch.groups])
+        return v[batch.order]
 
 
 # --------------------------------------------------------------------------- the optimiser
@@ -348,3 +390,87 @@ def minimise_elevations(objectives, x0, theta_max: float, *, min_gap: float = 0.
         raise ValueError(f"solver {solver!r}: use 'bfgs' or 'nonlinear-cg'")
     res = optx.minimise(F, sol, u0, max_steps=max_steps, throw=False)
     return interior_from_logits(res.value, theta_max, min_gap), int(res.stats["num_steps"])
+
+
+class _Bounds(eqx.Module):
+    """The constants of :func:`placement_from_params` (leaves, so a compiled minimiser is
+    reused across rounds and cells): theta_max when held, its range when free, min_gap."""
+
+    theta_max: jnp.ndarray
+    lo: jnp.ndarray
+    hi: jnp.ndarray
+    min_gap: jnp.ndarray
+
+
+def placement_from_params(u: dict, bounds: _Bounds) -> dict:
+    """The placement variables from unconstrained parameters: ``theta_max`` in (lo, hi) by a
+    sigmoid of ``u["theta_max"]``; the interior elevations from logits ``u["elevations"]`` as
+    :func:`interior_from_logits` (intervals at least min_gap, summing to theta_max);
+    ``phi_0`` as it is (degrees; callers fold it into [0, a_s/2) when they rebuild)."""
+    x = {}
+    T = bounds.theta_max
+    if "theta_max" in u:
+        T = bounds.lo + (bounds.hi - bounds.lo) * jax.nn.sigmoid(u["theta_max"])
+        x["theta_max"] = T
+    if "elevations" in u:
+        n = u["elevations"].shape[0]
+        d = bounds.min_gap + (T - n * bounds.min_gap) * jax.nn.softmax(u["elevations"])
+        x["elevations"] = jnp.cumsum(d)[:-1]
+    if "phi_0" in u:
+        x["phi_0"] = u["phi_0"]
+    return x
+
+
+def params_from_placement(x: dict, bounds: _Bounds) -> dict:
+    """The inverse of :func:`placement_from_params`."""
+    u = {}
+    T = x.get("theta_max", bounds.theta_max)
+    if "theta_max" in x:
+        r = (x["theta_max"] - bounds.lo) / (bounds.hi - bounds.lo)
+        u["theta_max"] = jnp.log(r) - jnp.log1p(-r)
+    if "elevations" in x:
+        u["elevations"] = logits_from_interior(x["elevations"], T, bounds.min_gap)
+    if "phi_0" in x:
+        u["phi_0"] = x["phi_0"]
+    return u
+
+
+def _weighted_log(u, args):
+    """sum_m w_m log MRE_m / sum_m w_m at parameters u (module level: one compiled minimiser
+    per shape)."""
+    po, batch, w, bounds = args
+    x = placement_from_params(u, bounds)
+    return jnp.sum(w * jnp.log(po.batched(x, batch))) / jnp.sum(w)
+
+
+def make_bounds(theta_max: float, min_gap: float = 0.0, theta_range=(70.0, 89.0)) -> _Bounds:
+    f = jnp.asarray
+    return _Bounds(f(float(theta_max)), f(float(theta_range[0])), f(float(theta_range[1])), f(float(min_gap)))
+
+
+def minimise_placement(po: PlacementObjective, batch: MaterialBatch, weights, bounds: _Bounds, *,
+                       max_steps: int = 20, rtol: float = 1e-4, atol: float = 1e-6, solver: str = "bfgs"):
+    """Minimise the weighted mean log MRE of the materials in ``batch`` (weight 0 leaves one
+    out without changing shapes) over ``po``'s free variables from its structure's own, with
+    an Optimistix minimiser, the selections held fixed.
+
+    Returns ``(x, steps)``: the placement variables of the solver's last iterate after at most
+    ``max_steps`` steps."""
+    import optimistix as optx
+
+    if solver == "bfgs":
+        sol = optx.BFGS(rtol=rtol, atol=atol)
+    elif solver == "nonlinear-cg":
+        sol = optx.NonlinearCG(rtol=rtol, atol=atol)
+    else:
+        raise ValueError(f"solver {solver!r}: use 'bfgs' or 'nonlinear-cg'")
+    u0 = params_from_placement(po.x0(), bounds)
+    args = (po, batch, jnp.asarray(weights, po.elev0.dtype), bounds)
+    res = optx.minimise(_weighted_log, sol, u0, args=args, max_steps=max_steps, throw=False)
+    return placement_from_params(res.value, bounds), int(res.stats["num_steps"])
+
+
+@eqx.filter_jit
+def weighted_values(po: PlacementObjective, batch: MaterialBatch, x):
+    """(M,) MRE % of the batch at variables x, compiled once per shape."""
+    return po.batched(x, batch)

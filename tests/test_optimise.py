@@ -81,7 +81,7 @@ def test_phi0_and_theta_max_follow_a_rebuilt_structure(interp="pchip"):
     m = _acquire(st, brdf)
     po = PlacementObjective(st, q, interp, free=("elevations", "phi_0", "theta_max"))
     rec = po.material(brdf, m)
-    x0 = po.x0
+    x0 = po.x0()
     ref = np.asarray(jax.vmap(brdf)(jnp.deg2rad(jnp.asarray(q))))
 
     def rebuilt(elev, phi_0):
@@ -115,7 +115,7 @@ def test_vmap_over_materials_equals_a_loop():
     recs = [po.material(b, m, tf, length=length) for b, m, tf in zip(LOBES, sel, tfs)]
     own = [po.material(b, m, tf) for b, m, tf in zip(LOBES, sel, tfs)]  # unpadded
     stacked = stack_materials(recs)
-    x = {"elevations": po.x0["elevations"] + 0.2, "phi_0": po.x0["phi_0"] + 0.1, "theta_max": po.x0["theta_max"]}
+    x = {"elevations": po.x0()["elevations"] + 0.2, "phi_0": po.x0()["phi_0"] + 0.1, "theta_max": po.x0()["theta_max"]}
 
     def loop(x):
         return jnp.mean(jnp.log(jnp.stack([po.value(x, r) for r in own])))

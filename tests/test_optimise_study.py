@@ -156,3 +156,50 @@ def test_a_cell_cut_off_while_written_is_computed_again(quick, tmp_path, monkeyp
     assert todo == [(888, 180.0, "kurt-wood")]  # only the cut-off cell
     assert [json.loads(x)["key"] for x in (tmp_path / op.CELLS).read_text().splitlines()] == [
         json.loads(x)["key"] for x in lines]
+
+
+def test_fingerprints_stay_without_the_new_options(tmp_path):
+    """[placement] free, theta_max_range and [algorithm] k_search at their defaults leave the
+    configuration's dict (so fingerprints of studies run before them) as it was."""
+    cfg = op.load_config(op.QUICK_CONFIG)
+    assert cfg.fingerprint() == "92e8c3d54adaad3e"  # the quick configuration's before the options
+    assert op.load_config(op.DEFAULT_CONFIG).fingerprint() == "05d79820ff0bf1f2"
+    assert not {"free", "theta_max_range", "k_search"} & cfg.to_dict().keys()
+    text = op.QUICK_CONFIG.read_text()
+    p = tmp_path / "same.toml"
+    p.write_text(text.replace("min_step = 0.5", 'min_step = 0.5\nfree = ["elevations"]'))
+    assert op.load_config(p).fingerprint() == cfg.fingerprint()
+    p.write_text(text.replace("min_step = 0.5", 'min_step = 0.5\nfree = ["phi_0", "elevations"]'))
+    other = op.load_config(p)
+    assert other.free == ("elevations", "phi_0") and other.fingerprint() != cfg.fingerprint()
+
+
+@pytest.mark.parametrize("line, word", [('free = ["e_s"]', "free"), ("free = []", "free"),
+                                        ("theta_max_range = [82, 88]", "theta_max_range"),
+                                        ("k_search = [0, 0.5]", "k_search")])
+def test_bad_new_options_are_refused_in_one_line(tmp_path, line, word):
+    p = tmp_path / "bad.toml"
+    text = op.QUICK_CONFIG.read_text()
+    if line.startswith("k_search"):
+        p.write_text(text.replace("[budgets]", f"[algorithm]\n{line}\n\n[budgets]"))
+    else:
+        p.write_text(text.replace("min_step = 0.5", f"min_step = 0.5\n{line}"))
+    with pytest.raises(op.OptimiseConfigError, match=word) as e:
+        op.load_config(p)
+    assert len(str(e.value).splitlines()) == 1
+
+
+def test_a_cell_with_phi0_theta_max_and_k_free(tmp_path):
+    """One all-material cell with every continuous variable free and a k search: the record
+    carries phi_0 (in [0, a_s/2)), theta_max in its range and the k kept, and never ends
+    worse than its start on the training objective."""
+    p = tmp_path / "beyond.toml"
+    text = op.QUICK_CONFIG.read_text().replace(
+        "min_step = 0.5", 'min_step = 0.5\nfree = ["elevations", "phi_0", "theta_max"]\ntheta_max_range = [74, 86]')
+    p.write_text(text.replace("[budgets]", "[algorithm]\nk_search = [0.7]\n\n[budgets]"))
+    cfg = op.load_config(p)
+    rec = op.run_cell(op._Context(cfg), 888, 180.0, "")
+    assert rec["feasible"] and rec["train_end"] <= rec["train_start"]
+    assert 0 <= rec["phi_0"] < 90 and 74 < rec["elevations"][-1] < 86
+    assert rec["k"] in (0.9, 0.7) and set(rec["k_tried"]) == {"0.9", "0.7"}
+    assert len(rec["rounds"]) >= 1 and "phi_0" in rec["rounds"][0]

@@ -62,6 +62,11 @@ class OptimiseConfig:
     min_gap: the smallest elevation interval (degrees); resolution: elevations are rounded
         to it after each round (what the table records reproduces the run).
     theta_step, phi_step: the grid the left-out material is scored on (2, 2 = full grid).
+    free: the placement's continuous variables the minimiser moves (slicejax.optimise
+        FREE_VARIABLES: "elevations", "phi_0", "theta_max").
+    theta_max_range: the open interval theta_max stays in when it is free (degrees).
+    k_search: Algorithm 1 fractions k tried (besides k) at the optimised placement, the best
+        on the training objective kept (k changes counts: no gradient).
     """
 
     name: str
@@ -89,11 +94,17 @@ class OptimiseConfig:
     resolution: float = 0.01
     theta_step: float = 2.0
     phi_step: float = 2.0
+    free: tuple[str, ...] = ("elevations",)
+    theta_max_range: tuple[float, float] = (70.0, 89.0)
+    k_search: tuple[float, ...] = ()
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        for k in ("budgets", "a_s", "materials"):
+        for k in ("budgets", "a_s", "materials", *_LATER):
             d[k] = list(d[k])
+        for k, v in _LATER.items():  # left out at their defaults: older studies keep their fingerprints
+            if d[k] == list(v):
+                del d[k]
         return d
 
     def fingerprint(self) -> str:
@@ -118,11 +129,15 @@ class OptimiseConfig:
         return TransformSpec(self.transform, self.transform_rel)
 
 
+# options added after studies were run: omitted from to_dict (the fingerprint) at these defaults
+_LATER = {"free": ("elevations",), "theta_max_range": (70.0, 89.0), "k_search": ()}
+
 _SECTIONS = {
-    "placement": {"a_s": "a_s", "theta_max": "theta_max", "min_step": "min_step", "table": "table"},
+    "placement": {"a_s": "a_s", "theta_max": "theta_max", "min_step": "min_step", "table": "table",
+                  "free": "free", "theta_max_range": "theta_max_range"},
     "budgets": {"n": "budgets"},
     "materials": {"names": "materials"},
-    "algorithm": {"k": "k", "p1": "p1", "p2": "p2"},
+    "algorithm": {"k": "k", "p1": "p1", "p2": "p2", "k_search": "k_search"},
     "objective": {"n_points": "n_points", "seed": "seed", "interp": "interp", "transform": "transform",
                   "transform_rel": "transform_rel"},
     "optimiser": {"solver": "solver", "steps": "steps", "rounds": "rounds", "rtol": "rtol", "atol": "atol",
@@ -163,6 +178,22 @@ def load_config(path) -> OptimiseConfig:
     if any(not isinstance(a, (int, float)) or not 0 < a <= 360 or (360 / a) % 1 for a in kw["a_s"]):
         fail("[placement] a_s: degrees dividing 360")
     kw["a_s"] = tuple(float(a) for a in kw["a_s"])
+    from slicejax.optimise import FREE_VARIABLES
+
+    free = kw.get("free", ["elevations"])
+    if not isinstance(free, list) or not free or any(v not in FREE_VARIABLES for v in free) or len(set(free)) < len(free):
+        fail(f"[placement] free = {free!r}: a non-empty list of distinct names from {list(FREE_VARIABLES)}")
+    kw["free"] = tuple(v for v in FREE_VARIABLES if v in free)
+    rng = kw.get("theta_max_range", [70.0, 89.0])
+    if not isinstance(rng, list) or len(rng) != 2 or not all(isinstance(v, (int, float)) for v in rng) or \
+            not 0 < rng[0] < kw.get("theta_max", 80.0) < rng[1] < 90:
+        fail(f"[placement] theta_max_range = {rng!r}: [lo, hi] degrees with 0 < lo < theta_max < hi < 90")
+    kw["theta_max_range"] = (float(rng[0]), float(rng[1]))
+    ks = kw.get("k_search", [])
+    if not isinstance(ks, list) or any(isinstance(k, bool) or not isinstance(k, (int, float)) or not 0 < k <= 1
+                                       for k in ks):
+        fail(f"[algorithm] k_search = {ks!r}: a list of fractions in (0, 1]")
+    kw["k_search"] = tuple(float(k) for k in ks)
     cfg = OptimiseConfig(**kw)
     if cfg.interp not in ("linear", "pchip"):
         fail(f"[objective] interp = {cfg.interp!r}: linear or pchip")
@@ -209,6 +240,16 @@ class _Context:
         self.q = subset_points(FULL_GRID, cfg.n_points, cfg.seed)
         self._src: dict = {}
         self._ref: dict = {}
+        self._qref: dict = {}
+
+    def qref(self, name: str):
+        """The material's values at the objective's subset points."""
+        if name not in self._qref:
+            import jax
+            import jax.numpy as jnp
+
+            self._qref[name] = jax.vmap(self.brdf(name))(jnp.deg2rad(jnp.asarray(self.q)))
+        return self._qref[name]
 
     def brdf(self, name: str):
         if name not in self._src:
@@ -226,49 +267,64 @@ class _Context:
         return self._ref[name]
 
 
-def _placement(cfg: OptimiseConfig, elev, a_s: float):
+def _placement(cfg: OptimiseConfig, elev, a_s: float, phi_0: float = 0.0):
     from slicejax.slices import Placement
 
-    return Placement.from_elevations([float(e) for e in elev], a_s, theta_max=cfg.theta_max, min_step=cfg.min_step)
+    return Placement.from_elevations([float(e) for e in elev], a_s, phi_0=float(phi_0), theta_max=float(elev[-1]),
+                                     min_step=cfg.min_step)
 
 
-def _acquire(ctx: _Context, pl, n: int, name: str):
+def _acquire(ctx: _Context, pl, n: int, name: str, k: float):
     from slicejax import pipeline
 
-    s = pipeline.simulate(ctx.brdf(name), n, pl, ctx.cfg.algo(), ctx.cfg.spec())
+    algo = pipeline.check_algorithm(k, ctx.cfg.p1, ctx.cfg.p2)
+    s = pipeline.simulate(ctx.brdf(name), n, pl, algo, ctx.cfg.spec())
     return s, pipeline.value_transform(ctx.cfg.spec(), s)
 
 
-def _objectives(ctx: _Context, pl, n: int, names):
-    """Each training material's objective at a fresh acquisition with placement pl."""
+def _objective(ctx: _Context, pl, n: int, k: float):
+    """The objective of every material at a fresh acquisition with placement pl: the
+    PlacementObjective and the materials' batch (selections padded to n, so that the shapes
+    and the compiled minimiser stay the same across rounds and left-out materials)."""
     from slicejax import pipeline
-    from slicejax.optimise import elevation_objective
+    from slicejax.optimise import PlacementObjective, stack_materials
 
-    st = pipeline.structure_for(pl)
-    fs = []
-    for name in names:
-        s, tf = _acquire(ctx, pl, n, name)
-        f, x0 = elevation_objective(st, s.measured, ctx.brdf(name), ctx.q, ctx.cfg.interp, tf)
-        fs.append(f)
-    return fs, x0
+    cfg = ctx.cfg
+    po = PlacementObjective(pipeline.structure_for(pl), ctx.q, cfg.interp, cfg.free, cfg.transform)
+    recs = []
+    for name in cfg.materials:
+        s, tf = _acquire(ctx, pl, n, name, k)
+        recs.append(po.material(ctx.brdf(name), s.measured, tf, ctx.qref(name), length=n))
+    return po, stack_materials(recs)
 
 
-def _score(ctx: _Context, pl, n: int, name: str) -> float:
+def _train(po, batch, x, w) -> tuple[float, list[float]]:
+    """(mean log MRE over the training materials, their MREs %) at variables x."""
+    from slicejax.optimise import weighted_values
+
+    v = np.asarray(weighted_values(po, batch, x), np.float64)[w > 0]
+    mres = [float(m) for m in v]
+    return float(np.mean(np.log(mres))), mres
+
+
+def _score(ctx: _Context, pl, n: int, name: str, k: float) -> float:
     from slicejax import pipeline
 
-    s, tf = _acquire(ctx, pl, n, name)
+    s, tf = _acquire(ctx, pl, n, name, k)
     mre, _ = pipeline.grid_mre(pl, s.measured, s.values, ctx.ref(name), ctx.cfg.grid(), ctx.cfg.interp, tf)
     return float(mre)
 
 
+def _rounded(v, resolution: float):
+    # the nearest double to the decimal, so a table's text reads back the same placement
+    return np.round(np.round(np.asarray(v, np.float64) / resolution) * resolution, 10)
+
+
 def run_cell(ctx: _Context, budget: int, a_s: float, left_out: str, note=lambda s: None) -> dict:
     """Optimise one cell; returns its JSON record."""
-    import jax
-    import jax.numpy as jnp
-
     from slicejax.errors import BudgetError
     from slicejax.io.tables import table_placement
-    from slicejax.optimise import minimise_elevations
+    from slicejax.optimise import make_bounds, minimise_placement
     from slicejax.slices import placement_elevations
 
     cfg = ctx.cfg
@@ -277,41 +333,65 @@ def run_cell(ctx: _Context, budget: int, a_s: float, left_out: str, note=lambda 
     start = [float(e) for e in placement_elevations(row)]
     rec = {"key": _cell_key(budget, a_s, left_out), "budget": budget, "a_s": a_s, "left_out": left_out,
            "table_a_s": float(row.a_s), "start_elevations": start}
-    train = [m for m in cfg.materials if m != left_out]
-    elev, rounds, best, steps = np.asarray(start), [], None, 0
+    w = np.asarray([0.0 if m == left_out else 1.0 for m in cfg.materials])
+    rot = "phi_0" in cfg.free
+    elev, phi_0, rounds, best, steps = np.asarray(start), 0.0, [], None, 0
     try:
         for r in range(cfg.rounds + 1):
-            pl = _placement(cfg, elev, a_s)
-            fs, x0 = _objectives(ctx, pl, budget, train)
-            mres = [float(v) for v in jax.jit(lambda x: jnp.stack([f(x) for f in fs]))(x0)]
-            F = float(np.mean(np.log(mres)))
+            pl = _placement(cfg, elev, a_s, phi_0)
+            po, batch = _objective(ctx, pl, budget, cfg.k)
+            F, mres = _train(po, batch, po.x0(), w)
             rounds.append({"elevations": [float(e) for e in elev], "objective": F, "train_mre": mres})
+            if rot:
+                rounds[-1]["phi_0"] = phi_0
             if r:
                 rounds[-1]["steps"] = steps
             note(f"{rec['key']} round {r}: mean log MRE {F:.4f}")
             if best is None or F < best[0]:
-                best = (F, elev.copy(), mres)
+                best = (F, elev.copy(), mres, phi_0)
             if r == cfg.rounds:
                 break
-            x, steps = minimise_elevations(fs, x0, cfg.theta_max, min_gap=cfg.min_gap, max_steps=cfg.steps,
-                                             rtol=cfg.rtol, atol=cfg.atol, solver=cfg.solver)
-            x = np.asarray(x, np.float64)
-            if not np.all(np.isfinite(x)):
+            bounds = make_bounds(elev[-1], cfg.min_gap, cfg.theta_max_range)
+            x, steps = minimise_placement(po, batch, w, bounds, max_steps=cfg.steps, rtol=cfg.rtol, atol=cfg.atol,
+                                          solver=cfg.solver)
+            x = {k: np.asarray(v, np.float64) for k, v in x.items()}
+            if not all(np.all(np.isfinite(v)) for v in x.values()):
                 break  # the solver left the objective's domain: keep the best round so far
-            # the nearest double to the decimal, so a table's text reads back the same elevations
-            x = np.round(np.round(x / cfg.resolution) * cfg.resolution, 10)
-            elev = np.concatenate([[start[0]], x, [start[-1]]])
-            if np.any(np.diff(elev) <= 0) or np.allclose(elev, rounds[-1]["elevations"]):
+            top = _rounded(x["theta_max"], cfg.resolution)[None] if "theta_max" in x else elev[-1:]
+            inner = _rounded(x["elevations"], cfg.resolution) if "elevations" in x else elev[1:-1]
+            new = np.concatenate([elev[:1], inner, top])
+            new_phi = float(_rounded(np.mod(x["phi_0"], a_s / 2), cfg.resolution) % (a_s / 2)) if rot else 0.0
+            if np.any(np.diff(new) <= 0) or (np.allclose(new, elev) and np.isclose(new_phi, phi_0)):
                 break  # converged at this resolution (or rounding merged two elevations)
+            elev, phi_0 = new, new_phi
     except BudgetError as e:
         rec.update(feasible=False, reason=str(e), seconds=time.perf_counter() - t0)
         return rec
-    rec.update(feasible=True, rounds=rounds, elevations=[float(e) for e in best[1]],
-               train_start=rounds[0]["objective"], train_end=best[0],
-               train_start_mre=rounds[0]["train_mre"], train_end_mre=best[2])
+    F, elev, mres, phi_0 = best
+    k = cfg.k
+    if cfg.k_search:
+        pl = _placement(cfg, elev, a_s, phi_0)
+        tried = {cfg.k: F}
+        for kk in cfg.k_search:
+            if kk not in tried:
+                try:
+                    po, batch = _objective(ctx, pl, budget, kk)
+                except BudgetError:
+                    continue
+                tried[kk], m = _train(po, batch, po.x0(), w)
+                note(f"{rec['key']} k = {kk:g}: mean log MRE {tried[kk]:.4f}")
+                if tried[kk] < F:
+                    F, k, mres = tried[kk], kk, m
+        rec["k_tried"] = {f"{a:g}": v for a, v in tried.items()}
+        rec["k"] = k
+    rec.update(feasible=True, rounds=rounds, elevations=[float(e) for e in elev],
+               train_start=rounds[0]["objective"], train_end=F,
+               train_start_mre=rounds[0]["train_mre"], train_end_mre=mres)
+    if rot:
+        rec["phi_0"] = phi_0
     if left_out:
-        rec["test_start_mre"] = _score(ctx, _placement(cfg, start, a_s), budget, left_out)
-        rec["test_mre"] = _score(ctx, _placement(cfg, best[1], a_s), budget, left_out)
+        rec["test_start_mre"] = _score(ctx, _placement(cfg, start, a_s), budget, left_out, cfg.k)
+        rec["test_mre"] = _score(ctx, _placement(cfg, elev, a_s, phi_0), budget, left_out, k)
     rec["seconds"] = time.perf_counter() - t0
     return rec
 
