@@ -203,3 +203,17 @@ def test_a_cell_with_phi0_theta_max_and_k_free(tmp_path):
     assert 0 <= rec["phi_0"] < 90 and 74 < rec["elevations"][-1] < 86
     assert rec["k"] in (0.9, 0.7) and set(rec["k_tried"]) == {"0.9", "0.7"}
     assert len(rec["rounds"]) >= 1 and "phi_0" in rec["rounds"][0]
+
+
+def test_pointwise_scoring_equals_the_grid_kernel():
+    """The pointwise score (used when a free theta_max leaves the grid's) equals the gather
+    kernel's where both apply."""
+    from slicejax import pipeline
+
+    cfg = op.load_config(op.QUICK_CONFIG)
+    ctx = op._Context(cfg)
+    pl = op._placement(cfg, [0, 20, 45, 80], 180.0, 10.0)
+    s, tf = op._acquire(ctx, pl, 888, "kurt-wood", cfg.k)
+    want, _ = pipeline.grid_mre(pl, s.measured, s.values, ctx.ref("kurt-wood"), cfg.grid(), cfg.interp, tf)
+    got = op._pointwise_grid_mre(pl, s, tf, ctx.ref("kurt-wood"), cfg.grid(), cfg.interp, chunk=5000)
+    np.testing.assert_allclose(got, float(want), rtol=2e-4)

@@ -311,8 +311,38 @@ def _score(ctx: _Context, pl, n: int, name: str, k: float) -> float:
     from slicejax import pipeline
 
     s, tf = _acquire(ctx, pl, n, name, k)
-    mre, _ = pipeline.grid_mre(pl, s.measured, s.values, ctx.ref(name), ctx.cfg.grid(), ctx.cfg.interp, tf)
-    return float(mre)
+    grid = ctx.cfg.grid()
+    if abs(pl.theta_max - grid.theta_max) < 1e-9:
+        mre, _ = pipeline.grid_mre(pl, s.measured, s.values, ctx.ref(name), grid, ctx.cfg.interp, tf)
+        return float(mre)
+    return _pointwise_grid_mre(pl, s, tf, ctx.ref(name), grid, ctx.cfg.interp)
+
+
+def _pointwise_grid_mre(pl, state, tf, ref, grid, interp: str, chunk: int = 1 << 16) -> float:
+    """The MRE on the whole grid by the pointwise formula, in chunks of one shape: the grid
+    kernels need the grid to end at the placement's theta_max, which a free theta_max leaves
+    (grid thetas above it take the value at theta_max, as in the objective)."""
+    import jax.numpy as jnp
+
+    from slicejax import pipeline
+    from slicejax.metrics import mre_terms
+    from slicejax.reconstruct.pointwise import point_geometry, reconstruct_at_jit
+
+    st = pipeline.structure_for(pl)
+    th, ph = np.asarray(grid.theta, np.float64), np.asarray(grid.phi, np.float64)
+    ti, tv, pi, pv = (a.ravel() for a in np.meshgrid(th, th, ph, ph, indexing="ij"))
+    ref = np.asarray(ref, np.float32).reshape(-1, 3)
+    m, v = jnp.asarray(state.measured), jnp.asarray(state.values)
+    total, count = 0.0, 0
+    for a in range(0, len(ti), chunk):
+        sl = np.arange(a, a + chunk) % len(ti)  # the last chunk wraps: same shape, its repeats masked
+        keep = np.arange(a, a + chunk) < len(ti)
+        pg = point_geometry(st, np.stack([ti[sl], pi[sl], tv[sl], pv[sl]], 1))
+        rec = reconstruct_at_jit(pg, m, v, interp, tf)
+        r = np.where(keep[:, None], ref[sl], 0.0)
+        s_, c_, _ = mre_terms(jnp.asarray(r), rec)
+        total, count = total + float(s_), count + int(c_)
+    return 100.0 * total / max(count, 1)
 
 
 def _rounded(v, resolution: float):
