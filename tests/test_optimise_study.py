@@ -217,3 +217,19 @@ def test_pointwise_scoring_equals_the_grid_kernel():
     want, _ = pipeline.grid_mre(pl, s.measured, s.values, ctx.ref("kurt-wood"), cfg.grid(), cfg.interp, tf)
     got = op._pointwise_grid_mre(pl, s, tf, ctx.ref("kurt-wood"), cfg.grid(), cfg.interp, chunk=5000)
     np.testing.assert_allclose(got, float(want), rtol=2e-4)
+
+
+def test_a_rotation_found_goes_into_the_table(tmp_path):
+    """table1.csv gains a phi_0 column when a cell found a rotation; the table reads back."""
+    from slicejax.io.tables import table_placement
+
+    cfg = op.load_config(op.QUICK_CONFIG)
+    base = {"budget": 888, "a_s": 180.0, "table_a_s": 180.0, "start_elevations": [0, 16, 32, 48, 64, 80],
+            "feasible": True, "elevations": [0, 20, 45, 80], "phi_0": 10.0}
+    cells = [{**base, "key": op._cell_key(888, 180.0, m), "left_out": m, "test_start_mre": 5.0, "test_mre": 4.0}
+             for m in cfg.materials] + [{**base, "key": op._cell_key(888, 180.0, ""), "left_out": ""}]
+    (tmp_path / op.CELLS).write_text("".join(json.dumps(c) + "\n" for c in cells))
+    op.write_report(cfg, tmp_path)
+    assert (tmp_path / "table1.csv").read_text().splitlines()[0] == "n_max,e_s,a_s,elevations,phi_0"
+    pl, _ = table_placement(888, tmp_path / "table1.csv")
+    assert pl.phi_0 == 10.0 and list(pl.elevations) == [0, 20, 45, 80]

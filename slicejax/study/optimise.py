@@ -501,14 +501,16 @@ def _summary(cfg: OptimiseConfig, cells: dict) -> list[dict]:
             full = len(loo) == len(cfg.materials)
             by_a[a] = {"start": float(np.mean([c["test_start_mre"] for c in loo])) if full else None,
                        "opt": float(np.mean([c["test_mre"] for c in loo])) if full else None,
-                       "elevations": allc[0]["elevations"] if allc else None}
+                       "elevations": allc[0]["elevations"] if allc else None,
+                       "phi_0": allc[0].get("phi_0", 0.0) if allc else 0.0}
         start = by_a.get(own, {}).get("start")
         cand = [(v["opt"], a) for a, v in by_a.items() if v["opt"] is not None and v["elevations"]]
         best = min(cand) if cand else None
         rows.append({"budget": b, "table_a_s": own, "start_elevations": mine[0]["start_elevations"],
                      "table_mre": start, "by_a_s": by_a,
                      "opt_a_s": best[1] if best else None, "opt_mre": best[0] if best else None,
-                     "elevations": by_a[best[1]]["elevations"] if best else None})
+                     "elevations": by_a[best[1]]["elevations"] if best else None,
+                     "phi_0": by_a[best[1]]["phi_0"] if best else 0.0})
     return rows
 
 
@@ -525,10 +527,12 @@ def write_report(cfg: OptimiseConfig, out) -> list[dict]:
     out = Path(out)
     rows = _summary(cfg, read_cells(out))
     with open(out / "table1.csv", "w", encoding="utf-8", newline="") as f:
-        f.write("n_max,e_s,a_s,elevations\n")
+        rot = any(r["phi_0"] for r in rows)  # the phi_0 column only where a rotation was found
+        f.write("n_max,e_s,a_s,elevations" + (",phi_0" if rot else "") + "\n")
         for r in rows:
             if r["elevations"] is not None:
-                f.write(f"{r['budget']},,{r['opt_a_s']:g},{_elev_text(r['elevations'])}\n")
+                f.write(f"{r['budget']},,{r['opt_a_s']:g},{_elev_text(r['elevations'])}"
+                        + (f",{r['phi_0']:g}" if rot else "") + "\n")
     grid = "the full grid" if (cfg.theta_step, cfg.phi_step) == (2.0, 2.0) else \
         f"a {cfg.theta_step:g}° x {cfg.phi_step:g}° grid"
     lines = [f"# Placement optimiser: {cfg.name}", "", cfg.description, "",
