@@ -123,7 +123,7 @@ def test_vmap_over_materials_equals_a_loop():
     def batched(x):
         return jnp.mean(jnp.log(po.batched(x, stacked)))
 
-    np.testing.assert_allclose(np.asarray(jax.jit(po.batched)(x, stacked)),
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda x, b: po.batched(x, b))(x, stacked)),
                                [float(po.value(x, r)) for r in own], rtol=1e-12)
     gl, gb = jax.jit(jax.grad(loop))(x), jax.jit(jax.grad(batched))(x)
     for k in x:
