@@ -17,6 +17,9 @@ Pure JAX once built: :func:`elevation_objective` (the MRE at query points, by th
 formula: a seeded grid subset as the placement study's subset mode) and :func:`grid_objective`
 (the MRE on a whole grid, by the gather kernel) precompute the fixed part on the host and
 return ``f(interior) -> MRE %``, to be jitted and differentiated (``jax.grad(f)``).
+:class:`PlacementObjective` also frees phi_0 and theta_max and takes each material as an
+argument, so that materials batch with ``jax.vmap`` (:func:`stack_materials`) and
+:func:`minimise_placement` compiles once per shape (docs/optimise.md).
 """
 
 from __future__ import annotations
