@@ -6,8 +6,9 @@ minimise the mean over training materials of log MRE on a seeded grid subset
 (:func:`slicejax.optimise.minimise_placement`, an Optimistix minimiser over logits of the
 elevation intervals, so the elevations stay increasing; ``[placement] free`` may add phi_0
 and theta_max, and ``[algorithm] k_search`` tries other k at the result; docs/optimise.md).
-All materials are batched by ``jax.vmap`` in one objective, the left-out one weighted 0. The objective holds the sampler's
-selection fixed; every round re-runs the acquisition at the new elevations to refresh it, and
+All materials are batched by ``jax.vmap`` in one objective, the left-out one weighted 0.
+The objective holds the sampler's selection fixed; every round re-runs the acquisition at
+the new elevations to refresh it, and
 the round with the best refreshed objective is kept (round 0 is the start, so the result is
 never worse than the start on the training materials).
 
