@@ -156,3 +156,80 @@ def test_a_cell_cut_off_while_written_is_computed_again(quick, tmp_path, monkeyp
     assert todo == [(888, 180.0, "kurt-wood")]  # only the cut-off cell
     assert [json.loads(x)["key"] for x in (tmp_path / op.CELLS).read_text().splitlines()] == [
         json.loads(x)["key"] for x in lines]
+
+
+def test_fingerprints_stay_without_the_new_options(tmp_path):
+    """[placement] free, theta_max_range and [algorithm] k_search at their defaults leave the
+    configuration's dict (so fingerprints of studies run before them) as it was."""
+    cfg = op.load_config(op.QUICK_CONFIG)
+    assert cfg.fingerprint() == "92e8c3d54adaad3e"  # the quick configuration's before the options
+    assert op.load_config(op.DEFAULT_CONFIG).fingerprint() == "05d79820ff0bf1f2"
+    assert not {"free", "theta_max_range", "k_search"} & cfg.to_dict().keys()
+    text = op.QUICK_CONFIG.read_text()
+    p = tmp_path / "same.toml"
+    p.write_text(text.replace("min_step = 0.5", 'min_step = 0.5\nfree = ["elevations"]'))
+    assert op.load_config(p).fingerprint() == cfg.fingerprint()
+    p.write_text(text.replace("min_step = 0.5", 'min_step = 0.5\nfree = ["phi_0", "elevations"]'))
+    other = op.load_config(p)
+    assert other.free == ("elevations", "phi_0") and other.fingerprint() != cfg.fingerprint()
+
+
+@pytest.mark.parametrize("line, word", [('free = ["e_s"]', "free"), ("free = []", "free"),
+                                        ("theta_max_range = [82, 88]", "theta_max_range"),
+                                        ("k_search = [0, 0.5]", "k_search")])
+def test_bad_new_options_are_refused_in_one_line(tmp_path, line, word):
+    p = tmp_path / "bad.toml"
+    text = op.QUICK_CONFIG.read_text()
+    if line.startswith("k_search"):
+        p.write_text(text.replace("[budgets]", f"[algorithm]\n{line}\n\n[budgets]"))
+    else:
+        p.write_text(text.replace("min_step = 0.5", f"min_step = 0.5\n{line}"))
+    with pytest.raises(op.OptimiseConfigError, match=word) as e:
+        op.load_config(p)
+    assert len(str(e.value).splitlines()) == 1
+
+
+def test_a_cell_with_phi0_theta_max_and_k_free(tmp_path):
+    """One all-material cell with every continuous variable free and a k search: the record
+    carries phi_0 (in [0, a_s/2)), theta_max in its range and the k kept, and never ends
+    worse than its start on the training objective."""
+    p = tmp_path / "beyond.toml"
+    text = op.QUICK_CONFIG.read_text().replace(
+        "min_step = 0.5", 'min_step = 0.5\nfree = ["elevations", "phi_0", "theta_max"]\ntheta_max_range = [74, 86]')
+    p.write_text(text.replace("[budgets]", "[algorithm]\nk_search = [0.7]\n\n[budgets]"))
+    cfg = op.load_config(p)
+    rec = op.run_cell(op._Context(cfg), 888, 180.0, "")
+    assert rec["feasible"] and rec["train_end"] <= rec["train_start"]
+    assert 0 <= rec["phi_0"] < 90 and 74 < rec["elevations"][-1] < 86
+    assert rec["k"] in (0.9, 0.7) and set(rec["k_tried"]) == {"0.9", "0.7"}
+    assert len(rec["rounds"]) >= 1 and "phi_0" in rec["rounds"][0]
+
+
+def test_pointwise_scoring_equals_the_grid_kernel():
+    """The pointwise score (used when a free theta_max leaves the grid's) equals the gather
+    kernel's where both apply."""
+    from slicejax import pipeline
+
+    cfg = op.load_config(op.QUICK_CONFIG)
+    ctx = op._Context(cfg)
+    pl = op._placement(cfg, [0, 20, 45, 80], 180.0, 10.0)
+    s, tf = op._acquire(ctx, pl, 888, "kurt-wood", cfg.k)
+    want, _ = pipeline.grid_mre(pl, s.measured, s.values, ctx.ref("kurt-wood"), cfg.grid(), cfg.interp, tf)
+    got = op._pointwise_grid_mre(pl, s, tf, ctx.ref("kurt-wood"), cfg.grid(), cfg.interp, chunk=5000)
+    np.testing.assert_allclose(got, float(want), rtol=2e-4)
+
+
+def test_a_rotation_found_goes_into_the_table(tmp_path):
+    """table1.csv gains a phi_0 column when a cell found a rotation; the table reads back."""
+    from slicejax.io.tables import table_placement
+
+    cfg = op.load_config(op.QUICK_CONFIG)
+    base = {"budget": 888, "a_s": 180.0, "table_a_s": 180.0, "start_elevations": [0, 16, 32, 48, 64, 80],
+            "feasible": True, "elevations": [0, 20, 45, 80], "phi_0": 10.0}
+    cells = [{**base, "key": op._cell_key(888, 180.0, m), "left_out": m, "test_start_mre": 5.0, "test_mre": 4.0}
+             for m in cfg.materials] + [{**base, "key": op._cell_key(888, 180.0, ""), "left_out": ""}]
+    (tmp_path / op.CELLS).write_text("".join(json.dumps(c) + "\n" for c in cells))
+    op.write_report(cfg, tmp_path)
+    assert (tmp_path / "table1.csv").read_text().splitlines()[0] == "n_max,e_s,a_s,elevations,phi_0"
+    pl, _ = table_placement(888, tmp_path / "table1.csv")
+    assert pl.phi_0 == 10.0 and list(pl.elevations) == [0, 20, 45, 80]
