@@ -44,7 +44,8 @@ from slicejax.transform import ValueTransform
 __all__ = ["elevation_objective", "grid_objective", "interior_from_logits", "logits_from_interior",
            "MaterialBatch", "PlacementObjective", "FREE_VARIABLES", "stack_materials",
            "mean_log_objective", "minimise_elevations", "minimise_placement", "make_bounds",
-           "placement_from_params", "params_from_placement", "weighted_values", "sample_theta_indices", "theta_positions"]
+           "placement_from_params", "params_from_placement", "weighted_values", "sample_theta_indices",
+           "theta_positions"]
 
 # the untransformed method: ValueTransform's "none" returns its input as it is
 _IDENTITY = ValueTransform(np.zeros(3, np.float32), "none")

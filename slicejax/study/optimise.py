@@ -184,7 +184,8 @@ def load_config(path) -> OptimiseConfig:
     from slicejax.optimise import FREE_VARIABLES
 
     free = kw.get("free", ["elevations"])
-    if not isinstance(free, list) or not free or any(v not in FREE_VARIABLES for v in free) or len(set(free)) < len(free):
+    if (not isinstance(free, list) or not free or any(v not in FREE_VARIABLES for v in free)
+            or len(set(free)) < len(free)):
         fail(f"[placement] free = {free!r}: a non-empty list of distinct names from {list(FREE_VARIABLES)}")
     kw["free"] = tuple(v for v in FREE_VARIABLES if v in free)
     rng = kw.get("theta_max_range", [70.0, 89.0])
@@ -450,7 +451,7 @@ def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = 
     """Run the cells not yet in ``out``/cells.jsonl (a run with another configuration there
     is refused unless ``restart``), then write the report. Returns {"computed", "cells"}."""
     from slicejax.io.progress import progress
-    from slicejax.study.placement import git_commit
+    from slicejax.study.framework import git_commit
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -56,7 +56,6 @@ from slicejax.study.framework import (
     StudyProgress,
     add_commit,
     executor,
-    git_commit,  # noqa: F401  (optimise.py imports it from here)
     run,
     runtime_attrs,
 )
