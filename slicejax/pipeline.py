@@ -101,13 +101,6 @@ def sampler_for(placement: Placement, n: int, algo: AlgorithmParams = AlgorithmP
     return sampling.Sampler(geom, device_array(targets, np.int32), device_array(n, np.int32))
 
 
-def sampler_inputs(placement: Placement, n: int, algo: AlgorithmParams = AlgorithmParams(),
-                   transform: TransformSpec = TransformSpec()):
-    """(geometry, targets) of :func:`sampler_for`, for callers of :func:`sampling.simulate`."""
-    s = sampler_for(placement, n, algo, transform)
-    return s.geom, s.targets
-
-
 def simulate(brdf: BRDF, n: int, placement: Placement, algo: AlgorithmParams = AlgorithmParams(),
              transform: TransformSpec = TransformSpec()):
     """Adaptive acquisition on a simulated device (measurement = evaluating ``brdf``), its

@@ -58,7 +58,6 @@ __all__ = [
     "step",
     "is_done",
     "run",
-    "simulate",
     "batch_cap_for",
 ]
 
@@ -159,6 +158,8 @@ class SamplerState(NamedTuple):
         it: index of the pending batch.
         exhausted: no candidate was left before the budget was reached.
         offset: (3,) the value transform's offset (zeros without a transform).
+        decide: (U, 3) the measured values in the transform's domain, each transformed once
+            when absorbed (other entries are never read); (0, 3) without a transform.
     """
 
     measured: Bool[Array, " U"]
@@ -168,6 +169,7 @@ class SamplerState(NamedTuple):
     it: Int[Array, ""]
     exhausted: Bool[Array, ""]
     offset: Float[Array, "3"]
+    decide: Float[Array, "U 3"]
 
 
 def init(geom: SamplerGeometry, dtype=None) -> SamplerState:
@@ -182,7 +184,27 @@ def init(geom: SamplerGeometry, dtype=None) -> SamplerState:
         it=jnp.zeros((), jnp.int32),
         exhausted=jnp.zeros((), bool),
         offset=jnp.zeros(3, dtype),
+        decide=jnp.zeros((U if geom.transform.kind != "none" else 0, 3), dtype),
     )
+
+
+def _pending_ids(csum, start, size: int):
+    """Ids of the pending samples of ranks start .. start + size - 1 in id order (U past the
+    last), from ``csum``, the cumulative count of the pending mask: a binary search per rank
+    instead of a pass over all U samples per chunk."""
+    r = start + jnp.arange(1, size + 1, dtype=csum.dtype)
+    return jnp.searchsorted(csum, r, side="left")
+
+
+def _chunked(csum, chunk: int, body, carry):
+    """``carry = body(ids, carry)`` for the pending ids, ``chunk`` at a time."""
+    total = csum[-1]
+
+    def one(c):
+        j, x = c
+        return j + 1, body(_pending_ids(csum, j * chunk, chunk), x)
+
+    return lax.while_loop(lambda c: c[0] * chunk < total, one, (jnp.zeros((), csum.dtype), carry))[1]
 
 
 def _neighbours(m, block: int, periodic: bool):
@@ -371,8 +393,18 @@ def step(
     Returns:
         The new state; ``pending`` is the next batch (empty when done).
     """
+    return _step(geom, targets, n, state, values_in, jnp.cumsum(state.pending))
+
+
+def _transform_chunk(geom: SamplerGeometry) -> int:
+    return geom.batch_cap if geom.batch_cap > 0 else 4096
+
+
+def _step(geom, targets, n, state: SamplerState, values_in, csum) -> SamplerState:
+    """:func:`step`, given ``csum``, the cumulative count of ``state.pending``."""
     pend = state.pending
-    values = jnp.where(pend[:, None], values_in.astype(state.values.dtype), state.values)
+    dtype = state.values.dtype
+    values = jnp.where(pend[:, None], values_in.astype(dtype), state.values)
     measured = state.measured | pend
     step_of = jnp.where(pend, state.it, state.step_of)
     count = measured.sum()
@@ -380,17 +412,27 @@ def step(
     it = state.it + 1  # index of the batch being chosen now (1..P are scheduled)
     target = jnp.where(it <= P, targets[jnp.clip(it - 1, 0, P - 1)], n)
     k = jnp.clip(jnp.minimum(target, n) - count, 0)
-    offset, decide = state.offset, values
+    offset, decide = state.offset, state.decide
     if geom.transform.kind != "none":
-        first = offset_from(values_in.astype(values.dtype), pend, geom.transform.rel)
-        offset = jnp.where(state.it == 0, first, offset)
-        decide = ValueTransform(offset, geom.transform.kind).forward(values)
-    w = candidate_weights(geom, measured, decide)
+        # the offset is fixed by the first batch (the intersections) and each value is
+        # transformed once, when absorbed: the decisions only read measured entries
+        offset = lax.cond(state.it == 0,
+                          lambda: offset_from(values_in.astype(dtype), pend, geom.transform.rel),
+                          lambda: offset)
+        tf = ValueTransform(offset, geom.transform.kind)
+        U = pend.shape[0]
+
+        def absorb(ids, d):
+            got = tf.forward(values_in[jnp.minimum(ids, U - 1)].astype(dtype))
+            return d.at[ids].set(got, mode="drop")
+
+        decide = _chunked(csum, _transform_chunk(geom), absorb, decide)
+    w = candidate_weights(geom, measured, values if geom.transform.kind == "none" else decide)
     sel = select_top(w, k, geom.batch_cap)
     exhausted = (count < n) & ~jnp.any(w >= 0)
     exhausted = exhausted | (it > P + MAX_EXTRA_ITERATIONS)
     sel = sel & ~exhausted
-    return SamplerState(measured, values, step_of, sel, it, exhausted, offset)
+    return SamplerState(measured, values, step_of, sel, it, exhausted, offset, decide)
 
 
 def is_done(state: SamplerState, n) -> Bool[Array, ""]:
@@ -454,23 +496,18 @@ class ModelMeasure(eqx.Module):
         return jax.vmap(self.model)(self.dirs[ids])
 
 
-def _measure_pending(measure, chunk: int, state: SamplerState) -> Float[Array, "U 3"]:
+def _measure_pending(measure, chunk: int, state: SamplerState, csum) -> Float[Array, "U 3"]:
     """``state.values`` with the pending samples measured by ``measure`` (ids -> values),
     ``chunk`` pending ids at a time (ranked in id order; a last partial chunk is padded
-    with the id U - 1 and its values dropped)."""
-    pend = state.pending
-    U = pend.shape[0]
-    rank = jnp.cumsum(pend) - 1
-    total = pend.sum()
+    with the id U - 1 and its values dropped). ``csum``: the cumulative count of the
+    pending mask."""
+    U = state.pending.shape[0]
 
-    def one_chunk(carry):
-        j, vals = carry
-        sel = pend & (rank >= j * chunk) & (rank < (j + 1) * chunk)
-        idx = jnp.nonzero(sel, size=chunk, fill_value=U)[0]
+    def one_chunk(idx, vals):
         got = measure(jnp.minimum(idx, U - 1)).astype(vals.dtype)
-        return j + 1, vals.at[idx].set(got, mode="drop")
+        return vals.at[idx].set(got, mode="drop")
 
-    return lax.while_loop(lambda c: c[0] * chunk < total, one_chunk, (0, state.values))[1]
+    return _chunked(csum, chunk, one_chunk, state.values)
 
 
 def run(sampler: Sampler, measure, chunk: int = 0, dtype=None) -> SamplerState:
@@ -495,7 +532,8 @@ def run(sampler: Sampler, measure, chunk: int = 0, dtype=None) -> SamplerState:
         dtype = dtype or jnp.zeros(()).dtype
 
         def body(s):
-            return sampler.step(s, _measure_pending(measure, chunk, s))
+            csum = jnp.cumsum(s.pending)  # one pass over U per batch, shared by measure and step
+            return _step(sampler.geom, sampler.targets, sampler.n, s, _measure_pending(measure, chunk, s, csum), csum)
     else:
         dtype = dtype or measure.dtype
 
@@ -507,17 +545,5 @@ def run(sampler: Sampler, measure, chunk: int = 0, dtype=None) -> SamplerState:
     return lax.while_loop(lambda s: ~sampler.done(s), body, sampler.init(dtype))
 
 
-def simulate(
-    geom: SamplerGeometry,
-    targets: Int[Array, " P"],
-    n: Int[Array, ""],
-    table: Float[Array, "U 3"],
-) -> SamplerState:
-    """:func:`run` of ``Sampler(geom, targets, n)`` on a table (the material's values at
-    every canonical sample)."""
-    return run(Sampler(geom, targets, n), table)
-
-
 # default compiler options (CPU_KERNEL_OPTIONS make these loops slower); the traces kept on disk
 run_jit = backend_jit(run, cpu_options={}, static_argnames=("chunk", "dtype"), persist=True)
-simulate_jit = backend_jit(simulate, cpu_options={}, persist=True)

@@ -46,7 +46,8 @@ def grid_dirs(grid):
 
 def simulated(st, n, values=None):
     vals = highlight(st.dirs) if values is None else values
-    return S.simulate_jit(S.geometry(st), jnp.asarray(S.schedule(n, st.n0)), n, jnp.asarray(vals))
+    return S.run_jit(S.Sampler(S.geometry(st), jnp.asarray(S.schedule(n, st.n0)), jnp.asarray(n)),
+                     jnp.asarray(vals))
 
 
 def assert_same_structure(a, b):

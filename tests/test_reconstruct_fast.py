@@ -36,8 +36,8 @@ def state_for(placement):
     if placement not in _STATES:
         st = build_structure(placement)
         n = {60: 1500, 180: 400, 36: 8911}[int(placement.a_s)]
-        s = S.simulate_jit(S.geometry(st), jnp.asarray(S.schedule(n, st.n0)), n,
-                           jnp.asarray(highlight(st.dirs)))
+        s = S.run_jit(S.Sampler(S.geometry(st), jnp.asarray(S.schedule(n, st.n0)), jnp.asarray(n)),
+                      jnp.asarray(highlight(st.dirs)))
         _STATES[placement] = (st, s)
     return _STATES[placement]
 

@@ -171,9 +171,6 @@ def test_jit_and_nojit_agree_and_vmap_matches_loop():
         eager = S.run(sampler, tabs[1])
     assert (np.asarray(eager.measured) == np.asarray(batched.measured[1])).all()
     assert (np.asarray(eager.step_of) == np.asarray(batched.step_of[1])).all()
-    # the function-level form (geometry, targets, budget, table) is the same run
-    old = S.simulate_jit(sampler.geom, sampler.targets, sampler.n, tabs[0])
-    np.testing.assert_array_equal(np.asarray(old.step_of), np.asarray(batched.step_of[0]))
 
 
 @pytest.mark.parametrize("chunk", [7, 64])

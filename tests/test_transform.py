@@ -40,7 +40,7 @@ def run(placement, n, spec, fn=narrow, dtype=jnp.float32):
         st = build_structure(placement)
         g = S.geometry(st, 0, spec)
         tab = jnp.asarray(fn(st.dirs), dtype)
-        s = S.simulate_jit(g, jnp.asarray(S.schedule(n, st.n0)), n, tab)
+        s = S.run_jit(S.Sampler(g, jnp.asarray(S.schedule(n, st.n0)), jnp.asarray(n)), tab)
         _RUNS[key] = (st, g, s, tab)
     return _RUNS[key]
 
@@ -68,11 +68,11 @@ def test_log_sampler_decides_as_the_plain_sampler_on_log_values():
     d = offset_from(tab, jnp.asarray(st.initial), LOG.rel)
     np.testing.assert_array_equal(np.asarray(s_log.offset), np.asarray(d))
     plain = S.geometry(st)
-    s_ref = S.simulate_jit(plain, jnp.asarray(S.schedule(n, st.n0)), n, jnp.log(tab + d))
+    s_ref = S.run_jit(S.Sampler(plain, jnp.asarray(S.schedule(n, st.n0)), jnp.asarray(n)), jnp.log(tab + d))
     np.testing.assert_array_equal(np.asarray(s_log.measured), np.asarray(s_ref.measured))
     np.testing.assert_array_equal(np.asarray(s_log.step_of), np.asarray(s_ref.step_of))
     # and it decides differently from the untransformed method on this material
-    s_none = S.simulate_jit(plain, jnp.asarray(S.schedule(n, st.n0)), n, tab)
+    s_none = S.run_jit(S.Sampler(plain, jnp.asarray(S.schedule(n, st.n0)), jnp.asarray(n)), tab)
     assert (np.asarray(s_none.measured) != np.asarray(s_log.measured)).any()
 
 

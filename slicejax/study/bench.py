@@ -154,9 +154,9 @@ e_s, a_s, n = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
 spec = TransformSpec(sys.argv[4], float(sys.argv[5]))
 pl = Placement(e_s, a_s)
 st = pipeline.structure_for(pl)
-g, tg = pipeline.sampler_inputs(pl, n, transform=spec)
+sm = pipeline.sampler_for(pl, n, transform=spec)
 tab = jnp.zeros((st.n_samples, 3), jnp.float32)
-t = time.perf_counter(); sampling.simulate_jit.lower(g, tg, n, tab).compile(); ca = time.perf_counter() - t
+t = time.perf_counter(); sampling.run_jit.lower(sm, tab).compile(); ca = time.perf_counter() - t
 rg = pipeline.recon_geometry(pl, FULL_GRID)
 ref = jax.ShapeDtypeStruct(FULL_GRID.shape, jnp.float32)
 refp = jax.eval_shape(rec.prepare_reference_jit, rg, ref)
@@ -200,12 +200,12 @@ def run_bench(args) -> int:
                  "load_average_1min_start": os.getloadavg()[0]}  # other work on the machine skews timings
 
     spec = TransformSpec(DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL)
-    g, targets = pipeline.sampler_inputs(pl, n, transform=spec)  # as `slicejax simulate` runs it
+    sampler = pipeline.sampler_for(pl, n, transform=spec)  # as `slicejax simulate` runs it
     table = jnp.asarray(evaluate(src.brdf, st.dirs))
     t = time.perf_counter()
-    compiled = sampling.simulate_jit.lower(g, targets, n, table).compile()
+    compiled = sampling.run_jit.lower(sampler, table).compile()
     res["d_compile_acquisition_s"] = time.perf_counter() - t
-    res["a_acquisition_s"], state = _best(lambda: compiled(g, targets, n, table), args.repeat)
+    res["a_acquisition_s"], state = _best(lambda: compiled(sampler, table), args.repeat)
     log(f"  (a) acquisition {res['a_acquisition_s']:.3f} s (compile {res['d_compile_acquisition_s']:.2f} s)")
 
     ref_np = reference_grid(src)

@@ -38,8 +38,7 @@ for name in mats:
         row = []
         for rel in rels:
             spec = TransformSpec("log", rel) if rel else TransformSpec()
-            g, tg = pipeline.sampler_inputs(pl, n, transform=spec)
-            s = sampling.simulate_jit(g, tg, jnp.asarray(n, jnp.int32), jnp.asarray(noisy))
+            s = sampling.run_jit(pipeline.sampler_for(pl, n, transform=spec), jnp.asarray(noisy))
             tf = pipeline.value_transform(spec, s)
             mre, _ = pipeline.grid_mre(pl, s.measured, s.values, ref, FULL_GRID, "pchip", tf)
             row.append(f"{mre:.2f}")
