@@ -393,15 +393,6 @@ def step(
     Returns:
         The new state; ``pending`` is the next batch (empty when done).
     """
-    return _step(geom, targets, n, state, values_in, jnp.cumsum(state.pending))
-
-
-def _transform_chunk(geom: SamplerGeometry) -> int:
-    return geom.batch_cap if geom.batch_cap > 0 else 4096
-
-
-def _step(geom, targets, n, state: SamplerState, values_in, csum) -> SamplerState:
-    """:func:`step`, given ``csum``, the cumulative count of ``state.pending``."""
     pend = state.pending
     dtype = state.values.dtype
     values = jnp.where(pend[:, None], values_in.astype(dtype), state.values)
@@ -415,18 +406,12 @@ def _step(geom, targets, n, state: SamplerState, values_in, csum) -> SamplerStat
     offset, decide = state.offset, state.decide
     if geom.transform.kind != "none":
         # the offset is fixed by the first batch (the intersections) and each value is
-        # transformed once, when absorbed: the decisions only read measured entries
+        # transformed once, when absorbed (on a CPU this select evaluates the log only where taken)
         offset = lax.cond(state.it == 0,
                           lambda: offset_from(values_in.astype(dtype), pend, geom.transform.rel),
                           lambda: offset)
-        tf = ValueTransform(offset, geom.transform.kind)
-        U = pend.shape[0]
-
-        def absorb(ids, d):
-            got = tf.forward(values_in[jnp.minimum(ids, U - 1)].astype(dtype))
-            return d.at[ids].set(got, mode="drop")
-
-        decide = _chunked(csum, _transform_chunk(geom), absorb, decide)
+        fresh = ValueTransform(offset, geom.transform.kind).forward(values_in.astype(dtype))
+        decide = jnp.where(pend[:, None], fresh, decide)
     w = candidate_weights(geom, measured, values if geom.transform.kind == "none" else decide)
     sel = select_top(w, k, geom.batch_cap)
     exhausted = (count < n) & ~jnp.any(w >= 0)
@@ -496,18 +481,17 @@ class ModelMeasure(eqx.Module):
         return jax.vmap(self.model)(self.dirs[ids])
 
 
-def _measure_pending(measure, chunk: int, state: SamplerState, csum) -> Float[Array, "U 3"]:
+def _measure_pending(measure, chunk: int, state: SamplerState) -> Float[Array, "U 3"]:
     """``state.values`` with the pending samples measured by ``measure`` (ids -> values),
     ``chunk`` pending ids at a time (ranked in id order; a last partial chunk is padded
-    with the id U - 1 and its values dropped). ``csum``: the cumulative count of the
-    pending mask."""
+    with the id U - 1 and its values dropped): one pass over U per batch."""
     U = state.pending.shape[0]
 
     def one_chunk(idx, vals):
         got = measure(jnp.minimum(idx, U - 1)).astype(vals.dtype)
         return vals.at[idx].set(got, mode="drop")
 
-    return _chunked(csum, chunk, one_chunk, state.values)
+    return _chunked(jnp.cumsum(state.pending), chunk, one_chunk, state.values)
 
 
 def run(sampler: Sampler, measure, chunk: int = 0, dtype=None) -> SamplerState:
@@ -532,8 +516,7 @@ def run(sampler: Sampler, measure, chunk: int = 0, dtype=None) -> SamplerState:
         dtype = dtype or jnp.zeros(()).dtype
 
         def body(s):
-            csum = jnp.cumsum(s.pending)  # one pass over U per batch, shared by measure and step
-            return _step(sampler.geom, sampler.targets, sampler.n, s, _measure_pending(measure, chunk, s, csum), csum)
+            return sampler.step(s, _measure_pending(measure, chunk, s))
     else:
         dtype = dtype or measure.dtype
 
