@@ -220,3 +220,39 @@ def test_host_loop_replays_simulation():
             break
     assert (np.asarray(state.measured) == np.asarray(s_sim.measured)).all()
     np.testing.assert_array_equal(np.asarray(state.step_of), np.asarray(s_sim.step_of))
+
+
+def test_pending_ids_are_the_ranked_pending_samples():
+    """The measurement loop's ids: those of ranks start.. in id order, then U (as a
+    size-bounded nonzero gives them)."""
+    pend = jnp.asarray(np.random.default_rng(2).random(1000) < 0.05)
+    csum = jnp.cumsum(pend)
+    ids = np.flatnonzero(np.asarray(pend))
+    for start in (0, 7, len(ids) - 3, len(ids)):
+        got = np.asarray(S._pending_ids(csum, start, 8))
+        want = np.full(8, 1000)
+        part = ids[start:start + 8]
+        want[:len(part)] = part
+        np.testing.assert_array_equal(got, want)
+
+
+def test_transformed_values_are_absorbed_once_as_recomputing_them_gives():
+    """decide (each value transformed when absorbed, the offset fixed by the first batch)
+    equals the transform of the final values at every measured sample, bit for bit; a
+    model measured in chunks decides exactly as the table."""
+    from slicejax.transform import TransformSpec, ValueTransform, offset_from
+
+    placement, n = Placement(28, 180), 700
+    st = build_structure(placement)
+    tab = jnp.asarray(smooth_table(st.dirs), jnp.float32)
+    targets = jnp.asarray(S.schedule(n, st.n0))
+    g = S.geometry(st, S.batch_cap_for(targets, st.n0), TransformSpec("log", 1e-4))
+    sampler = S.Sampler(g, targets, jnp.asarray(n))
+    s = S.run_jit(sampler, tab)
+    m = np.asarray(s.measured)
+    np.testing.assert_array_equal(np.asarray(s.offset), np.asarray(offset_from(tab, jnp.asarray(st.initial), 1e-4)))
+    again = np.asarray(ValueTransform(s.offset, "log").forward(s.values))
+    np.testing.assert_array_equal(np.asarray(s.decide)[m], again[m])
+    lazy = jax.jit(lambda smp: S.run(smp, lambda ids: tab[ids], 16, tab.dtype))(sampler)
+    for k in ("measured", "step_of", "values", "offset", "decide"):
+        np.testing.assert_array_equal(np.asarray(getattr(lazy, k)), np.asarray(getattr(s, k)), err_msg=k)
