@@ -8,7 +8,8 @@ not reach the largest budgets) defers larger budgets to the paper's Table 1.
 A row may name a non-uniform placement: an ``elevations`` column (a TOML list, or in a CSV
 cell the numbers separated by spaces, "0 8 18 30 44 60 80"; e_s may then be left empty) and
 optionally ``phi_0`` (the rotation of the azimuthal lattice); :func:`table_placement` gives
-the :class:`~slicejax.slices.Placement` of a budget with them."""
+the :class:`~slicejax.slices.Placement` of a budget with them, its theta_max the row's last
+elevation."""
 
 from __future__ import annotations
 
@@ -133,7 +134,9 @@ def placement_for(n: int, path=None) -> tuple[float, float, str]:
 
 
 def table_placement(n: int, path=None, theta_max: float = 80.0, min_step: float = 0.5, hv: bool = True):
-    """(:class:`~slicejax.slices.Placement`, table path) for budget n, uniform or not."""
+    """(:class:`~slicejax.slices.Placement`, table path) for budget n, uniform or not:
+    ``theta_max`` is a uniform row's; a row with elevations ends at its own theta_max, its
+    last elevation."""
     from slicejax.slices import Placement, PlacementError
 
     r, p = _row_for(n, path)
@@ -142,7 +145,8 @@ def table_placement(n: int, path=None, theta_max: float = 80.0, min_step: float 
             pl = Placement(e_s=r["e_s"], a_s=r["a_s"], theta_max=theta_max, min_step=min_step, hv=hv,
                            phi_0=r["phi_0"])
         else:
-            pl = Placement.from_elevations(r["elevations"], r["a_s"], r["phi_0"], theta_max, min_step, hv)
+            # the row's last elevation is its theta_max (an optimised placement may end below 80)
+            pl = Placement.from_elevations(r["elevations"], r["a_s"], r["phi_0"], None, min_step, hv)
     except PlacementError as e:
         raise TableError(f"{p}: the row for n = {n}: {e}") from None
     return pl, p

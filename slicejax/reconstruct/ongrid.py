@@ -64,13 +64,11 @@ def recon_geometry(structure: SliceStructure, grid: Grid) -> ReconGeometry:
 
     The fast cell kernel of :func:`grid_mre`/:func:`reconstruct_grid` applies when
     ``a_s / phi_step`` is an even integer (true for every placement of the paper's Table 1 on
-    the 2-degree evaluation grid); other combinations use the gather kernel.
+    the 2-degree evaluation grid); other combinations use the gather kernel. The grid's
+    theta_max may differ from the placement's: a grid theta above the placement's theta_max
+    takes the value at theta_max, as in the pointwise formula (:mod:`.pointwise`).
     """
     p = structure.placement
-    if abs(grid.theta_max - p.theta_max) > 1e-9:
-        raise ValueError(
-            f"grid theta_max = {grid.theta_max:g} differs from placement theta_max = {p.theta_max:g}"
-        )
     sg = slice_geometry(structure, grid)
     plane = phi_plane(structure, grid)
     cg = cells.cell_geometry(plane, p.a_s / grid.phi_step, grid.theta, np.asarray(sg.th_a))
