@@ -205,18 +205,26 @@ def test_a_cell_with_phi0_theta_max_and_k_free(tmp_path):
     assert len(rec["rounds"]) >= 1 and "phi_0" in rec["rounds"][0]
 
 
-def test_pointwise_scoring_equals_the_grid_kernel():
-    """The pointwise score (used when a free theta_max leaves the grid's) equals the gather
-    kernel's where both apply."""
+def test_a_placement_below_the_grids_theta_max_is_scored_by_the_grid_kernel():
+    """A free theta_max below the grid's: the score is the grid kernel's, which gives grid
+    thetas above theta_max the value at theta_max as the pointwise formula does."""
     from slicejax import pipeline
+    from slicejax.reconstruct import reconstruct_points
 
     cfg = op.load_config(op.QUICK_CONFIG)
     ctx = op._Context(cfg)
-    pl = op._placement(cfg, [0, 20, 45, 80], 180.0, 10.0)
+    pl = op._placement(cfg, [0, 20, 45, 74], 180.0, 10.0)
+    assert pl.theta_max == 74 < cfg.grid().theta_max
+    got = op._score(ctx, pl, 888, "kurt-wood", cfg.k)
     s, tf = op._acquire(ctx, pl, 888, "kurt-wood", cfg.k)
-    want, _ = pipeline.grid_mre(pl, s.measured, s.values, ctx.ref("kurt-wood"), cfg.grid(), cfg.interp, tf)
-    got = op._pointwise_grid_mre(pl, s, tf, ctx.ref("kurt-wood"), cfg.grid(), cfg.interp, chunk=5000)
-    np.testing.assert_allclose(got, float(want), rtol=2e-4)
+    g = cfg.grid()
+    ti, tv, pi, pv = np.meshgrid(g.theta, g.theta, g.phi, g.phi, indexing="ij")
+    dirs = np.stack([ti, pi, tv, pv], -1).reshape(-1, 4).astype(np.float64)
+    rec = reconstruct_points(pipeline.structure_for(pl), s.measured, s.values, dirs, cfg.interp, tf)
+    ref = np.asarray(ctx.ref("kurt-wood"), np.float64).reshape(-1, 3)
+    ok = ref > 0
+    want = 100.0 * np.sum(np.abs(rec - ref)[ok] / ref[ok]) / ok.sum()
+    np.testing.assert_allclose(got, want, rtol=2e-4)
 
 
 def test_a_rotation_found_goes_into_the_table(tmp_path):
@@ -233,3 +241,19 @@ def test_a_rotation_found_goes_into_the_table(tmp_path):
     assert (tmp_path / "table1.csv").read_text().splitlines()[0] == "n_max,e_s,a_s,elevations,phi_0"
     pl, _ = table_placement(888, tmp_path / "table1.csv")
     assert pl.phi_0 == 10.0 and list(pl.elevations) == [0, 20, 45, 80]
+
+
+def _numbers(cells: dict) -> dict:
+    """The cells without what differs between runs of the same numbers (time, commit)."""
+    return {k: {f: v for f, v in c.items() if f not in ("seconds", "commit")} for k, c in cells.items()}
+
+
+def test_a_dask_cluster_gives_the_in_process_cells(quick, tmp_path):
+    """The quick study's cells on a 2-worker dask.distributed LocalCluster equal those
+    computed in-process, bit for bit."""
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl, \
+            distributed.Client(cl) as client:
+        res = op.run_study(op.load_config(op.QUICK_CONFIG), tmp_path, quiet=True, scheduler=client)
+    assert res == {"computed": 3, "cells": 3}
+    assert _numbers(op.read_cells(tmp_path)) == _numbers(op.read_cells(quick))

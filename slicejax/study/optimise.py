@@ -15,27 +15,30 @@ never worse than the start on the training materials).
 Leave-one-out: a cell (budget, a_s, left-out material) trains on the other materials and
 scores the left-out one on the evaluation grid (``slicejax.pipeline.grid_mre``), both at the
 start and at the optimised placement; a cell with no left-out material trains on all of them
-and gives the placement of the output table. Cells are appended to ``cells.jsonl`` as they
-finish (resumable); ``table1.csv``, ``results.md`` and the figures are written from them.
+and gives the placement of the output table. The cells are the tasks of a
+:mod:`slicejax.study.framework` study (in-process, or on a dask.distributed cluster with
+``--scheduler``), journaled to ``cells.jsonl`` as they finish, keyed by the configuration's
+fingerprint (``run.json``), so a rerun computes only the missing cells; ``table1.csv``,
+``results.md`` and the figures are written from the journal.
 """
 
 from __future__ import annotations
 
-import hashlib
+import functools
 import json
 import math
 import sys
 import time
-import tomllib
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-from slicejax.errors import ConfigError
+from slicejax.errors import ConfigError, OneLineError
 
-__all__ = ["OptimiseConfig", "load_config", "run_study", "write_report", "register", "output_folder",
-           "DEFAULT_CONFIG", "QUICK_CONFIG", "DEFAULT_OUT", "QUICK_OUT"]
+__all__ = ["OptimiseConfig", "OptCell", "load_config", "cells", "compute_cell", "run_cell", "read_cells", "run_study",
+           "write_report", "register", "output_folder", "DEFAULT_CONFIG", "QUICK_CONFIG", "DEFAULT_OUT", "QUICK_OUT"]
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIG = ROOT / "configs" / "optimise.toml"
@@ -112,9 +115,11 @@ class OptimiseConfig:
 
     def fingerprint(self) -> str:
         """What the cells depend on (name and description excluded)."""
+        from slicejax.study.framework import fingerprint
+
         d = self.to_dict()
         del d["name"], d["description"]
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+        return fingerprint(d)
 
     def grid(self):
         from slicejax.grid import Grid
@@ -151,11 +156,10 @@ _SECTIONS = {
 
 def load_config(path) -> OptimiseConfig:
     """Read and check a study TOML; errors name the file and the key."""
+    from slicejax.io.schema import read_toml
+
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise OptimiseConfigError(f"{path}: cannot read the study configuration ({e})") from None
+    data = read_toml(path, "an optimise study TOML file", error=OptimiseConfigError)
 
     def fail(msg):
         raise OptimiseConfigError(f"{path}: {msg}")
@@ -221,16 +225,29 @@ def _cell_key(budget: int, a_s: float, left_out: str) -> str:
     return f"{budget}/{a_s:g}/{left_out or '-'}"
 
 
-def _cells(cfg: OptimiseConfig) -> list[tuple[int, float, str]]:
-    """(budget, a_s, left-out material or "") in run order: budget, a_s, then the all-material
-    cell before the left-out ones."""
+class OptCell(NamedTuple):
+    """One cell, the study's task: a budget and a_s, trained on every material but
+    ``left_out`` ("" = trained on all, the output table's placement)."""
+
+    budget: int
+    a_s: float
+    left_out: str
+
+    @property
+    def key(self) -> str:
+        return _cell_key(self.budget, self.a_s, self.left_out)
+
+
+def cells(cfg: OptimiseConfig) -> list[OptCell]:
+    """The cells in run order: budget, a_s, then the all-material cell before the left-out
+    ones."""
     from slicejax.io.tables import table_placement
 
     out = []
     for b in cfg.budgets:
         own = table_placement(b, cfg.table or None, cfg.theta_max, cfg.min_step)[0].a_s
         for a in sorted({float(own), *cfg.a_s}):
-            out += [(b, a, m) for m in ("", *cfg.materials)]
+            out += [OptCell(b, a, m) for m in ("", *cfg.materials)]
     return out
 
 
@@ -314,39 +331,10 @@ def _train(po, batch, x, w) -> tuple[float, list[float]]:
 def _score(ctx: _Context, pl, n: int, name: str, k: float) -> float:
     from slicejax import pipeline
 
+    # a free theta_max may leave the grid's: grid thetas above it take the value at theta_max
     s, tf = _acquire(ctx, pl, n, name, k)
-    grid = ctx.cfg.grid()
-    if abs(pl.theta_max - grid.theta_max) < 1e-9:
-        mre, _ = pipeline.grid_mre(pl, s.measured, s.values, ctx.ref(name), grid, ctx.cfg.interp, tf)
-        return float(mre)
-    return _pointwise_grid_mre(pl, s, tf, ctx.ref(name), grid, ctx.cfg.interp)
-
-
-def _pointwise_grid_mre(pl, state, tf, ref, grid, interp: str, chunk: int = 1 << 16) -> float:
-    """The MRE on the whole grid by the pointwise formula, in chunks of one shape: the grid
-    kernels need the grid to end at the placement's theta_max, which a free theta_max leaves
-    (grid thetas above it take the value at theta_max, as in the objective)."""
-    import jax.numpy as jnp
-
-    from slicejax import pipeline
-    from slicejax.metrics import mre_terms
-    from slicejax.reconstruct.pointwise import point_geometry, reconstruct_at_jit
-
-    st = pipeline.structure_for(pl)
-    th, ph = np.asarray(grid.theta, np.float64), np.asarray(grid.phi, np.float64)
-    ti, tv, pi, pv = (a.ravel() for a in np.meshgrid(th, th, ph, ph, indexing="ij"))
-    ref = np.asarray(ref, np.float32).reshape(-1, 3)
-    m, v = jnp.asarray(state.measured), jnp.asarray(state.values)
-    total, count = 0.0, 0
-    for a in range(0, len(ti), chunk):
-        sl = np.arange(a, a + chunk) % len(ti)  # the last chunk wraps: same shape, its repeats masked
-        keep = np.arange(a, a + chunk) < len(ti)
-        pg = point_geometry(st, np.stack([ti[sl], pi[sl], tv[sl], pv[sl]], 1))
-        rec = reconstruct_at_jit(pg, m, v, interp, tf)
-        r = np.where(keep[:, None], ref[sl], 0.0)
-        s_, c_, _ = mre_terms(jnp.asarray(r), rec)
-        total, count = total + float(s_), count + int(c_)
-    return 100.0 * total / max(count, 1)
+    mre, _ = pipeline.grid_mre(pl, s.measured, s.values, ctx.ref(name), ctx.cfg.grid(), ctx.cfg.interp, tf)
+    return float(mre)
 
 
 def _rounded(v, resolution: float):
@@ -430,60 +418,80 @@ def run_cell(ctx: _Context, budget: int, a_s: float, left_out: str, note=lambda 
     return rec
 
 
+_contexts: dict = {}
+"""This process's context of the last configuration: its materials and references are
+loaded once for all the cells it computes."""
+
+
+def compute_cell(cfg: OptimiseConfig, cell: OptCell, x64: bool | None = None) -> dict:
+    """The record of one cell (pure in the configuration and the cell; a Dask worker adopts
+    the submitting process's ``x64``)."""
+    import jax
+
+    if x64 is not None and bool(jax.config.jax_enable_x64) != bool(x64):
+        jax.config.update("jax_enable_x64", bool(x64))
+    fp = cfg.fingerprint()
+    if fp not in _contexts:
+        _contexts.clear()  # free the previous configuration's references first
+        _contexts[fp] = _Context(cfg)
+    return run_cell(_contexts[fp], cell.budget, cell.a_s, cell.left_out)
+
+
+def _store(out: Path, commit: str):
+    """The journal of ``out``'s cells; ``run.json`` holds the configuration they belong to."""
+    from slicejax.study.framework import JournalStore
+
+    return JournalStore(out / CELLS, lambda rec: "key" in rec, lambda rec: rec["key"], stamp={"commit": commit})
+
+
 def read_cells(out) -> dict[str, dict]:
-    p = Path(out) / CELLS
-    if not p.is_file():
-        return {}
-    cells = {}
-    lines = [x for x in p.read_text(encoding="utf-8").splitlines() if x.strip()]
-    for i, line in enumerate(lines):
-        try:
-            c = json.loads(line)
-        except json.JSONDecodeError:
-            if i == len(lines) - 1:
-                break  # a run stopped while writing its last cell: that cell is computed again
-            raise OptimiseConfigError(f"{p}: line {i + 1} is not a cell record") from None
-        cells[c["key"]] = c
-    return cells
+    """The cell records of ``out``/cells.jsonl by key (a line cut by a kill is dropped)."""
+    from slicejax.io.study_store import read_journal
+
+    return {c["key"]: c for c in read_journal(Path(out) / CELLS, lambda rec: "key" in rec)}
 
 
-def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = False, argv=None) -> dict:
+def _drop_cut_line(path: Path) -> None:
+    """Remove a record cut off while written (a kill), so every line stays a record."""
+    if path.is_file():
+        text = path.read_text(encoding="utf-8")
+        if text and not text.endswith("\n"):
+            path.write_text(text[: text.rfind("\n") + 1], encoding="utf-8")
+
+
+def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = False, argv=None,
+              scheduler=None) -> dict:
     """Run the cells not yet in ``out``/cells.jsonl (a run with another configuration there
-    is refused unless ``restart``), then write the report. Returns {"computed", "cells"}."""
-    from slicejax.io.progress import progress
-    from slicejax.study.framework import git_commit
+    is refused unless ``restart``), in-process or on the Dask cluster at ``scheduler``, then
+    write the report. Returns {"computed", "cells"}."""
+    import jax
+
+    from slicejax.study.framework import Study, executor, git_commit, run
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run_file, cells_file = out / RUN, out / CELLS
+    fp = cfg.fingerprint()
     if restart:
         cells_file.unlink(missing_ok=True)
     if cells_file.is_file() and run_file.is_file():
         old = json.loads(run_file.read_text(encoding="utf-8"))
-        if old.get("fingerprint") != cfg.fingerprint():
+        if old.get("fingerprint") != fp:
             raise OptimiseConfigError(f"{out}: holds cells of another configuration ({old.get('name')}); "
                                       "pass --restart to discard them, or give another --out")
     commit = git_commit()
-    run_file.write_text(json.dumps({"name": cfg.name, "fingerprint": cfg.fingerprint(), "config": cfg.to_dict(),
+    run_file.write_text(json.dumps({"name": cfg.name, "fingerprint": fp, "config": cfg.to_dict(),
                                     "command": ["python", "-m", "slicejax.study", *(argv or [])],
                                     "commit": commit}, indent=1) + "\n", encoding="utf-8")
-    done = read_cells(out)
-    if cells_file.is_file():
-        text = cells_file.read_text(encoding="utf-8")
-        if text and not text.endswith("\n"):  # drop a record cut off while written
-            cells_file.write_text(text[: text.rfind("\n") + 1], encoding="utf-8")
-    todo = [c for c in _cells(cfg) if _cell_key(*c) not in done]
-    ctx = _Context(cfg) if todo else None
-    computed = 0
-    with progress(f"optimise {cfg.name}", len(todo), unit="cells", quiet=quiet) as bar:
-        for b, a, m in todo:
-            rec = {**run_cell(ctx, b, a, m, note=bar.note), "commit": commit}
-            with open(cells_file, "a", encoding="utf-8") as f:
-                f.write(json.dumps(rec) + "\n")
-            computed += 1
-            bar.update(1, note=_cell_key(b, a, m))
+    _drop_cut_line(cells_file)
+    store = _store(out, commit)
+    runner = executor(scheduler)
+    x64 = bool(jax.config.jax_enable_x64) if runner.remote else None
+    study = Study(name=f"optimise {cfg.name}", fingerprint=fp, tasks=cells(cfg),
+                  compute=functools.partial(compute_cell, cfg, x64=x64), label=lambda c, rec: c.key)
+    summary = run(study, store, runner, quiet=quiet)
     write_report(cfg, out)
-    return {"computed": computed, "cells": len(read_cells(out))}
+    return {"computed": summary.tasks_run, "cells": len(read_cells(out))}
 
 
 # --------------------------------------------------------------------------- report
@@ -610,6 +618,8 @@ def register(sub) -> None:
     p.add_argument("--report-only", action="store_true", help="write the report from the cells in --out, "
                    "computing none")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the cells on a dask.distributed cluster (e.g. tcp://host:8786)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--update-checked-in", action="store_true",
                    help="allow rewriting results that git tracks in the output folder (checked-in studies)")
@@ -629,7 +639,17 @@ def cmd_optimise(args) -> int:
         rows = write_report(cfg, out)
         res = {"computed": 0, "cells": len(read_cells(out))}
     else:
-        res = run_study(cfg, out, restart=args.restart, quiet=args.quiet, argv=getattr(args, "argv", None))
+        from slicejax.study.framework import SchedulerError
+
+        try:
+            res = run_study(cfg, out, restart=args.restart, quiet=args.quiet, argv=getattr(args, "argv", None),
+                            scheduler=getattr(args, "scheduler", None))
+        except SchedulerError as e:
+            raise OneLineError(f"--scheduler {e}") from None
+        except KeyboardInterrupt:
+            print(f"\noptimise: interrupted; {out / CELLS} holds every finished cell — rerun the same command "
+                  "to resume", file=sys.stderr)
+            return 130
         rows = _summary(cfg, read_cells(out))
     if args.json:
         print(json.dumps({**res, "out": str(out), "summary": rows}, default=str))
