@@ -248,6 +248,7 @@ def _numbers(cells: dict) -> dict:
     return {k: {f: v for f, v in c.items() if f not in ("seconds", "commit")} for k, c in cells.items()}
 
 
+@pytest.mark.slow  # the whole quick study twice; the framework test covers Dask in the default suite
 def test_a_dask_cluster_gives_the_in_process_cells(quick, tmp_path):
     """The quick study's cells on a 2-worker dask.distributed LocalCluster equal those
     computed in-process, bit for bit."""
