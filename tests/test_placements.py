@@ -193,7 +193,7 @@ def test_placement_files(tmp_path):
         ("elevations = [0, 30, 80]\na_s = 36\nphi_0 = 18", "phi_0 = 18 must be in [0, a_s/2)"),
         ("elevations = [0, 30, 100]\na_s = 36\ntheta_max = 100", "theta_max = 100 must be in (0, 90)"),
         ("elevations = 3\na_s = 36", "must be a list of degrees"),
-        ("a_s = [", "not a TOML placement file"),
+        ("a_s = [", "invalid TOML"),
     ]
     for text, msg in bad:
         t.write_text(text)

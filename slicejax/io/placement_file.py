@@ -14,11 +14,11 @@ Every problem is refused in one line naming the file (:class:`PlacementFileError
 from __future__ import annotations
 
 import json
-import tomllib
 from pathlib import Path
 
 from slicejax.errors import ConfigError
 from slicejax.io.files import not_utf8
+from slicejax.io.schema import read_toml
 from slicejax.slices import Placement, PlacementError
 
 __all__ = ["PlacementFileError", "load_placement", "placement_from_dict", "parse_elevations", "KEYS"]
@@ -87,14 +87,14 @@ def load_placement(path) -> Placement:
         raise PlacementFileError(f"{path}: is a directory, expected a placement file (TOML or JSON)")
     if not p.is_file():
         raise PlacementFileError(f"{path}: no such file")
+    if p.suffix.lower() != ".json":
+        return placement_from_dict(read_toml(p, "a placement file (TOML or JSON)", PlacementFileError), str(path))
     try:
-        text = p.read_text(encoding="utf-8")
-        d = json.loads(text) if p.suffix.lower() == ".json" else tomllib.loads(text)
+        d = json.loads(p.read_text(encoding="utf-8"))
     except UnicodeDecodeError as e:
         raise PlacementFileError(not_utf8(path, e)) from None
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
-        kind = "JSON" if p.suffix.lower() == ".json" else "TOML"
-        raise PlacementFileError(f"{path}: not a {kind} placement file ({str(e).splitlines()[0]})") from None
+    except json.JSONDecodeError as e:
+        raise PlacementFileError(f"{path}: not a JSON placement file ({str(e).splitlines()[0]})") from None
     except OSError as e:
         raise PlacementFileError(f"{path}: cannot read ({e.strerror or e})") from None
     return placement_from_dict(d, str(path))

@@ -14,12 +14,12 @@ elevation."""
 from __future__ import annotations
 
 import csv
-import tomllib
 from pathlib import Path
 
 from slicejax import data
 from slicejax.errors import ConfigError
 from slicejax.io.files import not_utf8
+from slicejax.io.schema import read_toml
 
 __all__ = ["TableError", "default_table_path", "load_table", "load_rows", "placement_for", "table_placement"]
 
@@ -60,18 +60,21 @@ def load_rows(path=None) -> list[dict]:
         raise TableError(f"{path}: is a directory, expected a placement table (CSV or TOML)")
     if not path.is_file():
         raise TableError(f"{path}: no such file")
-    try:
-        if path.suffix == ".toml":
-            rows = tomllib.loads(path.read_text(encoding="utf-8"))["rows"]
-        else:
+    if path.suffix == ".toml":
+        doc = read_toml(path, "a placement table (CSV or TOML)", TableError)
+        if "rows" not in doc:
+            raise TableError(f"{path}: not a placement table (no rows = [...])")
+        rows = doc["rows"]
+    else:
+        try:
             with open(path, newline="", encoding="utf-8") as f:
                 rows = [r for r in csv.DictReader(f)]
-    except UnicodeDecodeError as e:
-        raise TableError(not_utf8(path, e)) from None
-    except (tomllib.TOMLDecodeError, KeyError, csv.Error) as e:
-        raise TableError(f"{path}: not a placement table ({e.__class__.__name__}: {e})") from None
-    except OSError as e:
-        raise TableError(f"{path}: cannot read ({e.strerror or e})") from None
+        except UnicodeDecodeError as e:
+            raise TableError(not_utf8(path, e)) from None
+        except csv.Error as e:
+            raise TableError(f"{path}: not a placement table ({e.__class__.__name__}: {e})") from None
+        except OSError as e:
+            raise TableError(f"{path}: cannot read ({e.strerror or e})") from None
     if not isinstance(rows, list):
         raise TableError(f"{path}: rows = {rows!r:.60} must be a list of tables {{n_max, e_s, a_s}}")
     out = []
