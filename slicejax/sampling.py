@@ -406,7 +406,7 @@ def step(
     offset, decide = state.offset, state.decide
     if geom.transform.kind != "none":
         # the offset is fixed by the first batch (the intersections) and each value is
-        # transformed once, when absorbed (on a CPU this select evaluates the log only where taken)
+        # transformed once, when absorbed
         offset = lax.cond(state.it == 0,
                           lambda: offset_from(values_in.astype(dtype), pend, geom.transform.rel),
                           lambda: offset)

@@ -45,7 +45,7 @@ def _queries(n=200, seed=0):
 def _acquire(st, brdf, extra=300):
     n = st.n0 + extra
     vals = jax.vmap(brdf)(jnp.deg2rad(jnp.asarray(st.dirs)))
-    s = S.simulate_jit(S.geometry(st), jnp.asarray(S.schedule(n, st.n0)), n, vals)
+    s = S.run_jit(S.Sampler(S.geometry(st), jnp.asarray(S.schedule(n, st.n0)), jnp.asarray(n, jnp.int32)), vals)
     return s.measured
 
 
