@@ -43,7 +43,7 @@ from slicejax.transform import ValueTransform
 
 __all__ = ["elevation_objective", "grid_objective", "interior_from_logits", "logits_from_interior",
            "MaterialBatch", "PlacementObjective", "FREE_VARIABLES", "stack_materials",
-           "mean_log_objective", "minimise_elevations", "minimise_placement", "make_bounds",
+           "minimise_placement", "make_bounds",
            "placement_from_params", "params_from_placement", "weighted_values", "sample_theta_indices",
            "theta_positions"]
 
@@ -181,12 +181,12 @@ def grid_objective(structure: SliceStructure, measured, brdf: BRDF, grid: Grid, 
 
 # --------------------------------------------------------------------------- beyond elevations
 
-#: the placement's continuous variables a :func:`placement_objective` may free
+#: the placement's continuous variables a :class:`PlacementObjective` may free
 FREE_VARIABLES = ("elevations", "phi_0", "theta_max")
 
 
 class _Material(eqx.Module):
-    """One training material's share of a :func:`placement_objective`: its model, its held
+    """One training material's share of a :class:`PlacementObjective`: its model, its held
     selection (``ids``: the measured sample ids, padded with U to a common length so that
     materials stack), its transform's offset and its reference at the query points."""
 
@@ -364,38 +364,6 @@ def logits_from_interior(interior, theta_max: float, min_gap: float = 0.0):
     return lg - lg.mean()
 
 
-def mean_log_objective(objectives, theta_max: float, min_gap: float = 0.0):
-    """``F(u) = mean_m log f_m(interior(u))`` of objectives ``f_m(interior) -> MRE %`` (one per
-    training material): the log makes each material's relative gain count alike."""
-    def F(u, args=None):
-        x = interior_from_logits(u, theta_max, min_gap)
-        return jnp.mean(jnp.stack([jnp.log(f(x)) for f in objectives]))
-
-    return F
-
-
-def minimise_elevations(objectives, x0, theta_max: float, *, min_gap: float = 0.0,
-                        max_steps: int = 20, rtol: float = 1e-4, atol: float = 1e-6,
-                        solver: str = "bfgs"):
-    """Minimise :func:`mean_log_objective` from interior elevations ``x0`` with an Optimistix
-    minimiser ("bfgs" or "nonlinear-cg"), the objectives' selections held fixed.
-
-    Returns ``(interior, steps)``: the solver's last iterate after at most ``max_steps``
-    steps (a step cap is not an error: callers re-evaluate at a fresh selection anyway)."""
-    import optimistix as optx
-
-    F = mean_log_objective(objectives, theta_max, min_gap)
-    u0 = logits_from_interior(jnp.asarray(x0), theta_max, min_gap)
-    if solver == "bfgs":
-        sol = optx.BFGS(rtol=rtol, atol=atol)
-    elif solver == "nonlinear-cg":
-        sol = optx.NonlinearCG(rtol=rtol, atol=atol)
-    else:
-        raise ValueError(f"solver {solver!r}: use 'bfgs' or 'nonlinear-cg'")
-    res = optx.minimise(F, sol, u0, max_steps=max_steps, throw=False)
-    return interior_from_logits(res.value, theta_max, min_gap), int(res.stats["num_steps"])
-
-
 class _Bounds(eqx.Module):
     """The constants of :func:`placement_from_params` (leaves, so a compiled minimiser is
     reused across rounds and cells): theta_max when held, its range when free, min_gap."""
@@ -417,9 +385,7 @@ def placement_from_params(u: dict, bounds: _Bounds) -> dict:
         T = bounds.lo + (bounds.hi - bounds.lo) * jax.nn.sigmoid(u["theta_max"])
         x["theta_max"] = T
     if "elevations" in u:
-        n = u["elevations"].shape[0]
-        d = bounds.min_gap + (T - n * bounds.min_gap) * jax.nn.softmax(u["elevations"])
-        x["elevations"] = jnp.cumsum(d)[:-1]
+        x["elevations"] = interior_from_logits(u["elevations"], T, bounds.min_gap)
     if "phi_0" in u:
         x["phi_0"] = u["phi_0"]
     return x
@@ -430,7 +396,8 @@ def params_from_placement(x: dict, bounds: _Bounds) -> dict:
     u = {}
     T = x.get("theta_max", bounds.theta_max)
     if "theta_max" in x:
-        r = (x["theta_max"] - bounds.lo) / (bounds.hi - bounds.lo)
+        # a theta_max rounded onto a bound would give an infinite logit
+        r = jnp.clip((x["theta_max"] - bounds.lo) / (bounds.hi - bounds.lo), 1e-6, 1 - 1e-6)
         u["theta_max"] = jnp.log(r) - jnp.log1p(-r)
     if "elevations" in x:
         u["elevations"] = logits_from_interior(x["elevations"], T, bounds.min_gap)
@@ -447,9 +414,32 @@ def _weighted_log(u, args):
     return jnp.sum(w * jnp.log(po.batched(x, batch))) / jnp.sum(w)
 
 
-def make_bounds(theta_max: float, min_gap: float = 0.0, theta_range=(70.0, 89.0)) -> _Bounds:
+def make_bounds(theta_max: float, min_gap: float = 0.0, theta_range=(70.0, 89.0),
+                held_elevations=None) -> _Bounds:
+    """The constants of :func:`minimise_placement`: the placement's ``theta_max`` (used when
+    held), the open range ``theta_range`` a free theta_max stays in and the smallest elevation
+    interval ``min_gap``. ``held_elevations``: the placement's elevations when they are held
+    while theta_max is free; the range then starts no lower than the last interior one plus
+    ``min_gap``, so theta_max cannot pass it."""
+    lo, hi = float(theta_range[0]), float(theta_range[1])
+    if held_elevations is not None and len(held_elevations) > 2:
+        lo = max(lo, float(held_elevations[-2]) + float(min_gap))
+        if lo >= hi:
+            raise ValueError(f"theta_max_range = {list(theta_range)}: its upper bound must exceed the last interior "
+                             f"elevation {float(held_elevations[-2]):g} + min_gap {float(min_gap):g}")
     f = jnp.asarray
-    return _Bounds(f(float(theta_max)), f(float(theta_range[0])), f(float(theta_range[1])), f(float(min_gap)))
+    return _Bounds(f(float(theta_max)), f(lo), f(hi), f(float(min_gap)))
+
+
+def _solver(name: str, rtol: float, atol: float):
+    """The Optimistix minimiser named ``name`` ("bfgs" or "nonlinear-cg")."""
+    import optimistix as optx
+
+    if name == "bfgs":
+        return optx.BFGS(rtol=rtol, atol=atol)
+    if name == "nonlinear-cg":
+        return optx.NonlinearCG(rtol=rtol, atol=atol)
+    raise ValueError(f"solver {name!r}: use 'bfgs' or 'nonlinear-cg'")
 
 
 def minimise_placement(po: PlacementObjective, batch: MaterialBatch, weights, bounds: _Bounds, *,
@@ -462,12 +452,7 @@ def minimise_placement(po: PlacementObjective, batch: MaterialBatch, weights, bo
     ``max_steps`` steps."""
     import optimistix as optx
 
-    if solver == "bfgs":
-        sol = optx.BFGS(rtol=rtol, atol=atol)
-    elif solver == "nonlinear-cg":
-        sol = optx.NonlinearCG(rtol=rtol, atol=atol)
-    else:
-        raise ValueError(f"solver {solver!r}: use 'bfgs' or 'nonlinear-cg'")
+    sol = _solver(solver, rtol, atol)
     u0 = params_from_placement(po.x0(), bounds)
     args = (po, batch, jnp.asarray(weights, po.elev0.dtype), bounds)
     res = optx.minimise(_weighted_log, sol, u0, args=args, max_steps=max_steps, throw=False)

@@ -11,7 +11,8 @@ import pytest
 from slicejax import reconstruct as R
 from slicejax import sampling as S
 from slicejax.metrics import mre_percent
-from slicejax.optimise import PlacementObjective, elevation_objective, stack_materials
+from slicejax.optimise import (PlacementObjective, elevation_objective, make_bounds, minimise_placement,
+                               params_from_placement, placement_from_params, stack_materials)
 from slicejax.slices import Placement, build_structure
 
 jax.config.update("jax_enable_x64", True)
@@ -134,3 +135,52 @@ def test_free_names_are_checked():
     st = build_structure(Placement.from_elevations([0, 40, 80], 90))
     with pytest.raises(ValueError, match="free"):
         PlacementObjective(st, _queries(10), free=("e_s",))
+
+
+class _Bowl(eqx.Module):
+    """Stands in for a PlacementObjective: 'materials' (their scales the batch) whose MREs are
+    smallest at ``target`` (the last one at ``other``)."""
+
+    elev0: jnp.ndarray
+    target: jnp.ndarray
+    other: jnp.ndarray
+
+    def x0(self):
+        return {"elevations": self.elev0[1:-1]}
+
+    def batched(self, x, scales):
+        e = x["elevations"]
+        return 5.0 + scales * jnp.stack([jnp.sum((e - self.target) ** 2)] * 2 + [jnp.sum((e - self.other) ** 2)])
+
+
+@pytest.mark.parametrize("solver", ["bfgs", "nonlinear-cg"])
+def test_minimiser_finds_the_optimum_of_a_smooth_objective(solver):
+    """Two weighted 'materials' smallest at the same increasing elevations; a third, weighted
+    0, elsewhere is left out."""
+    target = jnp.array([10.0, 35.0, 62.0])
+    po = _Bowl(jnp.array([0.0, 20.0, 40.0, 60.0, 80.0]), target, jnp.array([30.0, 50.0, 70.0]))
+    scales, w = jnp.array([0.1, 0.3, 1.0]), jnp.array([1.0, 1.0, 0.0])
+    x, steps = minimise_placement(po, scales, w, make_bounds(80.0, 2.0), max_steps=200, solver=solver)
+    np.testing.assert_allclose(np.asarray(x["elevations"]), np.asarray(target), atol=0.05)
+    assert 0 < steps <= 200
+    with pytest.raises(ValueError, match="solver"):
+        minimise_placement(po, scales, w, make_bounds(80.0, 2.0), solver="adam")
+
+
+@pytest.mark.parametrize("top", [70.0, 89.0])
+def test_theta_max_on_a_bound_has_finite_parameters(top):
+    """A theta_max rounded onto its range's bound maps to a finite parameter, back near it."""
+    b = make_bounds(80.0, 2.0, (70.0, 89.0))
+    u = params_from_placement({"theta_max": jnp.asarray(top), "elevations": jnp.array([20.0, 40.0, 60.0])}, b)
+    assert np.isfinite(float(u["theta_max"]))
+    np.testing.assert_allclose(float(placement_from_params(u, b)["theta_max"]), top, atol=1e-4)
+
+
+def test_held_elevations_bound_a_free_theta_max():
+    """theta_max free with the elevations held stays above the last interior one + min_gap."""
+    b = make_bounds(80.0, 2.0, (70.0, 89.0), held_elevations=[0.0, 40.0, 75.0, 80.0])
+    assert float(b.lo) == 77.0 and float(b.hi) == 89.0
+    assert float(placement_from_params({"theta_max": jnp.asarray(-50.0)}, b)["theta_max"]) >= 77.0
+    assert float(make_bounds(80.0, 2.0, (70.0, 89.0), held_elevations=[0.0, 40.0, 64.0, 80.0]).lo) == 70.0
+    with pytest.raises(ValueError, match="theta_max_range"):
+        make_bounds(80.0, 2.0, (70.0, 79.0), held_elevations=[0.0, 40.0, 78.0, 80.0])
