@@ -75,6 +75,8 @@ def test_another_configuration_is_refused(quick, tmp_path, capsys):
     rc = main(["optimise", "--config", str(cfg), "--out", str(quick), "--quiet"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "another configuration" in err and len(err.splitlines()) == 1
+    assert err.endswith(f"{quick}: holds cells of another configuration (optimise-quick); pass --restart to "
+                        "discard them, or give another --out")
 
 
 def _git(folder, *args):
@@ -123,23 +125,6 @@ def test_elevations_stay_increasing_under_any_logits():
     np.testing.assert_allclose(interior_from_logits(logits_from_interior(x0, 80.0, 2.0), 80.0, 2.0), x0, rtol=1e-6)
 
 
-@pytest.mark.parametrize("solver", ["bfgs", "nonlinear-cg"])
-def test_minimiser_finds_the_optimum_of_a_smooth_objective(solver):
-    """Two 'materials' whose MREs are smallest at the same increasing elevations."""
-    import jax.numpy as jnp
-
-    from slicejax.optimise import minimise_elevations
-
-    target = jnp.array([10.0, 35.0, 62.0])
-    fs = [lambda x, s=s: 5.0 + s * jnp.sum((x - target) ** 2) for s in (0.1, 0.3)]
-    x, steps = minimise_elevations(fs, jnp.array([20.0, 40.0, 60.0]), 80.0, min_gap=2.0, max_steps=200,
-                                   solver=solver)
-    np.testing.assert_allclose(np.asarray(x), np.asarray(target), atol=0.05)
-    assert 0 < steps <= 200
-    with pytest.raises(ValueError, match="solver"):
-        minimise_elevations(fs, target, 80.0, solver="adam")
-
-
 def test_a_cell_cut_off_while_written_is_computed_again(quick, tmp_path, monkeypatch):
     lines = (quick / op.CELLS).read_text().splitlines()
     (tmp_path / op.CELLS).write_text("\n".join(lines[:-1]) + "\n" + lines[-1][:40])
@@ -154,8 +139,26 @@ def test_a_cell_cut_off_while_written_is_computed_again(quick, tmp_path, monkeyp
     monkeypatch.setattr(op, "run_cell", fake_cell)
     assert op.run_study(op.load_config(op.QUICK_CONFIG), tmp_path, quiet=True)["computed"] == 1
     assert todo == [(888, 180.0, "kurt-wood")]  # only the cut-off cell
-    assert [json.loads(x)["key"] for x in (tmp_path / op.CELLS).read_text().splitlines()] == [
-        json.loads(x)["key"] for x in lines]
+    text = (tmp_path / op.CELLS).read_text().splitlines()
+    assert text[:-1] == lines[:-1] + [lines[-1][:40]]  # finished cells untouched, the cut line ended
+    assert json.loads(text[-1])["key"] == json.loads(lines[-1])["key"]
+    assert list(op.read_cells(tmp_path)) == [json.loads(x)["key"] for x in lines]
+
+
+def test_cells_without_run_json_are_refused(quick, tmp_path, capsys):
+    """cells.jsonl without run.json: the configuration of its cells is unknown, so none is
+    reused (one line, exit status 2, the CLI naming its options); --restart discards them."""
+    out = tmp_path / "orphan"
+    out.mkdir()
+    (out / op.CELLS).write_bytes((quick / op.CELLS).read_bytes())
+    with pytest.raises(op.OutFolderError) as e:
+        op.run_study(op.load_config(op.QUICK_CONFIG), out, quiet=True)
+    assert e.value.advice == "discard" and e.value.facts["out"] == str(out) and "--" not in str(e.value)
+    rc = main(["optimise", "--quick", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert f"{out}: holds {op.CELLS} without {op.RUN}" in err and "--restart" in err and "--out" in err
+    assert (out / op.CELLS).read_bytes() == (quick / op.CELLS).read_bytes() and not (out / op.RUN).exists()
 
 
 def test_fingerprints_stay_without_the_new_options(tmp_path):

@@ -35,7 +35,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from slicejax.errors import ConfigError, OneLineError
+from slicejax.errors import Advised, ConfigError, OneLineError
+from slicejax.io.files import atomic_path, atomic_write
 
 __all__ = ["OptimiseConfig", "OptCell", "load_config", "cells", "compute_cell", "run_cell", "read_cells", "run_study",
            "write_report", "register", "output_folder", "DEFAULT_CONFIG", "QUICK_CONFIG", "DEFAULT_OUT", "QUICK_OUT"]
@@ -51,6 +52,11 @@ RUN = "run.json"
 
 class OptimiseConfigError(ConfigError):
     """A bad optimise-study configuration (one line)."""
+
+
+class OutFolderError(Advised, OptimiseConfigError):
+    """An output folder whose cells this configuration cannot resume (advice "discard": fact
+    ``out``, the folder, and ``holds``, what it holds); the CLI names its options."""
 
 
 @dataclass(frozen=True)
@@ -137,7 +143,7 @@ class OptimiseConfig:
         return TransformSpec(self.transform, self.transform_rel)
 
 
-# options added after studies were run: omitted from to_dict (the fingerprint) at these defaults
+# options added after studies were run, left out of the fingerprint at their defaults so those studies resume
 _LATER = {"free": ("elevations",), "theta_max_range": (70.0, 89.0), "k_search": ()}
 
 _SECTIONS = {
@@ -358,6 +364,12 @@ def run_cell(ctx: _Context, budget: int, a_s: float, left_out: str, note=lambda 
     w = np.asarray([0.0 if m == left_out else 1.0 for m in cfg.materials])
     rot = "phi_0" in cfg.free
     elev, phi_0, rounds, best, steps = np.asarray(start), 0.0, [], None, 0
+    # held elevations bound a free theta_max from below
+    held = start if "theta_max" in cfg.free and "elevations" not in cfg.free else None
+    if held is not None and start[-2] + cfg.min_gap >= cfg.theta_max_range[1]:
+        rec.update(feasible=False, reason=f"theta_max_range {list(cfg.theta_max_range)} ends below the last interior "
+                   f"elevation {start[-2]:g} + min_gap {cfg.min_gap:g}", seconds=time.perf_counter() - t0)
+        return rec
     try:
         for r in range(cfg.rounds + 1):
             pl = _placement(cfg, elev, a_s, phi_0)
@@ -373,7 +385,7 @@ def run_cell(ctx: _Context, budget: int, a_s: float, left_out: str, note=lambda 
                 best = (F, elev.copy(), mres, phi_0)
             if r == cfg.rounds:
                 break
-            bounds = make_bounds(elev[-1], cfg.min_gap, cfg.theta_max_range)
+            bounds = make_bounds(elev[-1], cfg.min_gap, cfg.theta_max_range, held_elevations=held)
             x, steps = minimise_placement(po, batch, w, bounds, max_steps=cfg.steps, rtol=cfg.rtol, atol=cfg.atol,
                                           solver=cfg.solver)
             x = {k: np.asarray(v, np.float64) for k, v in x.items()}
@@ -451,12 +463,9 @@ def read_cells(out) -> dict[str, dict]:
     return {c["key"]: c for c in read_journal(Path(out) / CELLS, lambda rec: "key" in rec)}
 
 
-def _drop_cut_line(path: Path) -> None:
-    """Remove a record cut off while written (a kill), so every line stays a record."""
-    if path.is_file():
-        text = path.read_text(encoding="utf-8")
-        if text and not text.endswith("\n"):
-            path.write_text(text[: text.rfind("\n") + 1], encoding="utf-8")
+def _refuse(out: Path, holds: str):
+    raise OutFolderError(f"{out}: holds {holds}; discard them or use another output folder", "discard",
+                         out=str(out), holds=holds)
 
 
 def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = False, argv=None,
@@ -474,16 +483,17 @@ def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = 
     fp = cfg.fingerprint()
     if restart:
         cells_file.unlink(missing_ok=True)
-    if cells_file.is_file() and run_file.is_file():
+    if cells_file.is_file():
+        if not run_file.is_file():
+            _refuse(out, f"{CELLS} without {RUN} (the configuration its cells belong to)")
         old = json.loads(run_file.read_text(encoding="utf-8"))
         if old.get("fingerprint") != fp:
-            raise OptimiseConfigError(f"{out}: holds cells of another configuration ({old.get('name')}); "
-                                      "pass --restart to discard them, or give another --out")
+            _refuse(out, f"cells of another configuration ({old.get('name')})")
     commit = git_commit()
-    run_file.write_text(json.dumps({"name": cfg.name, "fingerprint": fp, "config": cfg.to_dict(),
-                                    "command": ["python", "-m", "slicejax.study", *(argv or [])],
-                                    "commit": commit}, indent=1) + "\n", encoding="utf-8")
-    _drop_cut_line(cells_file)
+    with atomic_write(run_file, "w", encoding="utf-8") as f:
+        f.write(json.dumps({"name": cfg.name, "fingerprint": fp, "config": cfg.to_dict(),
+                            "command": ["python", "-m", "slicejax.study", *(argv or [])],
+                            "commit": commit}, indent=1) + "\n")
     store = _store(out, commit)
     runner = executor(scheduler)
     x64 = bool(jax.config.jax_enable_x64) if runner.remote else None
@@ -538,7 +548,7 @@ def write_report(cfg: OptimiseConfig, out) -> list[dict]:
     """table1.csv, results.md, summary.json and the figures from the cells in ``out``."""
     out = Path(out)
     rows = _summary(cfg, read_cells(out))
-    with open(out / "table1.csv", "w", encoding="utf-8", newline="") as f:
+    with atomic_write(out / "table1.csv", "w", encoding="utf-8", newline="") as f:
         rot = any(r["phi_0"] for r in rows)  # the phi_0 column only where a rotation was found
         f.write("n_max,e_s,a_s,elevations" + (",phi_0" if rot else "") + "\n")
         for r in rows:
@@ -565,8 +575,10 @@ def write_report(cfg: OptimiseConfig, out) -> list[dict]:
     for r in rows:
         parts = [f"a_s {a:g}: {_fmt(v['start'])} -> {_fmt(v['opt'])}" for a, v in r["by_a_s"].items()]
         lines.append(f"- n = {r['budget']}: " + "; ".join(parts))
-    (out / "results.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
-    (out / "summary.json").write_text(json.dumps(rows, indent=1, default=str) + "\n", encoding="utf-8")
+    with atomic_write(out / "results.md", "w", encoding="utf-8") as f:
+        f.write("\n".join(lines) + "\n")
+    with atomic_write(out / "summary.json", "w", encoding="utf-8") as f:
+        f.write(json.dumps(rows, indent=1, default=str) + "\n")
     if rows:
         _figures(cfg, rows, out)
     return rows
@@ -583,7 +595,8 @@ def _figures(cfg: OptimiseConfig, rows, out: Path) -> None:
     fig = plotting.mre_curves_figure([("leave-one-out", n, curves)], title=f"mean MRE over {len(cfg.materials)} "
                                      "materials", width=6.4, emphasis="optimised",
                                      colours={"Table 1": METHOD_COLOURS["ref2"], "optimised": METHOD_COLOURS["slices"]})
-    fig.savefig(out / "mre_vs_n.png")
+    with atomic_path(out / "mre_vs_n.png") as tmp:
+        fig.savefig(tmp, format="png")
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(6.4, 3.6), layout="constrained")
@@ -601,7 +614,8 @@ def _figures(cfg: OptimiseConfig, rows, out: Path) -> None:
     ax.set_ylim(-0.6, len(rows) - 0.4)
     ax.set_xlim(0, cfg.theta_max)
     ax.set_title("optimised elevations (dots) and Table 1's (grey ticks)")
-    fig.savefig(out / "elevations.png")
+    with atomic_path(out / "elevations.png") as tmp:
+        fig.savefig(tmp, format="png")
 
 
 # --------------------------------------------------------------------------- command line
@@ -646,6 +660,9 @@ def cmd_optimise(args) -> int:
                             scheduler=getattr(args, "scheduler", None))
         except SchedulerError as e:
             raise OneLineError(f"--scheduler {e}") from None
+        except OutFolderError as e:
+            raise OptimiseConfigError(f"{e.facts['out']}: holds {e.facts['holds']}; pass --restart to discard them, "
+                                      "or give another --out") from None
         except KeyboardInterrupt:
             print(f"\noptimise: interrupted; {out / CELLS} holds every finished cell — rerun the same command "
                   "to resume", file=sys.stderr)
