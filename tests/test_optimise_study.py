@@ -208,6 +208,27 @@ def test_a_cell_with_phi0_theta_max_and_k_free(tmp_path):
     assert len(rec["rounds"]) >= 1 and "phi_0" in rec["rounds"][0]
 
 
+def test_a_free_theta_max_stays_above_held_elevations(tmp_path, monkeypatch):
+    """free = ["theta_max"] alone: the bounds a cell minimises in start above its last
+    interior elevation + min_gap."""
+    p = tmp_path / "top.toml"
+    text = op.QUICK_CONFIG.read_text().replace("min_gap = 2.0", "min_gap = 20.0")
+    p.write_text(text.replace("min_step = 0.5", 'min_step = 0.5\nfree = ["theta_max"]'))
+    cfg = op.load_config(p)
+    from slicejax import optimise
+
+    seen = []
+
+    def fake(po, batch, w, bounds, **kw):
+        seen.append(float(bounds.lo))
+        return {"theta_max": po.elev0[-1]}, 0
+
+    monkeypatch.setattr(optimise, "minimise_placement", fake)
+    rec = op.run_cell(op._Context(cfg), 888, 180.0, "")
+    assert rec["feasible"] and seen
+    assert seen[0] == rec["start_elevations"][-2] + cfg.min_gap > cfg.theta_max_range[0]
+
+
 def test_a_placement_below_the_grids_theta_max_is_scored_by_the_grid_kernel():
     """A free theta_max below the grid's: the score is the grid kernel's, which gives grid
     thetas above theta_max the value at theta_max as the pointwise formula does."""
