@@ -11,8 +11,15 @@ import pytest
 from slicejax import reconstruct as R
 from slicejax import sampling as S
 from slicejax.metrics import mre_percent
-from slicejax.optimise import (PlacementObjective, elevation_objective, make_bounds, minimise_placement,
-                               params_from_placement, placement_from_params, stack_materials)
+from slicejax.optimise import (
+    PlacementObjective,
+    elevation_objective,
+    make_bounds,
+    minimise_placement,
+    params_from_placement,
+    placement_from_params,
+    stack_materials,
+)
 from slicejax.slices import Placement, build_structure
 
 jax.config.update("jax_enable_x64", True)
