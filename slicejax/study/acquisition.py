@@ -25,11 +25,13 @@ from slicejax.study.framework import (
     JournalStore,
     SchedulerError,
     Study,
+    adopt_x64,
     command_line,
     executor,
     file_digest,
     fingerprint,
     git_commit,
+    remote_x64,
     run,
 )
 
@@ -68,8 +70,6 @@ study's tasks come material by material, budget by budget."""
 def compute_rows(table: str, task: AcqTask, x64: bool | None = None) -> list[dict]:
     """The rows of one task (pure in the table and the task; a Dask worker adopts the
     submitting process's ``x64``)."""
-    import jax
-
     from slicejax import pipeline
     from slicejax.io.reference import reference_grid
     from slicejax.io.sources import resolve
@@ -78,8 +78,7 @@ def compute_rows(table: str, task: AcqTask, x64: bool | None = None) -> list[dic
     from slicejax.study.tuning import parse_transform
     from slicejax.transform import TransformSpec
 
-    if x64 is not None and bool(jax.config.jax_enable_x64) != bool(x64):
-        jax.config.update("jax_enable_x64", bool(x64))
+    adopt_x64(x64)
     kind, rel = parse_transform(task.transform)
     spec = TransformSpec(kind, rel if rel is not None else DEFAULT_TRANSFORM_REL)
     if _cache.get("material", (None,))[0] != task.material:
@@ -89,7 +88,7 @@ def compute_rows(table: str, task: AcqTask, x64: bool | None = None) -> list[dic
     _, src, ref = _cache["material"]
     e_s, a_s, _ = placement_for(task.n, table)
     pl = Placement(e_s, a_s, hv=(task.method == "slices"))
-    pkey = (task.material, task.n, task.method)
+    pkey = (task.material, e_s, a_s, task.method)
     if _cache.get("prepared", (None,))[0] != pkey:
         _cache.pop("prepared", None)
         _cache["prepared"] = (pkey, pipeline.prepare_reference(pl, ref))  # once for all interpolations
@@ -125,7 +124,9 @@ def run_study(args) -> int:
     table = args.table or str(PAPER_TABLE)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    fp = fingerprint({"study": "acquisition", "table": file_digest(table)})
+    import jax
+
+    fp = fingerprint({"study": "acquisition", "table": file_digest(table), "x64": bool(jax.config.jax_enable_x64)})
     commit = git_commit()  # the code that computes this run's rows
     store = JournalStore(out / ROWS, lambda rec: rec.get("config") == fp, _row_key,
                          stamp={"config": fp, "commit": commit})
@@ -140,10 +141,8 @@ def run_study(args) -> int:
                          f"{task.transform} {r['interp']}: {r['mre_percent']:.3f} % ({time.perf_counter() - t0:.0f} s)"
                          for r in rows)
 
-    import jax
-
     runner = executor(getattr(args, "scheduler", None))
-    x64 = bool(jax.config.jax_enable_x64) if runner.remote else None
+    x64 = remote_x64(runner)
     study = Study(name="acquisition", fingerprint=fp, tasks=tasks,
                   compute=functools.partial(compute_rows, table, x64=x64),
                   cells=lambda t: len(t.interps), line=lines, unit="rows",

@@ -34,7 +34,7 @@ from slicejax.errors import ConfigError, OneLineError
 
 __all__ = ["Study", "Store", "JournalStore", "Executor", "LocalExecutor", "DaskExecutor", "executor",
            "SchedulerError", "StudyProgress", "RunSummary", "run", "fingerprint", "git_commit", "cpu_name",
-           "runtime_attrs", "command_line", "file_digest", "add_commit"]
+           "runtime_attrs", "command_line", "file_digest", "add_commit", "adopt_x64", "remote_x64"]
 
 ROOT = Path(slicejax.__file__).resolve().parents[1]
 
@@ -83,6 +83,23 @@ def runtime_attrs() -> dict:
             "x64": bool(jax.config.jax_enable_x64), "git_commit": git_commit(),
             "backend": jax.default_backend(),
             "device": cpu_name() if dev.platform == "cpu" else str(dev.device_kind)}
+
+
+def adopt_x64(x64: bool | None) -> None:
+    """Take the submitting process's float64 setting (a fresh Dask worker computes in the same
+    precision as the study's process); None keeps this process's."""
+    import jax
+
+    if x64 is not None and bool(jax.config.jax_enable_x64) != bool(x64):
+        jax.config.update("jax_enable_x64", bool(x64))
+
+
+def remote_x64(runner) -> bool | None:
+    """What :func:`adopt_x64` is given on the workers: this process's setting for a remote
+    executor, None in-process."""
+    import jax
+
+    return bool(jax.config.jax_enable_x64) if runner.remote else None
 
 
 def add_commit(previous: str | None, commit: str) -> str | None:

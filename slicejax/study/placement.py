@@ -55,7 +55,9 @@ from slicejax.study.framework import (
     Study,
     StudyProgress,
     add_commit,
+    adopt_x64,
     executor,
+    remote_x64,
     run,
     runtime_attrs,
 )
@@ -642,11 +644,8 @@ def run_task(cfg_json: str, task: Task, x64: bool | None = None) -> TaskResult:
         x64: the float64 setting of the submitting process (a fresh Dask worker process
             adopts it so both compute in the same precision); None keeps this process's.
     """
-    import jax
-
     with _lock:
-        if x64 is not None and bool(jax.config.jax_enable_x64) != bool(x64):
-            jax.config.update("jax_enable_x64", bool(x64))
+        adopt_x64(x64)
         return _run_task(cfg_json, task)
 
 
@@ -1033,15 +1032,13 @@ def run_study(cfg: StudyConfig, out, scheduler=None, restart: bool = False, quie
             precision (one line naming the first difference).
         SchedulerError: dask.distributed is missing or the scheduler cannot be reached.
     """
-    import jax
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n0 = placement_n0(cfg)
     runner = executor(scheduler)
     store = PlacementStore(cfg, out, n0, restart=restart, quiet=quiet)
     res, path = store.res, store.path
-    st = study(cfg, n0, x64=bool(jax.config.jax_enable_x64) if runner.remote else None)
+    st = study(cfg, n0, x64=remote_x64(runner))
     M = len(cfg.materials)
     total = M * int((~res.skipped).sum())
     todo = [t for t in st.tasks if not store.done(t)]
