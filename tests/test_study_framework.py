@@ -41,7 +41,7 @@ def test_journal_store_resumes_and_computes_only_what_is_missing(tmp_path):
     path = tmp_path / "toy.jsonl"
     st = _study()
     first = fw.run(st, _store(path, st), quiet=True, stop_after=2)
-    assert (first.tasks_run, first.tasks_left) == (2, 2)
+    assert (first.tasks_run, first.tasks_left) == (2, 6)  # left before the stop_after cut
     with open(path, "a") as f:  # a kill in the middle of a line, and a record of another configuration
         f.write(json.dumps({"i": 5, "sq": 0, "config": "other"}) + "\n" + '{"i": 4, "sq"')
     seen = []
@@ -63,6 +63,73 @@ def test_dask_executor_gives_the_in_process_results(tmp_path):
         s = fw.run(st, remote, fw.executor(client), quiet=True)
     assert s.tasks_run == 5
     assert sorted(map(json.dumps, local.records)) == sorted(map(json.dumps, remote.records))
+
+
+class _FailingStore:
+    def __init__(self):
+        self.closed = False
+
+    def done(self, task):
+        return False
+
+    def begin(self, todo):
+        pass
+
+    def put(self, task, result):
+        raise OSError("disk full")
+
+    def close(self):
+        self.closed = True
+
+
+class _Tracking:
+    remote = False
+
+    def __init__(self):
+        self.closed = False
+
+    def map(self, fn, tasks):
+        try:
+            for t in tasks:
+                yield t, fn(t)
+        finally:
+            self.closed = True
+
+
+def test_run_closes_the_executor_and_the_store_when_a_put_fails():
+    store, runner = _FailingStore(), _Tracking()
+    with pytest.raises(OSError, match="disk full"):
+        fw.run(_study(3), store, runner, quiet=True)
+    assert store.closed and runner.closed
+
+
+def _busy(t: Sq) -> dict:
+    x = 0
+    for k in range(200_000):
+        x += k
+    return {"i": t.i, "sq": t.i * t.i}
+
+
+def _fail_on_1(t: Sq) -> dict:
+    if t.i == 1:
+        raise ValueError("task 1 failed")
+    return square(t)
+
+
+def test_dask_executor_counts_worker_cpu_and_cancels_on_failure(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    st = _study(3)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        busy = fw.Study(name="toy", fingerprint=st.fingerprint, tasks=st.tasks, compute=_busy)
+        s = fw.run(busy, _store(tmp_path / "a.jsonl", st), fw.executor(client), quiet=True)
+        assert s.tasks_run == 3 and s.cpu_seconds > 0  # dict results carry no cpu_seconds of their own
+        bad = fw.Study(name="toy", fingerprint=st.fingerprint, tasks=[Sq(i) for i in range(8)], compute=_fail_on_1)
+        store = _store(tmp_path / "b.jsonl", bad)
+        with pytest.raises(ValueError, match="task 1 failed"):
+            fw.run(bad, store, fw.executor(client), quiet=True)
+        assert store._journal is None  # closed
+        assert not [f for f in client.futures.values() if f.status == "pending"]  # the rest cancelled
 
 
 def test_stores_name_the_bad_file(tmp_path):

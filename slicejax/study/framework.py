@@ -225,7 +225,8 @@ class JournalStore:
 
 
 class Executor(Protocol):
-    """Computes tasks; yields ``(task, result)`` as each finishes (any order)."""
+    """Computes tasks; yields ``(task, result)`` as each finishes (any order). A remote one
+    sums its workers' CPU seconds of the tasks yielded in ``cpu_seconds``."""
 
     remote: bool
 
@@ -261,6 +262,7 @@ class DaskExecutor:
             raise SchedulerError("running on a scheduler needs dask.distributed: "
                                  "pip install 'slicejax[cluster]'") from None
         self.scheduler = scheduler
+        self.cpu_seconds = 0.0
 
     def map(self, fn: Callable, tasks: Sequence) -> Iterator[tuple[Any, Any]]:
         from distributed import Client, as_completed
@@ -270,14 +272,28 @@ class DaskExecutor:
             client = Client(self.scheduler, timeout="30s") if own else self.scheduler
         except (OSError, TimeoutError, ValueError) as e:
             raise SchedulerError(f"{self.scheduler}: cannot connect ({e})") from None
+        futs: dict = {}
         try:
-            futs = {client.submit(fn, t, pure=False, priority=-i): t for i, t in enumerate(tasks)}
+            self.cpu_seconds = 0.0
+            futs = {client.submit(_timed, fn, t, pure=False, priority=-i): t for i, t in enumerate(tasks)}
             for fut in as_completed(list(futs)):
-                yield futs[fut], fut.result()
+                result, cpu = fut.result()
+                self.cpu_seconds += cpu
+                yield futs[fut], result
                 fut.release()
         finally:
+            left = [f for f in futs if not f.done()]
+            if left:  # a failed task or a closed generator: stop what still runs
+                client.cancel(left)
             if own:
                 client.close()
+
+
+def _timed(fn: Callable, task) -> tuple[Any, float]:
+    """``fn(task)`` and the worker process's CPU seconds it took."""
+    c0 = time.process_time()
+    result = fn(task)
+    return result, time.process_time() - c0
 
 
 def executor(scheduler=None) -> Executor:
@@ -325,8 +341,9 @@ class StudyProgress:
 
 @dataclass
 class RunSummary:
-    """What :func:`run` did: tasks run of those left, wall seconds, and CPU seconds (this
-    process's, or with a remote executor the results' own ``cpu_seconds`` summed)."""
+    """What :func:`run` did: tasks run, tasks left before the run (``stop_after`` not
+    counted), wall seconds, and CPU seconds (this process's, or with a remote executor its
+    workers' for the tasks run)."""
 
     tasks_run: int
     tasks_left: int
@@ -351,24 +368,32 @@ def run(study: Study, store: Store, runner: Executor | None = None, *, quiet: bo
     """
     runner = runner or LocalExecutor()
     todo = [t for t in study.tasks if not store.done(t)]
+    n_left = len(todo)
     if stop_after is not None:
         todo = todo[:stop_after]
-    if begin:
-        store.begin(todo)
-    prog = progress or StudyProgress(study, store.done, quiet or not todo)
-    t0, c0 = time.perf_counter(), time.process_time()
-    n_run, worker_cpu = 0, 0.0
+    prog = None
+    results = None
     try:
-        for task, result in runner.map(study.compute, todo):
+        if begin:
+            store.begin(todo)
+        prog = progress or StudyProgress(study, store.done, quiet or not todo)
+        t0, c0 = time.perf_counter(), time.process_time()
+        n_run = 0
+        results = runner.map(study.compute, todo)
+        for task, result in results:
             store.put(task, result)
             n_run += 1
-            worker_cpu += float(getattr(result, "cpu_seconds", 0.0) or 0.0)
             prog.update(task, result)
             if on_result is not None:
                 on_result(task, result)
     finally:
-        prog.close()
+        if results is not None and hasattr(results, "close"):
+            results.close()  # a generator's finally (a Dask client, its futures) runs now, not at GC
+        if prog is not None:
+            prog.close()
+        elif progress is not None:
+            progress.close()
         store.close()
-    cpu = worker_cpu if runner.remote else time.process_time() - c0
-    return RunSummary(n_run, len(todo), time.perf_counter() - t0, cpu)
+    cpu = runner.cpu_seconds if runner.remote else time.process_time() - c0
+    return RunSummary(n_run, n_left, time.perf_counter() - t0, cpu)
 
