@@ -47,6 +47,8 @@ def test_default_config_loads():
     (TWO.replace('"kurt-red-velvet", ', '"no-such", '), "'no-such' is not in the library"),
     (TWO.replace("reference_n = 561", "reference_n = 560"), "reference_n = 560"),
     (TWO.replace("theta_step = 10.0", "theta_step = 7.0"), "theta_step = 7"),
+    (TWO + "\n[slices]\nk = 0\n", "[slices] k = 0.0 must be in (0, 1]"),
+    (TWO + "\n[slices]\np1 = 0\np2 = 0\n", "[slices] p1 + p2 = 0 must be in 1..100"),
 ])
 def test_bad_config_one_line_exit_2(tmp_path, capsys, text, msg):
     rc = main(["compare", "--config", str(_write(tmp_path, text)), "--out", str(tmp_path / "o")])

@@ -252,14 +252,21 @@ def load_config(path: str | os.PathLike) -> CompareConfig:
     rs = number("[render] scheme", rd.get("scheme", table[0]), integer=True)
     if rs not in set(curve) | set(table):
         bad(f"[render] scheme = {rs} must be one of the budgets' schemes")
+    algorithm = {"k": number("[slices] k", s.get("k", 0.9), lo=0, hi=1),
+                 "p1": number("[slices] p1", s.get("p1", 5), lo=0, integer=True),
+                 "p2": number("[slices] p2", s.get("p2", 5), lo=0, integer=True)}
+    from slicejax import pipeline
+
+    try:
+        pipeline.check_algorithm(algorithm["k"], algorithm["p1"], algorithm["p2"])
+    except pipeline.AlgorithmError as e:
+        bad(f"[slices] {e}")
     return CompareConfig(
         name=str(raw.get("name", p.stem)), materials=tuple(names), bsdf=tuple(files), table_schemes=table,
         curve_schemes=curve, reference_n=ref_n, methods=methods,
         placement_table=str(resolve_path(s["table"])) if s.get("table") else None, interp=interp,
         transform=transform, transform_rel=t_rel, tuning=tuning,
-        algorithm={"k": number("[slices] k", s.get("k", 0.9), lo=0, hi=1),
-                   "p1": number("[slices] p1", s.get("p1", 5), lo=0, integer=True),
-                   "p2": number("[slices] p2", s.get("p2", 5), lo=0, integer=True)},
+        algorithm=algorithm,
         rbf=r, theta_step=steps[0], phi_step=steps[1], render_materials=rmats, render_scheme=rs,
         render_size=number("[render] size", rd.get("size", 128), lo=1, integer=True))
 
