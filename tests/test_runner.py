@@ -108,6 +108,18 @@ def test_profile_validation(tmp_path):
         profile_from_dict(d)
 
 
+def test_profile_file_errors_are_one_line(tmp_path):
+    from slicejax.io.device_profile import ProfileError
+
+    with pytest.raises(ProfileError, match="none.toml: no such file"):
+        load_profile(tmp_path / "none.toml")
+    with pytest.raises(ProfileError, match="is a directory, expected a device profile TOML file"):
+        load_profile(tmp_path)
+    (tmp_path / "bad.toml").write_bytes(b"name = \"x\"\n[speed\n")
+    with pytest.raises(ProfileError, match="bad.toml: invalid TOML"):
+        load_profile(tmp_path / "bad.toml")
+
+
 # --------------------------------------------------------------------------- ordering
 
 

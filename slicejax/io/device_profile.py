@@ -13,7 +13,6 @@ model that prices a profile's moves is :mod:`slicejax.runner.profile`.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -187,11 +186,8 @@ def profile_from_dict(d, where: str = "device profile") -> DeviceProfile:
 def load_profile(path=None) -> DeviceProfile:
     """Read a device profile TOML (default: the shipped generic 4-axis profile)."""
     p = Path(path) if path else DEFAULT_PROFILE
-    if not p.is_file():
+    if not p.exists():
         raise ProfileError(f"{p}: no such file")
-    try:
-        d = tomllib.loads(p.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ProfileError(f"{p}: not a TOML file ({' '.join(str(e).split())})") from None
+    d = schema.read_toml(p, "a device profile TOML file", error=ProfileError)
     prof = profile_from_dict(d, str(p))
     return DeviceProfile(**{**prof.__dict__, "path": str(p)})
