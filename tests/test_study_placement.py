@@ -263,6 +263,15 @@ def test_resume_with_other_config_is_one_line_error(tiny_cfg, baseline, tmp_path
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1
     assert "different configuration" in err and "evaluation.seed" in err
+    assert err.endswith("; use --restart to discard it, or another --out")  # worded by the command
+
+
+def test_store_mismatch_is_advised():
+    from slicejax.errors import Advised
+
+    e = pl.StoreMismatch("results.h5 was computed with jax_enable_x64=False", "precision")
+    assert isinstance(e, Advised) and isinstance(e, pl.StudyConfigError) and e.advice == "precision"
+    assert "--" not in str(e)  # the library names no option; the command adds how to go on
 
 
 def test_dask_matches_in_process(tiny_cfg, baseline, tmp_path):

@@ -77,7 +77,7 @@ def read_placement(path, error: type[Exception] = FormatError) -> tuple[str, Pla
     if path.is_dir():
         path = path / PLACEMENT_RESULTS
     if not path.is_file():
-        raise error(f"{path}: no such file (run `python -m slicejax.study placement` first)")
+        raise error(f"{path}: no such file")
     try:
         with h5py.File(path, "r") as f:
             config_json = f.attrs["config"]

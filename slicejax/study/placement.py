@@ -46,7 +46,7 @@ import numpy as np
 
 import slicejax
 from slicejax.defaults import DEFAULT_TRANSFORM_REL
-from slicejax.errors import ConfigError, OneLineError
+from slicejax.errors import Advised, ConfigError, OneLineError
 from slicejax.grid import subset_points
 from slicejax.io import schema
 from slicejax.io.study_store import PLACEMENT_RESULTS
@@ -921,13 +921,9 @@ def _task_weight(cfg: StudyConfig, t: Task, n0) -> float:
     return len(t.im) * len(t.ib) * (float(n0[t.ia, t.ie]) + 2000.0)
 
 
-class StoreMismatch(StudyConfigError):
-    """An existing results.h5 belongs to another study: ``what`` is "configuration" or
+class StoreMismatch(Advised, StudyConfigError):
+    """An existing results.h5 belongs to another study: ``advice`` is "configuration" or
     "precision" (the CLI says how to go on)."""
-
-    def __init__(self, message: str, what: str):
-        super().__init__(message)
-        self.what = what
 
 
 class PlacementStore:

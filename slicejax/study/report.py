@@ -311,6 +311,11 @@ def partial_state(res) -> str | None:
             f"{upto}, those whose every cell is done. Resume with the same command.")
 
 
+_MISMATCH_ADVICE = {"configuration": "use --restart to discard it, or another --out",
+                    "precision": "use the same precision or --restart"}
+"""How the placement command goes on from each :class:`StoreMismatch` (its ``advice``)."""
+
+
 def cmd_placement(args) -> int:
     from slicejax.study import placement as pl
 
@@ -340,9 +345,7 @@ def cmd_placement(args) -> int:
             summary = pl.run_study(cfg, out, scheduler=args.scheduler, restart=args.restart,
                                    quiet=args.quiet)
         except pl.StoreMismatch as e:
-            remedy = ("use --restart to discard it, or another --out" if e.what == "configuration"
-                      else "use the same precision or --restart")
-            raise pl.StudyConfigError(f"{e}; {remedy}") from None
+            raise pl.StudyConfigError(f"{e}; {_MISMATCH_ADVICE[e.advice]}") from None
         except pl.SchedulerError as e:
             raise pl.StudyConfigError(f"--scheduler {e}") from None
         except KeyboardInterrupt:
@@ -386,6 +389,9 @@ def _print_summary(s: dict, out: Path) -> None:
 
 def cmd_stability(args) -> int:
     src = Path(getattr(args, "from_dir"))
+    if not (src / pl.RESULTS if src.is_dir() else src).is_file():
+        raise pl.StudyConfigError(f"{src / pl.RESULTS if src.is_dir() else src}: no such file (run "
+                                  "`python -m slicejax.study placement` first)")
     res = pl.read_results(src)
     state = partial_state(res)
     if state is not None:
