@@ -42,6 +42,7 @@ import slicejax
 from slicejax.defaults import DEFAULT_INTERP, DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL
 from slicejax.errors import ConfigError
 from slicejax.io import schema
+from slicejax.io.files import atomic_path, atomic_write
 from slicejax.study.framework import JournalStore, Study, file_digest, fingerprint, git_commit, run
 
 __all__ = ["CompareConfig", "CompareConfigError", "load_config", "run_compare", "summarize", "cmd_compare",
@@ -526,8 +527,10 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[l
 
 def _save_render(out: Path, name: str, rendered) -> None:
     fig, scores = rendered
-    fig.savefig(out / f"fig10_{name}.png", dpi=fig.dpi)
-    (out / f"fig10_{name}.json").write_text(json.dumps(scores, indent=1))
+    with atomic_path(out / f"fig10_{name}.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=fig.dpi)
+    with atomic_write(out / f"fig10_{name}.json", "w") as f:
+        f.write(json.dumps(scores, indent=1))
 
 
 def render_only(cfg: CompareConfig, out: Path) -> None:
@@ -706,7 +709,7 @@ def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str
     cols = ["material", "kind", "method", "scheme", "n", "mre_percent", "log_rmse", "left_out", "seconds", "e_s",
             "a_s", "n0", "setting", "commit"]
     commits = sorted({c.get("commit", "unknown") for c in cells})
-    with open(out / "results.csv", "w", newline="") as f:
+    with atomic_write(out / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, cols, extrasaction="ignore")
         w.writeheader()
         for c in sorted(cells, key=lambda c: (c["material"], c["method"], c["n"])):
@@ -717,7 +720,7 @@ def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str
     order = [m for m in ("barycentric", "rbf", "ref2", "slices") if m in cfg.methods]
     md = ["| samples | material | " + " | ".join(LABELS[m] for m in order) + " |",
           "|---|---|" + "---|" * len(order)]
-    with open(out / "table2.csv", "w", newline="") as f:
+    with atomic_write(out / "table2.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["n", "material"] + order)
         for k in cfg.table_schemes:
@@ -727,21 +730,24 @@ def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str
                 lr = [lrm.get((m, meth, k), math.nan) for meth in order]
                 md.append(f"| {_n_of(k):,} | {m} | " + " | ".join(f"{x:.2f}% / {y:.4f}" for x, y in zip(v, lr))
                           + " |")
-    (out / "table2.md").write_text(
-        f"# Table 2: MRE / log-RMSE of the compared methods (study `{cfg.name}`)\n\n" + "\n".join(md) + "\n\n"
-        f"Grid: theta step {cfg.theta_step:g} deg, phi step {cfg.phi_step:g} deg, theta <= 80 deg.\n"
-        "Each cell: the paper's MRE, then the log-RMSE (slicejax.metrics).\n"
-        + ("Settings of slices, Ref. [2] and RBF: chosen per material on the other fold of its kind "
-           "(tuning.json).\n" if choice else f"Slices and Ref. [2]: interpolation along slices `{cfg.interp}`, "
-           f"transform `{cfg.transform}`.\n") +
-        f"Command: `{command}` at commit `{', '.join(commits)}` (each cell's commit: `results.csv`).\n")
+    with atomic_write(out / "table2.md", "w") as f:
+        f.write(
+            f"# Table 2: MRE / log-RMSE of the compared methods (study `{cfg.name}`)\n\n" + "\n".join(md) + "\n\n"
+            f"Grid: theta step {cfg.theta_step:g} deg, phi step {cfg.phi_step:g} deg, theta <= 80 deg.\n"
+            "Each cell: the paper's MRE, then the log-RMSE (slicejax.metrics).\n"
+            + ("Settings of slices, Ref. [2] and RBF: chosen per material on the other fold of its kind "
+               "(tuning.json).\n" if choice else f"Slices and Ref. [2]: interpolation along slices `{cfg.interp}`, "
+               f"transform `{cfg.transform}`.\n") +
+            f"Command: `{command}` at commit `{', '.join(commits)}` (each cell's commit: `results.csv`).\n")
 
     # Figs. 8 and 9, drawn by slicejax.plotting
     from slicejax.study import figures
 
     curve_n = sorted({_n_of(k) for k in cfg.schemes})
-    figures.fig8(cells, mats, order, LABELS, curve_n).savefig(out / "fig8.png")
-    figures.fig9(cells, mats, order, LABELS, [_n_of(k) for k in cfg.table_schemes]).savefig(out / "fig9.png")
+    with atomic_path(out / "fig8.png") as tmp:
+        figures.fig8(cells, mats, order, LABELS, curve_n).savefig(tmp, format="png")
+    with atomic_path(out / "fig9.png") as tmp:
+        figures.fig9(cells, mats, order, LABELS, [_n_of(k) for k in cfg.table_schemes]).savefig(tmp, format="png")
 
     summary = {"study": cfg.name, "command": command, "commit": ", ".join(commits),
                "slicejax_version": slicejax.__version__, "config": asdict(cfg), **summarize(cfg, cells)}
@@ -756,10 +762,13 @@ def write_outputs(cfg: CompareConfig, cells: list[dict], out: Path, command: str
         summary["tuning"] = {kd: {str(f): {"test": v["test"], **{m: {"setting": c["setting"], "score": c["score"]}
                                                                for m, c in v.items() if m != "test"}}
                                   for f, v in fs.items()} for kd, fs in choice.items()}
-        (out / "tuning.json").write_text(json.dumps({"command": command, "commit": ", ".join(commits),
-                                                     "tuning": cfg.tuning, "choice": choice}, indent=1))
-        (out / "fair.md").write_text(_fair_md(cfg, summary, command, commits))
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+        with atomic_write(out / "tuning.json", "w") as f:
+            f.write(json.dumps({"command": command, "commit": ", ".join(commits), "tuning": cfg.tuning,
+                                "choice": choice}, indent=1))
+        with atomic_write(out / "fair.md", "w") as f:
+            f.write(_fair_md(cfg, summary, command, commits))
+    with atomic_write(out / "summary.json", "w") as f:
+        f.write(json.dumps(summary, indent=1))
     return summary
 
 

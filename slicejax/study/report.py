@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slicejax.io.files import atomic_path, atomic_write
 from slicejax.study import placement as pl
 from slicejax.study import tables as tb
 from slicejax.study.framework import command_line, git_commit
@@ -185,7 +186,8 @@ def write_cost(out: Path, res, command: str, commit: str, target_path=pl.DEFAULT
                           "(not measured by a subset run) to the figure above.", ""]
             if "per_point_seconds" in ex:
                 lines += [f"<!-- per_point_seconds = {ex['per_point_seconds']!r} -->", ""]
-    (Path(out) / "cost.md").write_text("\n".join(lines) + "\n")
+    with atomic_write(Path(out) / "cost.md", "w") as f:
+        f.write("\n".join(lines) + "\n")
     return m
 
 
@@ -227,7 +229,8 @@ def write_reports(res, out, command: str, extrapolate_to=pl.DEFAULT_CONFIG, meas
     summ = tb.write_paper_comparison(out, comp, cfg, command, commit, str(PAPER_TABLE.relative_to(pl.ROOT)))
     for which in ("a", "b"):
         fig = figures.fig6(res, which)
-        fig.savefig(out / f"fig6{which}.png")
+        with atomic_path(out / f"fig6{which}.png") as tmp:
+            fig.savefig(tmp, format="png")
         fig.clf()
     cost = write_cost(out, full, command, commit, extrapolate_to, measure=measure)
     if state is not None:
@@ -248,7 +251,8 @@ def _insert_state(path: Path, state: str) -> None:
     lines = path.read_text().split("\n")
     i = next((k for k, ln in enumerate(lines) if ln.startswith("Produced by")), 0)
     lines[i + 1:i + 1] = ["", state]
-    path.write_text("\n".join(lines))
+    with atomic_write(path, "w") as f:
+        f.write("\n".join(lines))
 
 
 def write_stability(res, out, command: str) -> dict:
@@ -263,7 +267,8 @@ def write_stability(res, out, command: str) -> dict:
     opt = tb.optimum(res.err)
     loo = tb.leave_one_out(res.err)
     fig = figures.fig17(res, opt, loo)
-    fig.savefig(out / "fig17.png")
+    with atomic_path(out / "fig17.png") as tmp:
+        fig.savefig(tmp, format="png")
     fig.clf()
     pidx = tb.paper_indices(cfg.a_s, cfg.e_s, cfg.budgets, load_table(PAPER_TABLE))
     rows = tb.table3(res.err, opt, loo, cfg.materials, pidx)

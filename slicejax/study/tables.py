@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from slicejax.io.files import atomic_write
+
 __all__ = [
     "Optimum",
     "optimum",
@@ -150,7 +152,7 @@ def write_table1(out: Path, rows: list[dict], cfg, command: str, commit: str) ->
     """table1.csv (``n_max,e_s,a_s``, read by ``slicejax plan/simulate --table``) and
     table1.md in the paper's form."""
     out = Path(out)
-    with open(out / "table1.csv", "w", newline="") as f:
+    with atomic_write(out / "table1.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["n_max", "e_s", "a_s"])
         for r in rows:
@@ -168,7 +170,8 @@ def write_table1(out: Path, rows: list[dict], cfg, command: str, commit: str) ->
         bs = r["budgets"]
         span = f"{bs[0]:,}" if len(bs) == 1 else f"{bs[0]:,} – {bs[-1]:,} ({len(bs)})"
         lines.append(f"| {_fmt_n(r['n_max'])} | {r['e_s']:g}° | {r['a_s']:g}° | {span} |")
-    (out / "table1.md").write_text("\n".join(lines) + "\n")
+    with atomic_write(out / "table1.md", "w") as f:
+        f.write("\n".join(lines) + "\n")
 
 
 def _index(values, x) -> int:
@@ -218,7 +221,7 @@ def write_paper_comparison(out: Path, comp: list[dict], cfg, command: str, commi
     out = Path(out)
     keys = ["n", "study_e_s", "study_a_s", "paper_e_s", "paper_a_s", "agree", "study_mre",
             "paper_mre", "ratio"]
-    with open(out / "paper_comparison.csv", "w", newline="") as f:
+    with atomic_write(out / "paper_comparison.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(keys)
         for r in comp:
@@ -261,7 +264,8 @@ def write_paper_comparison(out: Path, comp: list[dict], cfg, command: str, commi
         sm = f"{r['study_mre']:.2f}" if math.isfinite(r["study_mre"]) else "—"
         lines.append(f"| {r['n']:,} | {st} | {r['paper_e_s']:g}°/{r['paper_a_s']:g}° | "
                      f"{'yes' if r['agree'] else 'no'} | {sm} | {pm} | {pen} |")
-    (out / "paper_comparison.md").write_text("\n".join(lines) + "\n")
+    with atomic_write(out / "paper_comparison.md", "w") as f:
+        f.write("\n".join(lines) + "\n")
     return summary
 
 
@@ -317,7 +321,7 @@ def write_table3(out: Path, rows: list[dict], cfg, command: str, commit: str) ->
     """table3.csv/.md; returns the means."""
     out = Path(out)
     keys = ["material", "mean", "max", "loo_mean", "loo_max", "paper_mean"]
-    with open(out / "table3.csv", "w", newline="") as f:
+    with atomic_write(out / "table3.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(keys)
         for r in rows:
@@ -354,7 +358,8 @@ def write_table3(out: Path, rows: list[dict], cfg, command: str, commit: str) ->
                      f"{x(r['loo_max'])} | {x(r['paper_mean'])} |")
     lines.append(f"| **mean** | **{x(means['mean'])}** | {x(means['max'])} | {x(means['loo_mean'])} | "
                  f"{x(means['loo_max'])} | {x(means['paper_mean'])} |")
-    (out / "table3.md").write_text("\n".join(lines) + "\n")
+    with atomic_write(out / "table3.md", "w") as f:
+        f.write("\n".join(lines) + "\n")
     return means
 
 
