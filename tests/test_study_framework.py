@@ -178,3 +178,20 @@ def test_acquisition_resumes_from_its_journal(tmp_path, monkeypatch, capsys):
     assert len(rows) == 16 and rows[0]["transform"] == "none" and rows[2]["transform"] == "log:1e-4"
     md = (tmp_path / "cut" / "results.md").read_text()
     assert "## n = 4035" in md and "| kurt-red-velvet |" in md
+
+
+@pytest.mark.parametrize("raised, rc, line", [
+    (fw.SchedulerError("tcp://nowhere:8786: cannot connect (timed out)"), 2,
+     "slicejax.study acquisition: error: --scheduler tcp://nowhere:8786: cannot connect (timed out)"),
+    (KeyboardInterrupt(), 130, "acquisition: interrupted; {out}/rows.jsonl holds every finished row — rerun the "
+     "same command to resume"),
+])
+def test_study_cli_reports_scheduler_errors_and_interrupts(tmp_path, monkeypatch, capsys, raised, rc, line):
+    def fail(table, task, x64=None):
+        raise raised
+
+    monkeypatch.setattr(acquisition, "compute_rows", fail)
+    out = tmp_path / "o"
+    assert main(["acquisition", "--materials", "kurt-red-velvet", "--n", "2211", "--methods", "slices",
+                 "--transforms", "none", "--out", str(out)]) == rc
+    assert capsys.readouterr().err.strip().splitlines()[-1] == line.format(out=out)  # after the progress line

@@ -154,10 +154,9 @@ def _check_args(args) -> None:
         if msg:
             raise _ArgError(msg)
     if getattr(args, "scheduler", None):
-        try:
-            import distributed  # noqa: F401
-        except ImportError:
-            raise _ArgError("--scheduler needs dask.distributed: pip install 'slicejax[cluster]'") from None
+        from slicejax.study.framework import executor
+
+        executor(args.scheduler)  # dask.distributed is there (connecting waits for the study)
     if args.command in ("bench", "acquisition"):
         ns = args.n if isinstance(args.n, list) else [args.n]
         for n in ns:
@@ -211,11 +210,34 @@ def main(argv: list[str] | None = None) -> int:
         ap.print_help(sys.stderr)
         return 2
     from slicejax.cli import _setup_jax, _user_errors, error_line
+    from slicejax.study.framework import SchedulerError
 
     try:
         _check_args(args)
         _setup_jax()
         return int(args.func(args) or 0)
+    except SchedulerError as e:
+        print(error_line(f"slicejax.study {args.command}", f"--scheduler {e}"), file=sys.stderr)
+        return 2
     except (_ArgError, *_user_errors()) as e:
         print(error_line(f"slicejax.study {args.command}", e), file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\n{_interrupted(args)}", file=sys.stderr)
+        return 130
+
+
+def _interrupted(args) -> str:
+    """The line an interrupted study prints: where its finished work is kept, and how to resume."""
+    from slicejax.study import acquisition, compare, optimise, placement
+
+    kept = {"acquisition": (acquisition.ROWS, "row"), "compare": (compare.CELLS, "cell"),
+            "optimise": (optimise.CELLS, "cell"), "placement": (placement.RESULTS, "cell")}
+    if args.command not in kept:
+        return f"{args.command}: interrupted"
+    name, unit = kept[args.command]
+    out = _output_folder(args)[0]
+    line = f"{args.command}: interrupted; {out / name} holds every finished {unit} — rerun the same command to resume"
+    if args.command == "placement":
+        line += ", or add --report-only for the finished budgets' tables"
+    return line

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import csv
 import functools
-import sys
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -23,7 +22,6 @@ from slicejax.defaults import DEFAULT_TRANSFORM, DEFAULT_TRANSFORM_REL, INTERPOL
 from slicejax.errors import OneLineError
 from slicejax.study.framework import (
     JournalStore,
-    SchedulerError,
     Study,
     adopt_x64,
     command_line,
@@ -147,14 +145,7 @@ def run_study(args) -> int:
                   compute=functools.partial(compute_rows, table, x64=x64),
                   cells=lambda t: len(t.interps), line=lines, unit="rows",
                   label=lambda t, r: f"{t.material} n={t.n} {t.method} {t.transform}")
-    try:
-        run(study, store, runner)
-    except SchedulerError as e:
-        raise OneLineError(f"--scheduler {e}") from None
-    except KeyboardInterrupt:
-        print(f"\nacquisition: interrupted; {out / ROWS} holds every finished row — rerun the same command "
-              "to resume", file=sys.stderr)
-        return 130
+    run(study, store, runner)  # the CLI reports a SchedulerError and an interrupt
     by_key = {_row_key(rec): rec for rec in store.records}
     rows = [{k: v for k, v in by_key[key].items() if k not in _STAMP} for t in tasks for key in t.record_keys]
     commits = list(dict.fromkeys(by_key[k]["commit"] for t in tasks for k in t.record_keys))

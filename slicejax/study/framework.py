@@ -259,8 +259,7 @@ class DaskExecutor:
         try:
             import distributed  # noqa: F401
         except ImportError:
-            raise SchedulerError("running on a scheduler needs dask.distributed: "
-                                 "pip install 'slicejax[cluster]'") from None
+            raise SchedulerError(f"{scheduler}: needs dask.distributed: pip install 'slicejax[cluster]'") from None
         self.scheduler = scheduler
         self.cpu_seconds = 0.0
 

@@ -351,13 +351,6 @@ def cmd_placement(args) -> int:
                                    quiet=args.quiet)
         except pl.StoreMismatch as e:
             raise pl.StudyConfigError(f"{e}; {_MISMATCH_ADVICE[e.advice]}") from None
-        except pl.SchedulerError as e:
-            raise pl.StudyConfigError(f"--scheduler {e}") from None
-        except KeyboardInterrupt:
-            print(f"\nplacement: interrupted; {out / pl.RESULTS} holds every finished cell — rerun the "
-                  "same command to resume, or add --report-only for the finished budgets' tables",
-                  file=sys.stderr)
-            return 130
         res = pl.read_results(out)
         if not summary["complete"]:
             print("placement: study incomplete; no tables written (--report-only writes those of the "
