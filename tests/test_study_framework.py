@@ -28,13 +28,12 @@ def square(t: Sq) -> dict:
 
 
 def _study(n=6):
-    return fw.Study(name="toy", fingerprint=fw.fingerprint({"n": n}), tasks=[Sq(i) for i in range(n)],
-                    compute=square, unit="squares")
+    return fw.Study(name="toy", tasks=[Sq(i) for i in range(n)], compute=square, unit="squares")
 
 
 def _store(path, study):
-    return fw.JournalStore(path, lambda r: r.get("config") == study.fingerprint, lambda r: r["i"],
-                           stamp={"config": study.fingerprint})
+    fp = fw.fingerprint({"n": len(study.tasks)})  # the configuration's identity keys the store
+    return fw.JournalStore(path, lambda r: r.get("config") == fp, lambda r: r["i"], stamp={"config": fp})
 
 
 def test_journal_store_resumes_and_computes_only_what_is_missing(tmp_path):
@@ -47,7 +46,7 @@ def test_journal_store_resumes_and_computes_only_what_is_missing(tmp_path):
     seen = []
     again = fw.run(st, _store(path, st), quiet=True, on_result=lambda t, r: seen.append(t.i))
     assert again.tasks_run == 4 and seen == [2, 3, 4, 5]
-    recs = read_journal(path, lambda r: r.get("config") == st.fingerprint)
+    recs = read_journal(path, lambda r: r.get("config") == fw.fingerprint({"n": 6}))
     assert sorted(r["i"] for r in recs) == list(range(6)) and all(r["sq"] == r["i"] ** 2 for r in recs)
     assert fw.run(st, _store(path, st), quiet=True).tasks_run == 0
 
@@ -121,10 +120,10 @@ def test_dask_executor_counts_worker_cpu_and_cancels_on_failure(tmp_path):
     st = _study(3)
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster, distributed.Client(cluster) as client:
-        busy = fw.Study(name="toy", fingerprint=st.fingerprint, tasks=st.tasks, compute=_busy)
+        busy = fw.Study(name="toy", tasks=st.tasks, compute=_busy)
         s = fw.run(busy, _store(tmp_path / "a.jsonl", st), fw.executor(client), quiet=True)
         assert s.tasks_run == 3 and s.cpu_seconds > 0  # dict results carry no cpu_seconds of their own
-        bad = fw.Study(name="toy", fingerprint=st.fingerprint, tasks=[Sq(i) for i in range(8)], compute=_fail_on_1)
+        bad = fw.Study(name="toy", tasks=[Sq(i) for i in range(8)], compute=_fail_on_1)
         store = _store(tmp_path / "b.jsonl", bad)
         with pytest.raises(ValueError, match="task 1 failed"):
             fw.run(bad, store, fw.executor(client), quiet=True)

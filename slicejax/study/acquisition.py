@@ -141,7 +141,7 @@ def run_study(args) -> int:
 
     runner = executor(getattr(args, "scheduler", None))
     x64 = remote_x64(runner)
-    study = Study(name="acquisition", fingerprint=fp, tasks=tasks,
+    study = Study(name="acquisition", tasks=tasks,
                   compute=functools.partial(compute_rows, table, x64=x64),
                   cells=lambda t: len(t.interps), line=lines, unit="rows",
                   label=lambda t, r: f"{t.material} n={t.n} {t.method} {t.transform}")

@@ -512,7 +512,7 @@ def run_compare(cfg: CompareConfig, out: Path, progress: bool = True) -> tuple[l
     fps = {m: {meth: cfg.fingerprint(meth, st) for meth, st in row.items()} for m, row in settings.items()}
     store = _CellStore(out, fps, git_commit())  # the code computing this run's cells (each cell says which)
     tasks = plan(cfg, sources)
-    study = Study(name="compare", fingerprint=fingerprint(fps), tasks=tasks,
+    study = Study(name="compare", tasks=tasks,
                   compute=_Cells(cfg, sources, settings, grid, progress),
                   cells=lambda t: 0 if t.method == "render" else 1,
                   label=lambda t, c: f"{t.material} {t.method} n={_n_of(t.scheme)}" if t.method != "render" else None,

@@ -137,7 +137,6 @@ class Study:
 
     Attributes:
         name: the progress line's name.
-        fingerprint: the configuration's identity (what the store is keyed by).
         tasks: every task, in the order to compute them.
         compute: ``task -> result``; pure in (configuration, task). Module-level (or a
             ``functools.partial`` of one) so a Dask worker can receive it.
@@ -149,7 +148,6 @@ class Study:
     """
 
     name: str
-    fingerprint: str
     tasks: Sequence
     compute: Callable[[Any], Any]
     cells: Callable[[Any], int] = lambda task: 1

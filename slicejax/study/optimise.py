@@ -497,7 +497,7 @@ def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = 
     store = _store(out, commit)
     runner = executor(scheduler)
     x64 = bool(jax.config.jax_enable_x64) if runner.remote else None
-    study = Study(name=f"optimise {cfg.name}", fingerprint=fp, tasks=cells(cfg),
+    study = Study(name=f"optimise {cfg.name}", tasks=cells(cfg),
                   compute=functools.partial(compute_cell, cfg, x64=x64), label=lambda c, rec: c.key)
     summary = run(study, store, runner, quiet=quiet)
     write_report(cfg, out)

@@ -984,7 +984,7 @@ def _label(cfg: StudyConfig, t: Task) -> str:
 def study(cfg: StudyConfig, n0: np.ndarray, x64: bool | None = None) -> Study:
     """The placement study as the framework runs it (``x64``: the precision a Dask worker
     adopts; None keeps the computing process's)."""
-    return Study(name="placement", fingerprint=cfg.to_json(), tasks=plan_tasks(cfg, n0),
+    return Study(name="placement", tasks=plan_tasks(cfg, n0),
                  compute=functools.partial(run_task, cfg.to_json(), x64=x64),
                  cells=lambda t: len(t.im) * len(t.ib), weight=lambda t: _task_weight(cfg, t, n0),
                  label=lambda t, r: _label(cfg, t), unit="cells")

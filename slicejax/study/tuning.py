@@ -240,7 +240,7 @@ def run_tuning(cfg, out: Path, sources, progress: bool = True) -> list[dict]:
         return (f"  tuning {t.material}: {t.todo} cells ({now - tuner.t_material:.1f} s, "
                 f"{now - t_start:.0f} s so far)")
 
-    study = Study(name="tuning", fingerprint=fingerprint(fp), tasks=_plan(cfg, sources, done), compute=tuner,
+    study = Study(name="tuning", tasks=_plan(cfg, sources, done), compute=tuner,
                   cells=lambda t: len(t.settings), line=line)
     run(study, store, quiet=not progress)
     return store.records
