@@ -10,7 +10,7 @@ from typing import NamedTuple
 import pytest
 
 from slicejax.cli.study import main
-from slicejax.io.study_store import Journal, read_journal, read_placement
+from slicejax.io.study_store import JsonlJournal, read_journal, read_placement
 from slicejax.study import acquisition
 from slicejax.study import framework as fw
 
@@ -137,7 +137,7 @@ def test_stores_name_the_bad_file(tmp_path):
     (tmp_path / "results.h5").write_bytes(b"not hdf5")
     with pytest.raises(FormatError, match="not a placement-study results file"):
         read_placement(tmp_path)
-    with Journal(tmp_path / "j.jsonl") as j:
+    with JsonlJournal(tmp_path / "j.jsonl") as j:
         j.put({"a": 1})
     assert read_journal(tmp_path / "j.jsonl") == [{"a": 1}]
 

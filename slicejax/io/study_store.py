@@ -21,7 +21,7 @@ from slicejax.errors import FormatError
 from slicejax.io.files import atomic_path
 
 __all__ = ["PLACEMENT_RESULTS", "PLACEMENT_CELLS", "PLACEMENT_TIMING", "PlacementArrays", "write_placement",
-           "read_placement", "read_journal", "Journal"]
+           "read_placement", "read_journal", "JsonlJournal"]
 
 PLACEMENT_RESULTS = "results.h5"
 PLACEMENT_CELLS = ("err", "se", "n_used", "exhausted", "done")
@@ -109,7 +109,7 @@ def read_journal(path, keep: Callable[[dict], bool] = lambda rec: True) -> list[
     return out
 
 
-class Journal:
+class JsonlJournal:
     """A JSONL journal opened for appending: ``put(record)`` writes one line and flushes it,
     so a kill loses at most the line being written. Use as a context manager."""
 
@@ -118,7 +118,7 @@ class Journal:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = None
 
-    def __enter__(self) -> Journal:
+    def __enter__(self) -> JsonlJournal:
         cut = False
         if self.path.is_file() and self.path.stat().st_size:
             with open(self.path, "rb") as f:

@@ -172,7 +172,7 @@ class Store(Protocol):
 
 
 class JournalStore:
-    """A store of records in a JSONL journal (:class:`slicejax.io.study_store.Journal`).
+    """A store of records in a JSONL journal (:class:`slicejax.io.study_store.JsonlJournal`).
 
     Args:
         path: the journal.
@@ -200,9 +200,9 @@ class JournalStore:
         return all(k in self._keys for k in getattr(task, "record_keys", None) or (task.key,))
 
     def begin(self, todo: Sequence) -> None:
-        from slicejax.io.study_store import Journal
+        from slicejax.io.study_store import JsonlJournal
 
-        self._journal = Journal(self.path).__enter__()
+        self._journal = JsonlJournal(self.path).__enter__()
 
     def put(self, task, result) -> None:
         """``result``: one record or a list of them."""
