@@ -35,7 +35,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from slicejax.errors import Advised, ConfigError, OneLineError
+from slicejax.errors import Advised, ConfigError
 from slicejax.io.files import atomic_path, atomic_write
 
 __all__ = ["OptimiseConfig", "OptCell", "load_config", "cells", "compute_cell", "run_cell", "read_cells", "run_study",
@@ -438,10 +438,9 @@ loaded once for all the cells it computes."""
 def compute_cell(cfg: OptimiseConfig, cell: OptCell, x64: bool | None = None) -> dict:
     """The record of one cell (pure in the configuration and the cell; a Dask worker adopts
     the submitting process's ``x64``)."""
-    import jax
+    from slicejax.study.framework import adopt_x64
 
-    if x64 is not None and bool(jax.config.jax_enable_x64) != bool(x64):
-        jax.config.update("jax_enable_x64", bool(x64))
+    adopt_x64(x64)
     fp = cfg.fingerprint()
     if fp not in _contexts:
         _contexts.clear()  # free the previous configuration's references first
@@ -473,9 +472,7 @@ def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = 
     """Run the cells not yet in ``out``/cells.jsonl (a run with another configuration there
     is refused unless ``restart``), in-process or on the Dask cluster at ``scheduler``, then
     write the report. Returns {"computed", "cells"}."""
-    import jax
-
-    from slicejax.study.framework import Study, executor, git_commit, run
+    from slicejax.study.framework import Study, executor, git_commit, remote_x64, run
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -496,7 +493,7 @@ def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = 
                             "commit": commit}, indent=1) + "\n")
     store = _store(out, commit)
     runner = executor(scheduler)
-    x64 = bool(jax.config.jax_enable_x64) if runner.remote else None
+    x64 = remote_x64(runner)
     study = Study(name=f"optimise {cfg.name}", tasks=cells(cfg),
                   compute=functools.partial(compute_cell, cfg, x64=x64), label=lambda c, rec: c.key)
     summary = run(study, store, runner, quiet=quiet)
@@ -653,20 +650,12 @@ def cmd_optimise(args) -> int:
         rows = write_report(cfg, out)
         res = {"computed": 0, "cells": len(read_cells(out))}
     else:
-        from slicejax.study.framework import SchedulerError
-
         try:
             res = run_study(cfg, out, restart=args.restart, quiet=args.quiet, argv=getattr(args, "argv", None),
                             scheduler=getattr(args, "scheduler", None))
-        except SchedulerError as e:
-            raise OneLineError(f"--scheduler {e}") from None
         except OutFolderError as e:
             raise OptimiseConfigError(f"{e.facts['out']}: holds {e.facts['holds']}; pass --restart to discard them, "
                                       "or give another --out") from None
-        except KeyboardInterrupt:
-            print(f"\noptimise: interrupted; {out / CELLS} holds every finished cell — rerun the same command "
-                  "to resume", file=sys.stderr)
-            return 130
         rows = _summary(cfg, read_cells(out))
     if args.json:
         print(json.dumps({**res, "out": str(out), "summary": rows}, default=str))
