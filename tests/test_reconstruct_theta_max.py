@@ -26,7 +26,8 @@ def lobe(dirs_deg):
 
 def state(pl, n):
     st = build_structure(pl)
-    s = S.simulate_jit(S.geometry(st), jnp.asarray(S.schedule(n, st.n0)), n, jnp.asarray(lobe(st.dirs)))
+    s = S.run_jit(S.Sampler(S.geometry(st), jnp.asarray(S.schedule(n, st.n0)), jnp.asarray(n, jnp.int32)),
+                  jnp.asarray(lobe(st.dirs)))
     return st, s
 
 
