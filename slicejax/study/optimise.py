@@ -435,9 +435,10 @@ _contexts: dict = {}
 loaded once for all the cells it computes."""
 
 
-def compute_cell(cfg: OptimiseConfig, cell: OptCell, x64: bool | None = None) -> dict:
+def compute_cell(cfg: OptimiseConfig, cell: OptCell, x64: bool | None = None, notes: bool = False) -> dict:
     """The record of one cell (pure in the configuration and the cell; a Dask worker adopts
-    the submitting process's ``x64``)."""
+    the submitting process's ``x64``); ``notes`` prints each round's objective on stderr, since
+    a cell takes minutes."""
     from slicejax.study.framework import adopt_x64
 
     adopt_x64(x64)
@@ -445,7 +446,8 @@ def compute_cell(cfg: OptimiseConfig, cell: OptCell, x64: bool | None = None) ->
     if fp not in _contexts:
         _contexts.clear()  # free the previous configuration's references first
         _contexts[fp] = _Context(cfg)
-    return run_cell(_contexts[fp], cell.budget, cell.a_s, cell.left_out)
+    note = (lambda m: print(f"optimise: {m}", file=sys.stderr, flush=True)) if notes else (lambda m: None)
+    return run_cell(_contexts[fp], cell.budget, cell.a_s, cell.left_out, note=note)
 
 
 def _store(out: Path, commit: str):
@@ -495,7 +497,7 @@ def run_study(cfg: OptimiseConfig, out, *, restart: bool = False, quiet: bool = 
     runner = executor(scheduler)
     x64 = remote_x64(runner)
     study = Study(name=f"optimise {cfg.name}", tasks=cells(cfg),
-                  compute=functools.partial(compute_cell, cfg, x64=x64), label=lambda c, rec: c.key)
+                  compute=functools.partial(compute_cell, cfg, x64=x64, notes=not quiet), label=lambda c, rec: c.key)
     summary = run(study, store, runner, quiet=quiet)
     write_report(cfg, out)
     return {"computed": summary.tasks_run, "cells": len(read_cells(out))}
