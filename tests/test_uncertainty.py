@@ -18,6 +18,14 @@ REL = 0.05
 R = 200
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _no_persistent_compilation_cache():
+    # in full-suite runs (not alone) XLA aborted while serialising one of this module's executables for the cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    yield
+    jax.config.update("jax_enable_compilation_cache", True)
+
+
 @pytest.fixture(scope="module")
 def acquisition():
     n = pipeline.structure_for(PLACEMENT).n0 + 300
