@@ -44,8 +44,6 @@ def _monte_carlo(rg, measured, values, interp, tf, seed=0):
 
 # share of points within 15 % of Monte Carlo: PCHIP's slope limiter is not smooth where a
 # slope changes sign (noise there flips it), so first order overestimates some of its points
-# slow: in full default-suite runs XLA aborts the process while caching this test's executable (open)
-@pytest.mark.slow
 @pytest.mark.parametrize("interp,transformed,within", [("linear", False, 1.0), ("linear", True, 0.95),
                                                         ("pchip", True, 0.75)])
 def test_propagated_std_matches_monte_carlo(acquisition, interp, transformed, within):
