@@ -205,7 +205,7 @@ def _write(rows, recon_rows, post, commit, dirty, args):
         "",
         f"**Grid MRE** (percent): mean relative error against the measured BRDF on {args.holdout} seeded random "
         "nodes of the paper's evaluation grid (θ ∈ {0, 2, …, 80}°, φ ∈ {0, 2, …, 358}°, three channels; "
-        "design.md decision 5), ± its standard error over direction pairs.",
+        "docs/decisions.md, section 5), ± its standard error over direction pairs.",
         "",
         "| file | " + " | ".join(labels) + " |",
         "|---|" + "---|" * len(labels),
