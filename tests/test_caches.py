@@ -246,3 +246,20 @@ def test_atomic_path_for_h5py(tmp_path):
             tmp.write_bytes(b"partial")
             raise KeyError("x")
     assert [q.name for q in tmp_path.iterdir()] == ["f.h5"]
+
+
+def test_release_compiled_drops_executables_past_the_mapping_limit(monkeypatch):
+    counts = compiled._map_count()
+    if counts is None:
+        pytest.skip("no /proc/self/maps on this system")
+    fs = [jax.jit(lambda x, i=i: jnp.sin(x) * i) for i in range(40)]
+    for i, f in enumerate(fs):
+        f(jnp.ones(7 + i)).block_until_ready()
+    before = compiled._map_count()[0]
+    assert not compiled.release_compiled(fraction=1.0)  # under the limit: nothing dropped
+    monkeypatch.setattr(compiled, "_map_count", lambda: (before, before))
+    assert compiled.release_compiled(fraction=0.5)
+    monkeypatch.undo()
+    after = compiled._map_count()[0]
+    assert after < before - 40  # about three mappings per executable came back
+    assert float(fs[3](jnp.ones(10))[0]) == pytest.approx(3 * np.sin(1.0))  # compiled again on use

@@ -52,6 +52,17 @@ def test_journal_store_resumes_and_computes_only_what_is_missing(tmp_path):
     assert fw.run(st, _store(path, st), quiet=True).tasks_run == 0
 
 
+def test_executors_release_compiled_programs_after_every_task(tmp_path, monkeypatch):
+    from slicejax.io import compiled
+
+    calls = []
+    monkeypatch.setattr(compiled, "release_compiled", lambda: calls.append(1) or False)
+    st = _study(4)
+    fw.run(st, _store(tmp_path / "toy.jsonl", st), quiet=True)
+    assert len(calls) == 4
+    assert fw._timed(square, Sq(3))[0] == {"i": 3, "sq": 9} and len(calls) == 5  # what a Dask worker runs
+
+
 def test_dask_executor_gives_the_in_process_results(tmp_path):
     distributed = pytest.importorskip("distributed")
     st = _study(5)

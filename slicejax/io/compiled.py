@@ -27,7 +27,7 @@ import numpy as np
 from slicejax import _jit
 from slicejax.io.cache import Cache, cache_dir
 
-__all__ = ["ExportStore", "export_dir", "setup_jax"]
+__all__ = ["ExportStore", "export_dir", "release_compiled", "setup_jax"]
 
 _PACKAGE = Path(__file__).resolve().parents[1]  # slicejax/
 
@@ -44,6 +44,34 @@ def setup_jax() -> None:
         pass
     if not isinstance(_jit._store, ExportStore):
         _jit.set_trace_store(ExportStore())
+
+
+def _map_count() -> tuple[int, int] | None:
+    """(memory mappings of this process, the kernel's limit), or None where unknown (not Linux)."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            n = f.read().count(b"\n")
+        with open("/proc/sys/vm/max_map_count") as f:
+            return n, int(f.read())
+    except (OSError, ValueError):
+        return None
+
+
+def release_compiled(fraction: float = 0.5) -> bool:
+    """Drop JAX's compiled executables (``jax.clear_caches``) once this process holds more
+    than ``fraction`` of the kernel's memory-mapping limit; True where it did.
+
+    Every executable XLA's CPU backend compiles keeps about three memory mappings for the
+    life of the process, and at ``vm.max_map_count`` (65,530 by default: some 20,000
+    executables) the next compilation aborts the process. A long process that compiles many
+    shapes (a study, the test suite) calls this between units of work; what it drops is
+    compiled again on next use, from the persistent compilation cache where that is on.
+    """
+    counts = _map_count()
+    if counts is None or counts[0] <= fraction * counts[1]:
+        return False
+    jax.clear_caches()
+    return True
 
 
 @functools.lru_cache(maxsize=1)

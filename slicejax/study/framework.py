@@ -222,7 +222,9 @@ class LocalExecutor:
 
     def map(self, fn: Callable, tasks: Sequence) -> Iterator[tuple[Any, Any]]:
         for t in tasks:
-            yield t, fn(t)
+            result = fn(t)
+            _release_compiled()
+            yield t, result
 
 
 class DaskExecutor:
@@ -261,6 +263,23 @@ class DaskExecutor:
         finally:
             if own:
                 client.close()
+
+
+def _timed(fn: Callable, task) -> tuple[Any, float]:
+    """``fn(task)`` and the worker process's CPU seconds it took."""
+    c0 = time.process_time()
+    result = fn(task)
+    cpu = time.process_time() - c0
+    _release_compiled()
+    return result, cpu
+
+
+def _release_compiled() -> None:
+    """Between tasks: a study compiles a program per shape, and a process holding too many
+    ends at the kernel's memory-mapping limit (:func:`slicejax.io.compiled.release_compiled`)."""
+    from slicejax.io.compiled import release_compiled
+
+    release_compiled()
 
 
 def executor(scheduler=None) -> Executor:
