@@ -380,12 +380,12 @@ def run(study: Study, store: Store, runner: Executor | None = None, *, quiet: bo
     n_left = len(todo)
     if stop_after is not None:
         todo = todo[:stop_after]
-    prog = None
+    prog = progress
     results = None
     try:
         if begin:
             store.begin(todo)
-        prog = progress or StudyProgress(study, store.done, quiet or not todo)
+        prog = prog or StudyProgress(study, store.done, quiet or not todo)
         t0, c0 = time.perf_counter(), time.process_time()
         n_run = 0
         results = runner.map(study.compute, todo)
@@ -400,8 +400,6 @@ def run(study: Study, store: Store, runner: Executor | None = None, *, quiet: bo
             results.close()  # a generator's finally (a Dask client, its futures) runs now, not at GC
         if prog is not None:
             prog.close()
-        elif progress is not None:
-            progress.close()
         store.close()
     cpu = runner.cpu_seconds if runner.remote else time.process_time() - c0
     return RunSummary(n_run, n_left, time.perf_counter() - t0, cpu)

@@ -387,9 +387,9 @@ def _print_summary(s: dict, out: Path) -> None:
 
 def cmd_stability(args) -> int:
     src = Path(getattr(args, "from_dir"))
-    if not (src / pl.RESULTS if src.is_dir() else src).is_file():
-        raise pl.StudyConfigError(f"{src / pl.RESULTS if src.is_dir() else src}: no such file (run "
-                                  "`python -m slicejax.study placement` first)")
+    results = src / pl.RESULTS if src.is_dir() else src
+    if not results.is_file():
+        raise pl.StudyConfigError(f"{results}: no such file (run `python -m slicejax.study placement` first)")
     res = pl.read_results(src)
     state = partial_state(res)
     if state is not None:
